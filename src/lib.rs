@@ -1,0 +1,25 @@
+//! ganpd: an onboard autonomy daemon that drops UWB anchors as a drone explores, so that its UWB
+//! positioning never degrades past a PDoP limit (the GANP method of Santoro, Brunelli and
+//! Fontanelli, IEEE Sensors Journal 2021).
+//!
+//! # Layout
+//! - [`geometry`]: points and polylines in the map frame (x east, y north, metres).
+//! - [`pdop`]: 2-D PDoP and the exact best 4-anchor subset D_k(s).
+//! - [`ranging`]: the ranging model (linear bias, noise), calibration correction, slant-range
+//!   projection.
+//! - [`calibration`]: fitting the ranging model from surveyed samples (`ganpd calibrate`).
+//! - [`multilateration`]: the WLS fix on squared-range differences and its covariance Xi, and an
+//!   LM refinement on raw ranges.
+//! - [`offset`]: the constant offset of a dropped anchor by LM and by linearised LS.
+//! - [`montecarlo`]: the paper's Monte Carlo study of the drop error (`ganpd montecarlo`).
+//!
+//! The mathematical modules do no I/O, read no clock and own no random source: callers pass
+//! seeded generators and times in.
+
+pub mod calibration;
+pub mod geometry;
+pub mod montecarlo;
+pub mod multilateration;
+pub mod offset;
+pub mod pdop;
+pub mod ranging;

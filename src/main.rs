@@ -1,0 +1,134 @@
+//! The `ganpd` command line: validates flags once, then hands typed arguments to the library.
+
+use anyhow::{Context, Result};
+use clap::{Parser, Subcommand};
+use ganpd::{calibration, montecarlo, ranging::RangeCalibration};
+use indicatif::{ProgressBar, ProgressStyle};
+use std::path::PathBuf;
+use std::process::ExitCode;
+
+#[derive(Parser)]
+#[command(
+    name = "ganpd",
+    version,
+    about = "UWB anchor-dropping autonomy daemon (GANP)"
+)]
+struct Cli {
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Subcommand)]
+enum Command {
+    /// The Monte Carlo study of the drop error (paper Figs. MonteBias and CompLM_LS).
+    Montecarlo {
+        /// Total trials.
+        #[arg(long, default_value_t = 1_000_000)]
+        trials: u64,
+        /// Deployments (drop realisations) the trials are spread over.
+        #[arg(long, default_value_t = 100)]
+        deployments: u64,
+        /// Seed of every random draw.
+        #[arg(long, default_value_t = 1)]
+        seed: u64,
+        /// Range noise standard deviation, metres.
+        #[arg(long, default_value_t = RangeCalibration::PAPER.sigma_m)]
+        sigma: f64,
+        /// Write the report as JSON to this file.
+        #[arg(long)]
+        json: Option<PathBuf>,
+    },
+    /// Fit the ranging model (bias = a + b d, sigma) from surveyed samples.
+    Calibrate {
+        /// CSV of `true_distance_m,measured_m[,anchor]` rows.
+        #[arg(long)]
+        samples: PathBuf,
+        /// Write the fits as JSON to this file.
+        #[arg(long)]
+        json: Option<PathBuf>,
+    },
+}
+
+fn main() -> ExitCode {
+    tracing_subscriber::fmt()
+        .with_env_filter(
+            tracing_subscriber::EnvFilter::try_from_default_env()
+                .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("info")),
+        )
+        .with_writer(std::io::stderr)
+        .init();
+    let cli = Cli::parse();
+    match dispatch(cli) {
+        Ok(()) => ExitCode::SUCCESS,
+        Err(e) => {
+            eprintln!("error: {e:#}");
+            ExitCode::FAILURE
+        }
+    }
+}
+
+fn dispatch(cli: Cli) -> Result<()> {
+    match cli.command {
+        Command::Montecarlo {
+            trials,
+            deployments,
+            seed,
+            sigma,
+            json,
+        } => run_montecarlo(trials, deployments, seed, sigma, json),
+        Command::Calibrate { samples, json } => run_calibrate(samples, json),
+    }
+}
+
+fn run_montecarlo(
+    trials: u64,
+    deployments: u64,
+    seed: u64,
+    sigma: f64,
+    json: Option<PathBuf>,
+) -> Result<()> {
+    anyhow::ensure!(
+        sigma.is_finite() && sigma > 0.0,
+        "--sigma must be a positive number of metres, got {sigma}"
+    );
+    let mut cfg = montecarlo::StudyConfig::paper_like(trials, seed);
+    cfg.deployments = deployments;
+    cfg.ranging.sigma_m = sigma;
+    tracing::info!(
+        trials,
+        deployments,
+        seed,
+        sigma,
+        threads = rayon::current_num_threads(),
+        "monte carlo study"
+    );
+    let bar = ProgressBar::new(trials);
+    bar.set_style(
+        ProgressStyle::with_template("{bar:40} {pos}/{len} trials {per_sec} eta {eta}")
+            .expect("static template"),
+    );
+    let report = montecarlo::run(&cfg, &|n| bar.inc(n))?;
+    bar.finish_and_clear();
+    print!("{}", montecarlo::render(&report));
+    if let Some(path) = json {
+        let text = serde_json::to_string_pretty(&report)?;
+        std::fs::write(&path, text + "\n")
+            .with_context(|| format!("writing {}", path.display()))?;
+        println!("report written to {}", path.display());
+    }
+    Ok(())
+}
+
+fn run_calibrate(samples: PathBuf, json: Option<PathBuf>) -> Result<()> {
+    let name = samples.display().to_string();
+    let text = std::fs::read_to_string(&samples).with_context(|| format!("reading {name}"))?;
+    let parsed = calibration::parse_samples(&name, &text)?;
+    let fits = calibration::fit(&name, &parsed)?;
+    print!("{}", calibration::render_table(&fits));
+    println!("\n# config snippet\n{}", calibration::render_config(&fits));
+    if let Some(path) = json {
+        std::fs::write(&path, serde_json::to_string_pretty(&fits)? + "\n")
+            .with_context(|| format!("writing {}", path.display()))?;
+    }
+    Ok(())
+}

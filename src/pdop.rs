@@ -1,0 +1,352 @@
+//! 2-D position dilution of precision (the paper's eq. PDoPFun) and the best anchor subset
+//! D_k(s).
+//!
+//! The rows of the range Jacobian P are the unit vectors u_i = (s - a_i) / ||s - a_i||, so
+//! PDoP = sqrt(trace((P^T P)^-1)). With M = P^T P = sum u_i u_i^T and N rows this has the closed
+//! form sqrt(4N / (N^2 - |S|^2)), S = sum exp(j 2 theta_i) (Levanon 2000), which depends on the
+//! bearings only and is bounded below by 2 / sqrt(N).
+//!
+//! The best subset is exact: for 4 anchors, PDoP is monotone in |S|, so the search minimises
+//! |z_a + z_b + z_c + z_d| over all 4-subsets of the doubled-angle unit vectors z_i, with a
+//! branch-and-bound on partial sums that never discards a subset that could win. Tests compare
+//! it with the matrix form over every 4-subset.
+//!
+//! Conventions: anchors closer than [`MIN_ANCHOR_DISTANCE_M`] to the evaluated point carry no
+//! bearing and are left out (a candidate anchor evaluated at its own site therefore does not
+//! count for itself); anchors at exactly `range_max` are in range. A singular geometry (all
+//! bearings collinear) has PDoP = +infinity.
+
+use crate::geometry::Vec2;
+use nalgebra::Matrix2;
+use std::cell::RefCell;
+
+/// Anchors nearer than this to the evaluated point are left out: their bearing is undefined.
+pub const MIN_ANCHOR_DISTANCE_M: f64 = 1e-6;
+
+/// Number of anchors the DWM1001 tag (and the paper) ranges to at once.
+pub const SUBSET_SIZE: usize = 4;
+
+/// Unit vector from anchor `a` to point `s`, or `None` when they coincide.
+#[inline]
+fn unit_from(a: Vec2, s: Vec2) -> Option<Vec2> {
+    let d = s - a;
+    let r = d.norm();
+    if r < MIN_ANCHOR_DISTANCE_M || !r.is_finite() {
+        None
+    } else {
+        Some(d / r)
+    }
+}
+
+/// PDoP at `s` of all the given anchors, by the matrix form sqrt(trace((P^T P)^-1)).
+///
+/// Returns +infinity when fewer than two anchors have a bearing or the geometry is singular.
+pub fn pdop(anchors: &[Vec2], s: Vec2) -> f64 {
+    let mut m = Matrix2::<f64>::zeros();
+    let mut n = 0usize;
+    for a in anchors {
+        if let Some(u) = unit_from(*a, s) {
+            m += u * u.transpose();
+            n += 1;
+        }
+    }
+    pdop_of_information(&m, n)
+}
+
+/// PDoP from the information matrix M = P^T P of `n` unit rows.
+fn pdop_of_information(m: &Matrix2<f64>, n: usize) -> f64 {
+    if n < 2 {
+        return f64::INFINITY;
+    }
+    let det = m.determinant();
+    // det = (N^2 - |S|^2) / 4 lies in [0, N^2/4]; treat a relative 1e-12 as singular.
+    if det <= 1e-12 * (n * n) as f64 {
+        return f64::INFINITY;
+    }
+    match m.try_inverse() {
+        Some(inv) => inv.trace().sqrt(),
+        None => f64::INFINITY,
+    }
+}
+
+/// PDoP at `s` by the closed form sqrt(4N / (N^2 - |S|^2)); equal to [`pdop`] up to rounding.
+pub fn pdop_closed_form(anchors: &[Vec2], s: Vec2) -> f64 {
+    let (mut sx, mut sy, mut n) = (0.0, 0.0, 0usize);
+    for a in anchors {
+        if let Some(u) = unit_from(*a, s) {
+            let (zx, zy) = doubled(u);
+            sx += zx;
+            sy += zy;
+            n += 1;
+        }
+    }
+    pdop_of_resultant(n, sx * sx + sy * sy)
+}
+
+/// exp(j 2 theta) of unit vector u = (cos theta, sin theta).
+#[inline]
+fn doubled(u: Vec2) -> (f64, f64) {
+    (u.x * u.x - u.y * u.y, 2.0 * u.x * u.y)
+}
+
+/// PDoP of `n` bearings whose doubled-angle resultant has squared norm `s2`.
+#[inline]
+fn pdop_of_resultant(n: usize, s2: f64) -> f64 {
+    if n < 2 {
+        return f64::INFINITY;
+    }
+    let nf = n as f64;
+    let den = nf * nf - s2;
+    if den <= 4e-12 * nf * nf {
+        f64::INFINITY
+    } else {
+        (4.0 * nf / den).sqrt()
+    }
+}
+
+/// The lower bound 2 / sqrt(N) of PDoP with N anchors (equality iff S = 0).
+pub fn pdop_lower_bound(n: usize) -> f64 {
+    2.0 / (n as f64).sqrt()
+}
+
+/// The best subset D_k(s): indices into the anchor slice given to [`best_subset`], and its PDoP.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct BestSubset {
+    /// Indices of the four chosen anchors, ascending.
+    pub indices: [usize; SUBSET_SIZE],
+    /// PDoP of those four at the evaluated point.
+    pub pdop: f64,
+}
+
+/// Reusable buffers for [`best_subset_with`], so that the hot loop does not allocate.
+#[derive(Debug, Default, Clone)]
+pub struct PdopScratch {
+    zx: Vec<f64>,
+    zy: Vec<f64>,
+    idx: Vec<usize>,
+}
+
+thread_local! {
+    static SCRATCH: RefCell<PdopScratch> = RefCell::new(PdopScratch::default());
+}
+
+/// The 4 anchors within `range_max` metres of `s` that minimise PDoP at `s`, or `None` when
+/// fewer than 4 anchors are in range (or every choice is singular).
+pub fn best_subset(anchors: &[Vec2], s: Vec2, range_max: f64) -> Option<BestSubset> {
+    SCRATCH.with(|c| best_subset_with(&mut c.borrow_mut(), anchors, s, range_max))
+}
+
+/// PDoP of the best subset at `s`, +infinity when there is none.
+pub fn best_pdop(anchors: &[Vec2], s: Vec2, range_max: f64) -> f64 {
+    best_subset(anchors, s, range_max).map_or(f64::INFINITY, |b| b.pdop)
+}
+
+/// [`best_subset`] with caller-owned buffers.
+pub fn best_subset_with(
+    scratch: &mut PdopScratch,
+    anchors: &[Vec2],
+    s: Vec2,
+    range_max: f64,
+) -> Option<BestSubset> {
+    scratch.zx.clear();
+    scratch.zy.clear();
+    scratch.idx.clear();
+    let r2max = range_max * range_max;
+    for (i, a) in anchors.iter().enumerate() {
+        let d = s - *a;
+        let r2 = d.norm_squared();
+        if r2 > r2max || !r2.is_finite() {
+            continue;
+        }
+        if let Some(u) = unit_from(*a, s) {
+            let (zx, zy) = doubled(u);
+            scratch.zx.push(zx);
+            scratch.zy.push(zy);
+            scratch.idx.push(i);
+        }
+    }
+    let (local, s2) = min_resultant4(&scratch.zx, &scratch.zy)?;
+    let pdop = pdop_of_resultant(SUBSET_SIZE, s2);
+    if !pdop.is_finite() {
+        return None;
+    }
+    let mut indices = local.map(|k| scratch.idx[k]);
+    indices.sort_unstable();
+    Some(BestSubset { indices, pdop })
+}
+
+/// Over all 4-subsets of the unit vectors (zx, zy), the one with the smallest |sum|^2.
+///
+/// Exact branch-and-bound: with a partial sum T of k vectors and 4 - k still to add, the final
+/// norm is at least |T| - (4 - k), so a branch whose bound cannot beat the best found is cut.
+fn min_resultant4(zx: &[f64], zy: &[f64]) -> Option<([usize; 4], f64)> {
+    let k = zx.len();
+    if k < 4 {
+        return None;
+    }
+    // Seed the bound with the first subset so pruning starts at once.
+    let mut best = [0, 1, 2, 3];
+    let sx = zx[0] + zx[1] + zx[2] + zx[3];
+    let sy = zy[0] + zy[1] + zy[2] + zy[3];
+    let mut best2 = sx * sx + sy * sy;
+    let mut bestn = best2.sqrt();
+    for a in 0..k - 3 {
+        for b in a + 1..k - 2 {
+            let px = zx[a] + zx[b];
+            let py = zy[a] + zy[b];
+            // Two vectors to add: the result is at least |P| - 2.
+            if (px * px + py * py).sqrt() - 2.0 >= bestn {
+                continue;
+            }
+            for c in b + 1..k - 1 {
+                let tx = px + zx[c];
+                let ty = py + zy[c];
+                let tn = (tx * tx + ty * ty).sqrt();
+                if (tn - 1.0).abs() >= bestn {
+                    continue;
+                }
+                let mut local_best = best2;
+                let mut local_d = usize::MAX;
+                for d in c + 1..k {
+                    let x = tx + zx[d];
+                    let y = ty + zy[d];
+                    let v = x * x + y * y;
+                    if v < local_best {
+                        local_best = v;
+                        local_d = d;
+                    }
+                }
+                if local_d != usize::MAX {
+                    best2 = local_best;
+                    bestn = best2.sqrt();
+                    best = [a, b, c, local_d];
+                }
+            }
+        }
+    }
+    Some((best, best2))
+}
+
+/// Oracle for tests and benches: every 4-subset of the in-range anchors, PDoP by the matrix
+/// form. Same conventions as [`best_subset`].
+pub fn best_subset_brute_force(anchors: &[Vec2], s: Vec2, range_max: f64) -> Option<BestSubset> {
+    let idx: Vec<usize> = (0..anchors.len())
+        .filter(|&i| {
+            let r = (s - anchors[i]).norm();
+            r <= range_max && r >= MIN_ANCHOR_DISTANCE_M
+        })
+        .collect();
+    let mut best: Option<BestSubset> = None;
+    let k = idx.len();
+    for a in 0..k {
+        for b in a + 1..k {
+            for c in b + 1..k {
+                for d in c + 1..k {
+                    let set = [idx[a], idx[b], idx[c], idx[d]];
+                    let pts = set.map(|i| anchors[i]);
+                    let p = pdop(&pts, s);
+                    if p.is_finite() && best.is_none_or(|b| p < b.pdop) {
+                        best = Some(BestSubset {
+                            indices: set,
+                            pdop: p,
+                        });
+                    }
+                }
+            }
+        }
+    }
+    best
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::geometry::v2;
+
+    #[test]
+    fn square_centre_is_optimal() {
+        let a = [v2(0.0, 0.0), v2(10.0, 0.0), v2(10.0, 10.0), v2(0.0, 10.0)];
+        let p = pdop(&a, v2(5.0, 5.0));
+        assert!((p - 1.0).abs() < 1e-12, "{p}");
+        // Bearings 0, 45, 90, 135 degrees also reach the bound (reference note).
+        let s = v2(0.0, 0.0);
+        let fan: Vec<Vec2> = [0.0f64, 45.0, 90.0, 135.0]
+            .iter()
+            .map(|d| {
+                let t = d.to_radians();
+                s - v2(t.cos(), t.sin()) * 7.0
+            })
+            .collect();
+        assert!((pdop(&fan, s) - 1.0).abs() < 1e-12);
+    }
+
+    #[test]
+    fn known_value_off_centre() {
+        // Three anchors at bearings 0, 90, 180 deg: S = 1 + (-1) + 1 = 1, N = 3:
+        // PDoP = sqrt(12 / 8).
+        let s = v2(0.0, 0.0);
+        let a = [v2(-5.0, 0.0), v2(0.0, -5.0), v2(5.0, 0.0)];
+        assert!((pdop(&a, s) - (12.0f64 / 8.0).sqrt()).abs() < 1e-12);
+        assert!((pdop_closed_form(&a, s) - (12.0f64 / 8.0).sqrt()).abs() < 1e-12);
+    }
+
+    #[test]
+    fn collinear_is_infinite() {
+        let a = [v2(0.0, 0.0), v2(1.0, 0.0), v2(2.0, 0.0), v2(3.0, 0.0)];
+        assert_eq!(pdop(&a, v2(5.0, 0.0)), f64::INFINITY);
+        assert_eq!(pdop_closed_form(&a, v2(5.0, 0.0)), f64::INFINITY);
+        assert!(best_subset(&a, v2(5.0, 0.0), 60.0).is_none());
+    }
+
+    #[test]
+    fn range_and_count_limits() {
+        let a = [
+            v2(0.0, 0.0),
+            v2(10.0, 0.0),
+            v2(10.0, 10.0),
+            v2(0.0, 10.0),
+            v2(100.0, 0.0),
+        ];
+        let b = best_subset(&a, v2(5.0, 5.0), 60.0).unwrap();
+        assert_eq!(b.indices, [0, 1, 2, 3]);
+        assert!(best_subset(&a[..3], v2(5.0, 5.0), 60.0).is_none());
+        // Only three within 7.1 m of (5,5)? All four corners are 7.07 m away: in range.
+        assert!(best_subset(&a, v2(5.0, 5.0), 7.08).is_some());
+        assert!(best_subset(&a, v2(5.0, 5.0), 7.0).is_none());
+    }
+
+    #[test]
+    fn anchor_at_the_point_is_left_out() {
+        let a = [
+            v2(5.0, 5.0),
+            v2(0.0, 0.0),
+            v2(10.0, 0.0),
+            v2(10.0, 10.0),
+            v2(0.0, 10.0),
+        ];
+        let b = best_subset(&a, v2(5.0, 5.0), 60.0).unwrap();
+        assert_eq!(b.indices, [1, 2, 3, 4]);
+    }
+
+    #[test]
+    fn fast_equals_brute_force_on_a_grid() {
+        let mut anchors = Vec::new();
+        for i in 0..5 {
+            for j in 0..4 {
+                anchors.push(v2(i as f64 * 7.3 + (j as f64) * 0.7, j as f64 * 9.1));
+            }
+        }
+        for x in 0..8 {
+            for y in 0..6 {
+                let s = v2(x as f64 * 5.0 - 3.0, y as f64 * 6.0 - 2.0);
+                let f = best_subset(&anchors, s, 25.0);
+                let b = best_subset_brute_force(&anchors, s, 25.0);
+                match (f, b) {
+                    (Some(f), Some(b)) => assert!((f.pdop - b.pdop).abs() < 1e-9 * b.pdop),
+                    (None, None) => {}
+                    other => panic!("mismatch at {s:?}: {other:?}"),
+                }
+            }
+        }
+    }
+}
