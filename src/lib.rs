@@ -12,14 +12,26 @@
 //!   LM refinement on raw ranges.
 //! - [`offset`]: the constant offset of a dropped anchor by LM and by linearised LS.
 //! - [`montecarlo`]: the paper's Monte Carlo study of the drop error (`ganpd montecarlo`).
+//! - [`scenario`]: mission scenarios (TOML) with validation that names file and key.
+//! - [`anchors`]: the anchor map, dropped anchors and their offset estimation.
+//! - [`fusion`]: DWM1001 ranges to a fix (projection, best 4, WLS, residual test).
+//! - [`planner`]: GANP, the trivial rule, the offline yardstick, deployment manoeuvres.
+//! - [`mission`]: the mission state machine (Mission, Deployment, Placed, end actions).
+//! - [`sim`]: the kinematic mission simulator (`ganpd simulate`).
 //!
 //! The mathematical modules do no I/O, read no clock and own no random source: callers pass
 //! seeded generators and times in.
 
+pub mod anchors;
 pub mod calibration;
+pub mod fusion;
 pub mod geometry;
+pub mod mission;
 pub mod montecarlo;
 pub mod multilateration;
 pub mod offset;
 pub mod pdop;
+pub mod planner;
 pub mod ranging;
+pub mod scenario;
+pub mod sim;

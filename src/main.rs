@@ -2,6 +2,9 @@
 
 use anyhow::{Context, Result};
 use clap::{Parser, Subcommand};
+use ganpd::mission::EndAction;
+use ganpd::scenario::Scenario;
+use ganpd::sim::{self, PlannerChoice, SimOptions};
 use ganpd::{calibration, montecarlo, ranging::RangeCalibration};
 use indicatif::{ProgressBar, ProgressStyle};
 use std::path::PathBuf;
@@ -38,6 +41,24 @@ enum Command {
         #[arg(long)]
         json: Option<PathBuf>,
     },
+    /// Fly a whole mission kinematically, faster than real time.
+    Simulate {
+        /// Scenario TOML (see sitl/scenarios/).
+        #[arg(long)]
+        scenario: PathBuf,
+        /// Planner.
+        #[arg(long, value_enum, default_value_t = PlannerChoice::Ganp)]
+        planner: PlannerChoice,
+        /// Seed of the ranging noise and the planner.
+        #[arg(long, default_value_t = 1)]
+        seed: u64,
+        /// End action at the last path point.
+        #[arg(long, value_enum, default_value_t = EndChoice::Land)]
+        end: EndChoice,
+        /// Write the report (trajectory, anchors, metrics) as JSON.
+        #[arg(long)]
+        json: Option<PathBuf>,
+    },
     /// Fit the ranging model (bias = a + b d, sigma) from surveyed samples.
     Calibrate {
         /// CSV of `true_distance_m,measured_m[,anchor]` rows.
@@ -47,6 +68,14 @@ enum Command {
         #[arg(long)]
         json: Option<PathBuf>,
     },
+}
+
+#[derive(Clone, Copy, clap::ValueEnum)]
+enum EndChoice {
+    /// Land and become an anchor.
+    Land,
+    /// Fly back along the path.
+    Return,
 }
 
 fn main() -> ExitCode {
@@ -77,6 +106,13 @@ fn dispatch(cli: Cli) -> Result<()> {
             json,
         } => run_montecarlo(trials, deployments, seed, sigma, json),
         Command::Calibrate { samples, json } => run_calibrate(samples, json),
+        Command::Simulate {
+            scenario,
+            planner,
+            seed,
+            end,
+            json,
+        } => run_simulate(scenario, planner, seed, end, json),
     }
 }
 
@@ -130,5 +166,41 @@ fn run_calibrate(samples: PathBuf, json: Option<PathBuf>) -> Result<()> {
         std::fs::write(&path, serde_json::to_string_pretty(&fits)? + "\n")
             .with_context(|| format!("writing {}", path.display()))?;
     }
+    Ok(())
+}
+
+fn run_simulate(
+    scenario: PathBuf,
+    planner: PlannerChoice,
+    seed: u64,
+    end: EndChoice,
+    json: Option<PathBuf>,
+) -> Result<()> {
+    let s = Scenario::load(&scenario)?;
+    tracing::info!(scenario = %s.name, planner = planner.name(), seed, "simulate");
+    let opts = SimOptions {
+        planner,
+        seed,
+        end_action: match end {
+            EndChoice::Land => EndAction::Land,
+            EndChoice::Return => EndAction::ReturnToStart,
+        },
+        ..SimOptions::default()
+    };
+    let report = sim::simulate(&s, &opts);
+    print!("{}", sim::summary(&report));
+    if let Some(path) = json {
+        write_json(&path, &report)?;
+        println!("report written to {}", path.display());
+    }
+    Ok(())
+}
+
+/// Write `value` as JSON through a temporary file and a rename, so a reader never sees half.
+fn write_json<T: serde::Serialize>(path: &std::path::Path, value: &T) -> Result<()> {
+    let tmp = path.with_extension("json.tmp");
+    let text = serde_json::to_string(value)?;
+    std::fs::write(&tmp, text + "\n").with_context(|| format!("writing {}", tmp.display()))?;
+    std::fs::rename(&tmp, path).with_context(|| format!("renaming to {}", path.display()))?;
     Ok(())
 }

@@ -1,0 +1,685 @@
+//! The mission state machine of the paper's Fig. "Overall logic": Mission State, Deployment
+//! State, Placed State, and the end-of-mission choices.
+//!
+//! Pure and time-driven: inputs are method calls that carry the mission time in seconds
+//! (`handle_ranges`, `handle_plan`, `handle_drop_ack`), outputs are pulled with
+//! [`Mission::poll_output`]. The simulator drives it now; the daemon drives the same code.
+//!
+//! - **Mission**: fly the path point by point. At every path point q_i reached, store it and
+//!   ask whether the planner is needed (cheap); if so, hold at q_i and request a plan.
+//! - **Deployment**: fly the plan's leg from its junction to each drop site in turn and command
+//!   a drop there (at the drone's estimated position). A failed drop is retried once; a second
+//!   failure marks the anchor lost, abandons the rest of the plan, and the drone returns to the
+//!   junction, where the planner is asked again with the anchors left.
+//! - **Placed**: fly back to the junction, then either the next leg or the path.
+//! - At the last path point: land (and become an anchor), return to the start along the path,
+//!   or continue with a new path.
+//!
+//! Every dropped anchor's offset is estimated from later positions while the drone flies on
+//! (observations need positions spread around it, which hovering cannot give); planning does
+//! not wait for it, since the planner's margin covers uncorrected offsets.
+
+use crate::anchors::{AnchorMap, OffsetSettings, OffsetUpdate, fmt_id};
+use crate::fusion::{FusedFix, FusionError, FusionSettings, RangeSample, fuse};
+use crate::geometry::{Polyline, Vec2};
+use crate::planner::{self, Leg, Limits, PlanOutcome, PlanRequest, PlannerKind};
+use crate::ranging::project_slant_range;
+use nalgebra::Matrix2;
+use serde::Serialize;
+use std::collections::VecDeque;
+use std::sync::Arc;
+
+/// What to do at the end of the path.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+#[serde(tag = "action", rename_all = "snake_case")]
+pub enum EndAction {
+    /// Land and become part of the infrastructure.
+    Land,
+    /// Fly back along the path to its start, then land.
+    ReturnToStart,
+    /// Go on with a new path (map frame), then land at its end.
+    Continue { path: Vec<[f64; 2]> },
+}
+
+/// Static configuration of a mission.
+#[derive(Debug, Clone)]
+pub struct MissionConfig {
+    /// Path vertices S_p (map frame); resampled at `path_spacing_m`.
+    pub waypoints: Vec<Vec2>,
+    /// Path point spacing, metres.
+    pub path_spacing_m: f64,
+    /// PDoP limits.
+    pub limits: Limits,
+    /// Planner and its settings.
+    pub planner: PlannerKind,
+    /// Short addresses of the anchors carried, in drop order.
+    pub spare_ids: Vec<u16>,
+    /// A target counts as reached within this distance of the estimate, metres.
+    pub acceptance_radius_m: f64,
+    /// Offset estimation of dropped anchors.
+    pub offset: OffsetSettings,
+    /// Fusion of ranges into positions.
+    pub fusion: FusionSettings,
+    /// End-of-path action.
+    pub end_action: EndAction,
+    /// Seed of the planner calls (each call gets seed + call number).
+    pub seed: u64,
+    /// Drop retries before an anchor is declared lost.
+    pub drop_retries: u32,
+}
+
+/// The states of Fig. "Overall logic", plus the end states.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
+#[serde(rename_all = "snake_case")]
+pub enum State {
+    /// Following the exploration path.
+    Mission,
+    /// Holding at q_i while the planner runs.
+    Planning,
+    /// Flying to drop sites and dropping.
+    Deployment,
+    /// Flying back from the last drop to the junction.
+    Placed,
+    /// End action: flying back along the path.
+    Returning,
+    /// Done (landed or landing).
+    Finished,
+    /// Stopped: no feasible plan, or out of anchors.
+    Failed,
+}
+
+/// Something worth logging or reporting.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+#[serde(tag = "event", rename_all = "snake_case")]
+pub enum Event {
+    StateChanged {
+        t: f64,
+        from: State,
+        to: State,
+        reason: String,
+    },
+    PlanRequested {
+        t: f64,
+        index: usize,
+        seed: u64,
+    },
+    PlanReady {
+        t: f64,
+        index: usize,
+        anchors: usize,
+        kind: String,
+        predicted_max_pdop: f64,
+        horizon_end: usize,
+    },
+    Dropped {
+        t: f64,
+        id: String,
+        estimate: [f64; 2],
+    },
+    DropRetry {
+        t: f64,
+        id: String,
+    },
+    DropLost {
+        t: f64,
+        id: String,
+    },
+    OffsetCorrected {
+        t: f64,
+        id: String,
+        delta: [f64; 2],
+        iterations: u32,
+    },
+    OffsetRejected {
+        t: f64,
+        id: String,
+        reason: String,
+        final_: bool,
+    },
+    Infeasible {
+        t: f64,
+        index: usize,
+        reason: String,
+    },
+    Finished {
+        t: f64,
+        action: String,
+    },
+}
+
+/// What the mission wants done.
+#[derive(Debug, Clone)]
+pub enum Output {
+    /// Fly to this point (map frame) and hold there.
+    Setpoint(Vec2),
+    /// Run this planning request and hand the outcome to [`Mission::handle_plan`].
+    Plan(Box<PlanRequest>),
+    /// Release anchor `id` now; answer with [`Mission::handle_drop_ack`].
+    Drop { id: u16, estimate: Vec2 },
+    /// Land here.
+    Land,
+    /// A log event.
+    Event(Event),
+}
+
+#[derive(Debug, Clone)]
+struct ActiveLeg {
+    junction: usize,
+    sites: Vec<Vec2>,
+    k: usize,
+}
+
+#[derive(Debug, Clone)]
+struct PendingDrop {
+    id: u16,
+    estimate: Vec2,
+    covariance: Matrix2<f64>,
+    tries: u32,
+}
+
+/// The mission state machine.
+#[derive(Debug)]
+pub struct Mission {
+    cfg: MissionConfig,
+    path: Arc<[Vec2]>,
+    map: AnchorMap,
+    state: State,
+    next: usize,
+    last_reached: usize,
+    legs: VecDeque<Leg>,
+    leg: Option<ActiveLeg>,
+    drop: Option<PendingDrop>,
+    spares: VecDeque<u16>,
+    pattern_start: usize,
+    verified_until: Option<usize>,
+    plan_calls: u64,
+    fix: Option<FusedFix>,
+    target: Option<Vec2>,
+    route: Vec<Vec2>,
+    outputs: VecDeque<Output>,
+    now: f64,
+    continued: bool,
+    failure: Option<String>,
+}
+
+impl Mission {
+    /// A mission over `cfg.waypoints` with the surveyed anchors in `map`.
+    pub fn new(cfg: MissionConfig, map: AnchorMap) -> Self {
+        let path = resample(&cfg.waypoints, cfg.path_spacing_m);
+        let spares = cfg.spare_ids.iter().copied().collect();
+        let mut m = Self {
+            path,
+            map,
+            state: State::Mission,
+            next: 0,
+            last_reached: 0,
+            legs: VecDeque::new(),
+            leg: None,
+            drop: None,
+            spares,
+            pattern_start: 0,
+            verified_until: None,
+            plan_calls: 0,
+            fix: None,
+            target: None,
+            route: Vec::new(),
+            outputs: VecDeque::new(),
+            now: 0.0,
+            continued: false,
+            failure: None,
+            cfg,
+        };
+        let first = m.path[0];
+        m.set_target(first);
+        m
+    }
+
+    /// Current state.
+    pub fn state(&self) -> State {
+        self.state
+    }
+
+    /// The anchor map (surveyed and dropped).
+    pub fn map(&self) -> &AnchorMap {
+        &self.map
+    }
+
+    /// The path points q_i.
+    pub fn path(&self) -> &Arc<[Vec2]> {
+        &self.path
+    }
+
+    /// The last fix.
+    pub fn fix(&self) -> Option<&FusedFix> {
+        self.fix.as_ref()
+    }
+
+    /// The point the drone should be flying to or holding at.
+    pub fn target(&self) -> Option<Vec2> {
+        self.target
+    }
+
+    /// Index of the last path point reached (the stored q_i).
+    pub fn last_reached(&self) -> usize {
+        self.last_reached
+    }
+
+    /// Anchors still carried.
+    pub fn spares_left(&self) -> usize {
+        self.spares.len()
+    }
+
+    /// Why the mission failed, if it did.
+    pub fn failure(&self) -> Option<&str> {
+        self.failure.as_deref()
+    }
+
+    /// Take the next output.
+    pub fn poll_output(&mut self) -> Option<Output> {
+        self.outputs.pop_front()
+    }
+
+    fn event(&mut self, e: Event) {
+        self.outputs.push_back(Output::Event(e));
+    }
+
+    fn set_state(&mut self, to: State, reason: impl Into<String>) {
+        if to != self.state {
+            let from = self.state;
+            self.state = to;
+            let t = self.now;
+            self.event(Event::StateChanged {
+                t,
+                from,
+                to,
+                reason: reason.into(),
+            });
+        }
+    }
+
+    fn set_target(&mut self, p: Vec2) {
+        if self.target != Some(p) {
+            self.target = Some(p);
+            self.outputs.push_back(Output::Setpoint(p));
+        }
+    }
+
+    fn reached(&self, p: Vec2) -> bool {
+        self.fix
+            .as_ref()
+            .is_some_and(|f| (f.fix.position - p).norm() <= self.cfg.acceptance_radius_m)
+    }
+
+    /// One epoch of DWM1001 ranges with the tag's height above the anchors' plane: fuse, feed
+    /// the offset estimation of dropped anchors, and step the state machine.
+    pub fn handle_ranges(
+        &mut self,
+        now: f64,
+        ranges: &[RangeSample],
+        altitude_m: f64,
+    ) -> Result<(), FusionError> {
+        self.now = now;
+        let prior = self.fix.as_ref().map(|f| f.fix.position);
+        let fused = fuse(&self.map, ranges, altitude_m, prior, None, &self.cfg.fusion)?;
+        self.observe_offsets(ranges, altitude_m, fused.fix.position);
+        self.fix = Some(fused);
+        self.step();
+        Ok(())
+    }
+
+    /// Offset observations: for each uncorrected dropped anchor heard, a fix without it and
+    /// the horizontal range to it.
+    fn observe_offsets(&mut self, ranges: &[RangeSample], altitude_m: f64, prior: Vec2) {
+        let candidates: Vec<(usize, f64)> = ranges
+            .iter()
+            .filter_map(|r| {
+                let k = self.map.index_of(r.id)?;
+                let a = &self.map.anchors()[k];
+                if !a.uncorrected() {
+                    return None;
+                }
+                let cal = a.calibration.unwrap_or(self.cfg.fusion.calibration);
+                let h = project_slant_range(
+                    cal.correct(r.range_m),
+                    altitude_m - a.z,
+                    cal.corrected_sigma(),
+                    self.cfg.fusion.height_tolerance_m,
+                )
+                .ok()?;
+                Some((k, h.range_m))
+            })
+            .collect();
+        for (k, range) in candidates {
+            let Ok(f) = fuse(
+                &self.map,
+                ranges,
+                altitude_m,
+                Some(prior),
+                Some(k),
+                &self.cfg.fusion,
+            ) else {
+                continue;
+            };
+            if f.pdop > self.cfg.limits.pdop_max {
+                continue;
+            }
+            let t = self.now;
+            match self
+                .map
+                .observe_offset(k, f.fix.position, range, &self.cfg.offset)
+            {
+                OffsetUpdate::Pending => {}
+                OffsetUpdate::Corrected {
+                    id,
+                    delta,
+                    iterations,
+                } => self.event(Event::OffsetCorrected {
+                    t,
+                    id: fmt_id(id),
+                    delta: [delta.x, delta.y],
+                    iterations,
+                }),
+                OffsetUpdate::Rejected { id, reason, final_ } => {
+                    self.event(Event::OffsetRejected {
+                        t,
+                        id: fmt_id(id),
+                        reason,
+                        final_,
+                    })
+                }
+            }
+        }
+    }
+
+    fn step(&mut self) {
+        match self.state {
+            State::Mission => {
+                let q = self.path[self.next];
+                if self.reached(q) {
+                    self.at_path_point(self.next);
+                }
+            }
+            State::Deployment => {
+                let Some(leg) = self.leg.as_ref() else { return };
+                let site = leg.sites[leg.k];
+                if self.drop.is_none() && self.reached(site) {
+                    self.command_drop();
+                }
+            }
+            State::Placed => {
+                let Some(leg) = self.leg.as_ref() else { return };
+                let j = leg.junction;
+                if self.reached(self.path[j]) {
+                    self.leg = None;
+                    self.set_state(State::Mission, "back on the path");
+                    self.at_path_point(j);
+                }
+            }
+            State::Returning => {
+                if let Some(p) = self.route.last().copied() {
+                    if self.reached(p) {
+                        self.route.pop();
+                        match self.route.last().copied() {
+                            Some(n) => self.set_target(n),
+                            None => self.finish("return_to_start"),
+                        }
+                    }
+                }
+            }
+            State::Planning | State::Finished | State::Failed => {}
+        }
+    }
+
+    fn request(&self, index: usize) -> PlanRequest {
+        PlanRequest {
+            anchors: self.map.positions(),
+            path: self.path.clone(),
+            index,
+            budget: self.spares.len(),
+            limits: self.cfg.limits,
+            seed: self.cfg.seed.wrapping_add(self.plan_calls),
+            planner: self.cfg.planner.clone(),
+            pattern_start: self.pattern_start,
+            verified_until: self.verified_until,
+        }
+    }
+
+    fn at_path_point(&mut self, i: usize) {
+        self.last_reached = i;
+        if self.legs.front().is_some_and(|l| l.junction == i) {
+            self.start_leg();
+            return;
+        }
+        if !self.legs.is_empty() {
+            self.advance(i);
+            return;
+        }
+        if i + 1 >= self.path.len() {
+            self.end_of_path();
+            return;
+        }
+        let req = self.request(i);
+        if planner::needs_plan(&req) {
+            self.plan_calls += 1;
+            let t = self.now;
+            self.event(Event::PlanRequested {
+                t,
+                index: i,
+                seed: req.seed,
+            });
+            self.set_state(
+                State::Planning,
+                format!("limit predicted within the horizon of q_{i}"),
+            );
+            let hold = self.path[i];
+            self.set_target(hold);
+            self.outputs.push_back(Output::Plan(Box::new(req)));
+        } else {
+            self.advance(i);
+        }
+    }
+
+    fn advance(&mut self, i: usize) {
+        self.next = (i + 1).min(self.path.len() - 1);
+        let q = self.path[self.next];
+        self.set_target(q);
+    }
+
+    fn start_leg(&mut self) {
+        let leg = self.legs.pop_front().expect("checked by caller");
+        let first = leg.sites[0];
+        self.leg = Some(ActiveLeg {
+            junction: leg.junction,
+            sites: leg.sites,
+            k: 0,
+        });
+        self.set_state(
+            State::Deployment,
+            format!("detour from q_{}", self.last_reached),
+        );
+        self.set_target(first);
+    }
+
+    fn command_drop(&mut self) {
+        let Some(id) = self.spares.front().copied() else {
+            self.fail("no anchor left to drop");
+            return;
+        };
+        let f = self.fix.as_ref().expect("reached() needs a fix");
+        self.drop = Some(PendingDrop {
+            id,
+            estimate: f.fix.position,
+            covariance: f.fix.covariance,
+            tries: 1,
+        });
+        let estimate = f.fix.position;
+        self.outputs.push_back(Output::Drop { id, estimate });
+    }
+
+    /// The outcome of a planning request.
+    pub fn handle_plan(&mut self, now: f64, outcome: PlanOutcome) {
+        self.now = now;
+        if self.state != State::Planning {
+            return;
+        }
+        let i = self.last_reached;
+        match outcome {
+            PlanOutcome::NotNeeded => {
+                self.set_state(State::Mission, "planner: horizon within limits");
+                self.advance(i);
+            }
+            PlanOutcome::Plan(p) => {
+                let kind = format!("{:?}", p.manoeuvre.kind);
+                self.event(Event::PlanReady {
+                    t: now,
+                    index: i,
+                    anchors: p.manoeuvre.anchor_count(),
+                    kind,
+                    predicted_max_pdop: p.predicted_max_pdop,
+                    horizon_end: p.horizon_end,
+                });
+                if matches!(self.cfg.planner, PlannerKind::Trivial { .. }) {
+                    self.pattern_start = self.map.len();
+                }
+                self.verified_until = Some(p.horizon_end.max(self.verified_until.unwrap_or(0)));
+                self.legs = p
+                    .manoeuvre
+                    .legs
+                    .into_iter()
+                    .filter(|l| !l.sites.is_empty())
+                    .collect();
+                self.set_state(State::Mission, "plan ready");
+                if self.legs.front().is_some_and(|l| l.junction <= i) {
+                    if let Some(l) = self.legs.front_mut() {
+                        l.junction = i;
+                    }
+                    self.start_leg();
+                } else {
+                    self.advance(i);
+                }
+            }
+            PlanOutcome::Infeasible { reason, .. } => {
+                self.event(Event::Infeasible {
+                    t: now,
+                    index: i,
+                    reason: reason.clone(),
+                });
+                self.fail(&reason);
+            }
+        }
+    }
+
+    /// The autopilot's answer to a drop command.
+    pub fn handle_drop_ack(&mut self, now: f64, id: u16, ok: bool) {
+        self.now = now;
+        let Some(d) = self.drop.clone() else { return };
+        if d.id != id || self.state != State::Deployment {
+            return;
+        }
+        if ok {
+            self.drop = None;
+            self.spares.pop_front();
+            self.map.add_dropped(id, now, d.estimate, d.covariance, 0.0);
+            self.event(Event::Dropped {
+                t: now,
+                id: fmt_id(id),
+                estimate: [d.estimate.x, d.estimate.y],
+            });
+            let leg = self.leg.as_mut().expect("deployment has a leg");
+            leg.k += 1;
+            if leg.k < leg.sites.len() {
+                let next = leg.sites[leg.k];
+                self.set_target(next);
+            } else {
+                let j = leg.junction;
+                self.set_state(State::Placed, "all anchors of the leg dropped");
+                let q = self.path[j];
+                self.set_target(q);
+            }
+        } else if d.tries <= self.cfg.drop_retries {
+            self.event(Event::DropRetry {
+                t: now,
+                id: fmt_id(id),
+            });
+            self.drop = Some(PendingDrop {
+                tries: d.tries + 1,
+                ..d
+            });
+            self.outputs.push_back(Output::Drop {
+                id,
+                estimate: d.estimate,
+            });
+        } else {
+            self.drop = None;
+            self.spares.pop_front();
+            self.event(Event::DropLost {
+                t: now,
+                id: fmt_id(id),
+            });
+            // Abandon the plan: back to the junction, where the planner is asked again.
+            self.legs.clear();
+            self.verified_until = None;
+            let j = self.leg.as_ref().map_or(self.last_reached, |l| l.junction);
+            self.set_state(
+                State::Placed,
+                format!("anchor {} lost; replanning", fmt_id(id)),
+            );
+            let q = self.path[j];
+            self.set_target(q);
+        }
+    }
+
+    fn end_of_path(&mut self) {
+        match self.cfg.end_action.clone() {
+            EndAction::Land => self.finish("land"),
+            EndAction::ReturnToStart => {
+                self.route = self.path.iter().take(self.last_reached).copied().collect();
+                match self.route.last().copied() {
+                    Some(p) => {
+                        self.set_state(State::Returning, "end of path: return to start");
+                        self.set_target(p);
+                    }
+                    None => self.finish("return_to_start"),
+                }
+            }
+            EndAction::Continue { path } if !self.continued && !path.is_empty() => {
+                self.continued = true;
+                let here = self.path[self.last_reached];
+                let mut w = vec![here];
+                w.extend(path.iter().map(|p| Vec2::new(p[0], p[1])));
+                self.path = resample(&w, self.cfg.path_spacing_m);
+                self.verified_until = None;
+                self.set_state(State::Mission, "end of path: continue with the next path");
+                self.at_path_point(0);
+            }
+            EndAction::Continue { .. } => self.finish("land after the continued path"),
+        }
+    }
+
+    fn finish(&mut self, action: &str) {
+        self.set_state(State::Finished, format!("end action {action}"));
+        let t = self.now;
+        self.event(Event::Finished {
+            t,
+            action: action.into(),
+        });
+        self.outputs.push_back(Output::Land);
+    }
+
+    fn fail(&mut self, reason: &str) {
+        self.failure = Some(reason.to_string());
+        self.set_state(State::Failed, reason);
+        if let Some(h) = self.fix.as_ref().map(|f| f.fix.position) {
+            self.set_target(h);
+        }
+    }
+}
+
+fn resample(w: &[Vec2], spacing: f64) -> Arc<[Vec2]> {
+    Polyline::new(w.to_vec())
+        .expect("validated path")
+        .densify(spacing)
+        .points()
+        .to_vec()
+        .into()
+}

@@ -1,0 +1,509 @@
+//! GANP: Genetic Anchor Node Placement (paper section III).
+//!
+//! At path point q_i the planner looks r points ahead. If some q_j of the horizon would exceed
+//! the path limit (margin * p^m), it grows a region of width w around the chord q_i -> q_e
+//! (e = i + r), splits it into n sub-areas along the chord, and looks for the fewest new
+//! anchors, at most one per sub-area, that keep every flown point within the limits:
+//!
+//! - subsets of sub-areas are tried by increasing size (fewest anchors first); within a size
+//!   every subset gets its own GA run and the best feasible one wins;
+//! - the GA is real-coded (SBX crossover, polynomial mutation, elitism) with binary tournaments
+//!   under Deb's feasibility rules, so no penalty weight needs tuning;
+//! - the constraint is the flown timeline ([`super::manoeuvre::Timeline`]): the candidates
+//!   themselves and the detours to them within p* (each anchor counted only once dropped), and
+//!   every horizon point within margin * p^m with the anchors dropped by then;
+//! - the fitness is the paper's distance-weighted PDoP sum Y = sum_j g(q_j) w_j with
+//!   w_j = ln(1 + |q_j - q_i| / 1 m). The paper's ln(|q_j - q_i|) is negative below 1 m and zero
+//!   at 1 m; ln(1 + d) keeps its intent (weights grow with distance along the path, so anchors
+//!   are pushed deep) and is 0 only at q_i itself;
+//! - "four anchors in sub-area j means fall back to j - 1": a subset whose shallowest sub-area
+//!   is *detached* (no point of it within p* of the existing anchors, so the first drop could
+//!   never be made there) is skipped; a larger subset with an anchor in an earlier sub-area is
+//!   tried instead;
+//! - when the chord is shorter than half the horizon's arc length (the path turns back), the
+//!   region follows the path and its local perpendicular instead of the chord;
+//! - if no subset of any size within the budget is feasible, the horizon is halved (down to 2
+//!   points) and the search repeats, since nearer placements are easier to reach.
+//!
+//! Deterministic: each GA run draws from ChaCha8 seeded by the request seed, on a stream named
+//! by the horizon attempt and the subset, so parallel runs give the same plan bit for bit.
+
+use super::manoeuvre::{Manoeuvre, Timeline, TimelineCheck, choose};
+use super::{Plan, PlanOutcome, PlanRequest, PlanStats};
+use crate::geometry::{Vec2, left_normal};
+use crate::pdop::best_pdop;
+use crate::scenario::GanpSettings;
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use rayon::prelude::*;
+
+/// Largest number of sub-areas (and so of anchors per plan).
+pub const MAX_SUB_AREAS: usize = 6;
+const GENES: usize = 2 * MAX_SUB_AREAS;
+
+/// True when some point q_i..q_{i+r} not yet verified by an earlier plan exceeds the path
+/// limit with the current anchors (verified points are held to p^m itself).
+pub fn horizon_violated(req: &PlanRequest, r: usize) -> bool {
+    let last = req.path.len() - 1;
+    let end = (req.index + r).min(last);
+    (req.index..=end).any(|j| {
+        let limit = if req.verified_until.is_some_and(|v| j <= v) {
+            req.limits.pdop_max
+        } else {
+            req.limits.path_limit()
+        };
+        best_pdop(&req.anchors, req.path[j], req.limits.range_max_m) > limit
+    })
+}
+
+/// The search region around the horizon.
+#[derive(Debug, Clone)]
+enum Region {
+    /// Along the chord q_i -> q_e, `normal` its left normal.
+    Chord {
+        origin: Vec2,
+        axis: Vec2,
+        normal: Vec2,
+    },
+    /// Along the path itself (for horizons that turn back on themselves).
+    Path {
+        points: Vec<Vec2>,
+        cumulative: Vec<f64>,
+    },
+}
+
+impl Region {
+    fn new(path: &[Vec2], i: usize, e: usize) -> Region {
+        let pts: Vec<Vec2> = path[i..=e].to_vec();
+        let mut cumulative = Vec::with_capacity(pts.len());
+        let mut acc = 0.0;
+        cumulative.push(0.0);
+        for w in pts.windows(2) {
+            acc += (w[1] - w[0]).norm();
+            cumulative.push(acc);
+        }
+        let chord = pts[pts.len() - 1] - pts[0];
+        match left_normal(chord) {
+            Some(normal) if chord.norm() >= 0.5 * acc => Region::Chord {
+                origin: pts[0],
+                axis: chord,
+                normal,
+            },
+            _ => Region::Path {
+                points: pts,
+                cumulative,
+            },
+        }
+    }
+
+    /// The point at fraction `t` of the horizon and `lateral` metres to the left.
+    fn point(&self, t: f64, lateral: f64) -> Vec2 {
+        match self {
+            Region::Chord {
+                origin,
+                axis,
+                normal,
+            } => origin + axis * t + normal * lateral,
+            Region::Path { points, cumulative } => {
+                let total = *cumulative.last().expect("non-empty");
+                let s = t.clamp(0.0, 1.0) * total;
+                let k = cumulative
+                    .partition_point(|c| *c < s)
+                    .clamp(1, points.len().max(2) - 1);
+                if points.len() < 2 {
+                    return points[0];
+                }
+                let (a, b) = (points[k - 1], points[k]);
+                let seg = cumulative[k] - cumulative[k - 1];
+                let f = if seg > 0.0 {
+                    (s - cumulative[k - 1]) / seg
+                } else {
+                    0.0
+                };
+                let n = left_normal(b - a).unwrap_or(Vec2::zeros());
+                a + (b - a) * f + n * lateral
+            }
+        }
+    }
+}
+
+/// The fixed part of one planning attempt, shared by its GA runs.
+struct Problem<'a> {
+    req: &'a PlanRequest,
+    settings: &'a GanpSettings,
+    region: Region,
+    end: usize,
+    weights: Vec<f64>,
+}
+
+#[derive(Debug, Clone, Copy)]
+struct Individual {
+    genes: [f64; GENES],
+    fitness: f64,
+    violation: f64,
+}
+
+impl Individual {
+    fn feasible(&self) -> bool {
+        self.violation == 0.0
+    }
+
+    /// Deb's rules: feasible beats infeasible, then objective, then violation.
+    fn beats(&self, other: &Individual) -> bool {
+        match (self.feasible(), other.feasible()) {
+            (true, false) => true,
+            (false, true) => false,
+            (true, true) => self.fitness < other.fitness,
+            (false, false) => self.violation < other.violation,
+        }
+    }
+}
+
+struct RunResult {
+    best: Option<(f64, Vec<Vec2>, Manoeuvre, TimelineCheck)>,
+    evaluations: u64,
+    generations: u32,
+}
+
+impl Problem<'_> {
+    fn sites(&self, subset: &[usize], genes: &[f64; GENES]) -> Vec<Vec2> {
+        let n = self.settings.sub_areas as f64;
+        subset
+            .iter()
+            .enumerate()
+            .map(|(k, &area)| {
+                let t = (area as f64 + genes[2 * k]) / n;
+                let lateral = (genes[2 * k + 1] - 0.5) * self.settings.width_m;
+                self.region.point(t, lateral)
+            })
+            .collect()
+    }
+
+    fn evaluate(
+        &self,
+        tl: &mut Timeline,
+        subset: &[usize],
+        genes: &[f64; GENES],
+    ) -> (Individual, Vec<Vec2>, Manoeuvre, TimelineCheck) {
+        let req = self.req;
+        let sites = self.sites(subset, genes);
+        let m = choose(&req.path, req.index, self.end, &sites);
+        let check = tl.check(
+            &req.anchors,
+            &req.path,
+            req.index,
+            self.end,
+            &m,
+            &req.limits,
+            self.settings.check_spacing_m,
+            req.verified_until,
+        );
+        let fitness = if check.violation == 0.0 {
+            tl.load(&req.anchors, &sites);
+            (req.index..=self.end)
+                .zip(&self.weights)
+                .map(|(j, w)| tl.pdop_loaded(req.path[j], req.limits.range_max_m) * w)
+                .sum()
+        } else {
+            f64::INFINITY
+        };
+        (
+            Individual {
+                genes: *genes,
+                fitness,
+                violation: check.violation,
+            },
+            sites,
+            m,
+            check,
+        )
+    }
+
+    /// Whether no sampled point of sub-area `area` is within p* of the existing anchors.
+    fn detached(&self, area: usize) -> bool {
+        let n = self.settings.sub_areas as f64;
+        let limit = self.req.limits.detour_limit();
+        for a in 0..5 {
+            for b in 0..5 {
+                let t = (area as f64 + a as f64 / 4.0) / n;
+                let lateral = (b as f64 / 4.0 - 0.5) * self.settings.width_m;
+                let p = self.region.point(t, lateral);
+                if best_pdop(&self.req.anchors, p, self.req.limits.range_max_m) <= limit {
+                    return false;
+                }
+            }
+        }
+        true
+    }
+
+    fn run_ga(&self, subset: &[usize], stream: u64) -> RunResult {
+        let s = self.settings;
+        let dims = 2 * subset.len();
+        let mut rng = ChaCha8Rng::seed_from_u64(self.req.seed);
+        rng.set_stream(stream);
+        let mut tl = Timeline::default();
+        let mut evaluations = 0u64;
+        let mut best: Option<(f64, Vec<Vec2>, Manoeuvre, TimelineCheck)> = None;
+        let mut consider = |ind: &Individual, sites: Vec<Vec2>, m: Manoeuvre, c: TimelineCheck| {
+            if ind.feasible() && best.as_ref().is_none_or(|b| ind.fitness < b.0) {
+                best = Some((ind.fitness, sites, m, c));
+            }
+        };
+        // Initial population: a few structured seeds (deep and mid-area, on and beside the
+        // chord), the rest uniform.
+        let mut pop: Vec<Individual> = Vec::with_capacity(s.population);
+        let seeds = [
+            (1.0, 0.5),
+            (1.0, 0.25),
+            (1.0, 0.75),
+            (0.5, 0.5),
+            (0.5, 0.1),
+            (0.5, 0.9),
+        ];
+        for k in 0..s.population {
+            let mut g = [0.0; GENES];
+            for (d, gene) in g.iter_mut().enumerate().take(dims) {
+                *gene = match seeds.get(k) {
+                    Some(seed) if d % 2 == 0 => seed.0,
+                    Some(seed) => seed.1,
+                    None => rng.random::<f64>(),
+                };
+            }
+            let (ind, sites, m, c) = self.evaluate(&mut tl, subset, &g);
+            evaluations += 1;
+            consider(&ind, sites, m, c);
+            pop.push(ind);
+        }
+        let mut generations = 0u32;
+        let mut stall = 0usize;
+        let mut best_key = population_best(&pop);
+        for _ in 0..s.generations {
+            generations += 1;
+            let mut next: Vec<Individual> = Vec::with_capacity(s.population);
+            // Elitism: the two best survive.
+            let mut order: Vec<usize> = (0..pop.len()).collect();
+            order.sort_by(|&a, &b| compare(&pop[a], &pop[b]));
+            next.push(pop[order[0]]);
+            next.push(pop[order[1]]);
+            while next.len() < s.population {
+                let p1 = tournament(&pop, &mut rng);
+                let p2 = tournament(&pop, &mut rng);
+                let (mut c1, mut c2) = (p1.genes, p2.genes);
+                if rng.random::<f64>() < 0.9 {
+                    sbx(&mut c1, &mut c2, dims, &mut rng);
+                }
+                mutate(&mut c1, dims, &mut rng);
+                mutate(&mut c2, dims, &mut rng);
+                for c in [c1, c2] {
+                    if next.len() < s.population {
+                        let (ind, sites, m, chk) = self.evaluate(&mut tl, subset, &c);
+                        evaluations += 1;
+                        consider(&ind, sites, m, chk);
+                        next.push(ind);
+                    }
+                }
+            }
+            pop = next;
+            let key = population_best(&pop);
+            let improved = match (best_key, key) {
+                ((true, f0), (true, f1)) => f1 < f0 - 1e-9 * f0.abs(),
+                ((false, _), (true, _)) => true,
+                ((false, v0), (false, v1)) => v1 < v0 - 1e-9,
+                _ => false,
+            };
+            if improved {
+                stall = 0;
+                best_key = key;
+            } else {
+                stall += 1;
+            }
+            // Stop early once the search stalls: sooner when feasible, later when not.
+            let limit = if best_key.0 {
+                s.stall_generations
+            } else {
+                2 * s.stall_generations
+            };
+            if stall >= limit {
+                break;
+            }
+        }
+        RunResult {
+            best,
+            evaluations,
+            generations,
+        }
+    }
+}
+
+/// (feasible, fitness or violation) of the population's best.
+fn population_best(pop: &[Individual]) -> (bool, f64) {
+    let b = pop
+        .iter()
+        .min_by(|a, b| compare(a, b))
+        .expect("population is not empty");
+    (
+        b.feasible(),
+        if b.feasible() { b.fitness } else { b.violation },
+    )
+}
+
+fn compare(a: &Individual, b: &Individual) -> std::cmp::Ordering {
+    if a.beats(b) {
+        std::cmp::Ordering::Less
+    } else if b.beats(a) {
+        std::cmp::Ordering::Greater
+    } else {
+        std::cmp::Ordering::Equal
+    }
+}
+
+fn tournament<'p>(pop: &'p [Individual], rng: &mut ChaCha8Rng) -> &'p Individual {
+    let a = &pop[rng.random_range(0..pop.len())];
+    let b = &pop[rng.random_range(0..pop.len())];
+    if b.beats(a) { b } else { a }
+}
+
+/// Simulated binary crossover (distribution index 15) on genes in [0, 1].
+fn sbx(c1: &mut [f64; GENES], c2: &mut [f64; GENES], dims: usize, rng: &mut ChaCha8Rng) {
+    const ETA: f64 = 15.0;
+    for d in 0..dims {
+        if rng.random::<f64>() < 0.5 {
+            let u: f64 = rng.random();
+            let beta = if u <= 0.5 {
+                (2.0 * u).powf(1.0 / (ETA + 1.0))
+            } else {
+                (1.0 / (2.0 * (1.0 - u))).powf(1.0 / (ETA + 1.0))
+            };
+            let (p1, p2) = (c1[d], c2[d]);
+            c1[d] = (0.5 * ((1.0 + beta) * p1 + (1.0 - beta) * p2)).clamp(0.0, 1.0);
+            c2[d] = (0.5 * ((1.0 - beta) * p1 + (1.0 + beta) * p2)).clamp(0.0, 1.0);
+        }
+    }
+}
+
+/// Polynomial mutation (distribution index 20), each gene with probability 1 / dims.
+fn mutate(c: &mut [f64; GENES], dims: usize, rng: &mut ChaCha8Rng) {
+    const ETA: f64 = 20.0;
+    let p = 1.0 / dims as f64;
+    for g in c.iter_mut().take(dims) {
+        if rng.random::<f64>() < p {
+            let u: f64 = rng.random();
+            let delta = if u < 0.5 {
+                (2.0 * u).powf(1.0 / (ETA + 1.0)) - 1.0
+            } else {
+                1.0 - (2.0 * (1.0 - u)).powf(1.0 / (ETA + 1.0))
+            };
+            *g = (*g + delta).clamp(0.0, 1.0);
+        }
+    }
+}
+
+/// Subsets of `0..n` with `m` elements, deepest first (sub-area n-1 before n-2 ...).
+fn subsets(n: usize, m: usize) -> Vec<Vec<usize>> {
+    let mut out = Vec::new();
+    for mask in 0u32..(1 << n) {
+        if mask.count_ones() as usize == m {
+            out.push((0..n).filter(|k| mask & (1 << k) != 0).collect::<Vec<_>>());
+        }
+    }
+    // Deepest first: compare the subsets from their deepest element down.
+    out.sort_by(|a, b| b.iter().rev().cmp(a.iter().rev()));
+    out
+}
+
+fn mask_of(subset: &[usize]) -> u64 {
+    subset.iter().fold(0u64, |m, k| m | (1 << k))
+}
+
+/// Plan at `req.index`; see the module docs.
+pub fn plan(req: &PlanRequest, settings: &GanpSettings) -> PlanOutcome {
+    let mut stats = PlanStats::default();
+    if !horizon_violated(req, settings.horizon_points) {
+        return PlanOutcome::NotNeeded;
+    }
+    if req.budget == 0 {
+        return PlanOutcome::Infeasible {
+            reason: "no anchors left to drop".into(),
+            stats,
+        };
+    }
+    let last = req.path.len() - 1;
+    let mut horizon = settings.horizon_points;
+    let mut attempt = 0u64;
+    while horizon >= 2 {
+        let end = (req.index + horizon).min(last);
+        if end <= req.index {
+            break;
+        }
+        stats.horizon_points = end - req.index;
+        let weights = (req.index..=end)
+            .map(|j| (1.0 + (req.path[j] - req.path[req.index]).norm()).ln())
+            .collect();
+        let problem = Problem {
+            req,
+            settings,
+            region: Region::new(&req.path, req.index, end),
+            end,
+            weights,
+        };
+        let n = settings.sub_areas.min(MAX_SUB_AREAS);
+        let detached: Vec<bool> = (0..n).map(|a| problem.detached(a)).collect();
+        for m in 1..=n.min(req.budget) {
+            let candidates: Vec<Vec<usize>> = subsets(n, m)
+                .into_iter()
+                .filter(|s| !detached[s[0]])
+                .collect();
+            if candidates.is_empty() {
+                continue;
+            }
+            let runs: Vec<RunResult> = candidates
+                .par_iter()
+                .map(|s| problem.run_ga(s, attempt * 64 + mask_of(s)))
+                .collect();
+            let mut chosen: Option<(f64, Manoeuvre, TimelineCheck)> = None;
+            for r in runs {
+                stats.evaluations += r.evaluations;
+                stats.generations += r.generations;
+                stats.ga_runs += 1;
+                if let Some((f, _, man, chk)) = r.best {
+                    if chosen.as_ref().is_none_or(|c| f < c.0) {
+                        chosen = Some((f, man, chk));
+                    }
+                }
+            }
+            if let Some((fitness, manoeuvre, check)) = chosen {
+                stats.fitness = fitness;
+                return PlanOutcome::Plan(Plan {
+                    manoeuvre,
+                    horizon_end: end,
+                    predicted_max_pdop: check.max_pdop,
+                    stats,
+                });
+            }
+        }
+        horizon /= 2;
+        attempt += 1;
+    }
+    PlanOutcome::Infeasible {
+        reason: format!(
+            "no placement of at most {} anchors keeps PDoP within {:.3} at path point {}, down to a 2-point horizon",
+            settings.sub_areas.min(req.budget),
+            req.limits.path_limit(),
+            req.index
+        ),
+        stats,
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn subsets_are_deepest_first() {
+        assert_eq!(subsets(3, 1), vec![vec![2], vec![1], vec![0]]);
+        assert_eq!(subsets(3, 2), vec![vec![1, 2], vec![0, 2], vec![0, 1]]);
+        assert_eq!(subsets(4, 4).len(), 1);
+        assert_eq!(subsets(4, 2).len(), 6);
+    }
+}

@@ -1,0 +1,330 @@
+//! Deployment manoeuvres (paper section III-A) and the flown timeline they imply.
+//!
+//! A manoeuvre is a list of legs; a leg leaves the path at a junction point q_j, visits its drop
+//! sites in order, and comes back to q_j. Back-and-forth: one leg per anchor, from the path
+//! point nearest to it. Sequential: one leg from the first junction visiting every site. The
+//! shorter detour wins.
+//!
+//! [`Timeline`] walks what the drone will actually fly from q_i to the horizon end (path,
+//! detours, path again), with the anchors that exist at each moment (an anchor helps only after
+//! it is dropped), and measures PDoP against the path limit on path points and the tighter
+//! detour limit p* on detour samples: the paper's OEPP, not only its OPP.
+
+use super::Limits;
+use crate::geometry::Vec2;
+use crate::pdop::{PdopScratch, best_subset_with};
+use serde::Serialize;
+
+/// Which shape a manoeuvre has.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
+#[serde(rename_all = "snake_case")]
+pub enum ManoeuvreKind {
+    /// One out-and-back detour per anchor, each from its own junction.
+    BackAndForth,
+    /// One tour over every site from the first junction and back to it.
+    Sequential,
+}
+
+/// One detour: from path point `junction`, through `sites` in order, back to `junction`.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct Leg {
+    /// Path index where the detour leaves and rejoins the path.
+    pub junction: usize,
+    /// Drop sites in visiting order, map frame.
+    pub sites: Vec<Vec2>,
+}
+
+/// A deployment manoeuvre: legs in flight order (non-decreasing junctions).
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct Manoeuvre {
+    /// The shape chosen.
+    pub kind: ManoeuvreKind,
+    /// The legs.
+    pub legs: Vec<Leg>,
+}
+
+impl Manoeuvre {
+    /// Every drop site in drop order.
+    pub fn sites(&self) -> impl Iterator<Item = Vec2> + '_ {
+        self.legs.iter().flat_map(|l| l.sites.iter().copied())
+    }
+
+    /// Number of anchors dropped.
+    pub fn anchor_count(&self) -> usize {
+        self.legs.iter().map(|l| l.sites.len()).sum()
+    }
+
+    /// Length of the detours off the path, metres.
+    pub fn detour_length(&self, path: &[Vec2]) -> f64 {
+        self.legs
+            .iter()
+            .map(|l| leg_length(path[l.junction], &l.sites))
+            .sum()
+    }
+}
+
+fn leg_length(q: Vec2, sites: &[Vec2]) -> f64 {
+    let mut len = 0.0;
+    let mut at = q;
+    for s in sites {
+        len += (s - at).norm();
+        at = *s;
+    }
+    len + (q - at).norm()
+}
+
+/// Index in `from..=to` of the path point nearest to `site` (the first of equals).
+pub fn junction_for(path: &[Vec2], from: usize, to: usize, site: Vec2) -> usize {
+    let mut best = from;
+    let mut bd = f64::INFINITY;
+    for (k, q) in path.iter().enumerate().take(to + 1).skip(from) {
+        let d = (q - site).norm_squared();
+        if d < bd {
+            bd = d;
+            best = k;
+        }
+    }
+    best
+}
+
+/// The shorter of back-and-forth and sequential for `sites` (any order), junctions searched in
+/// `from..=to`. Sites are dropped in order of their junctions (depth along the path).
+pub fn choose(path: &[Vec2], from: usize, to: usize, sites: &[Vec2]) -> Manoeuvre {
+    let mut by_junction: Vec<(usize, Vec2)> = sites
+        .iter()
+        .map(|s| (junction_for(path, from, to, *s), *s))
+        .collect();
+    // Depth first by junction, then by distance along the local direction for ties.
+    by_junction.sort_by(|a, b| {
+        a.0.cmp(&b.0).then(
+            (a.1 - path[a.0])
+                .norm()
+                .total_cmp(&(b.1 - path[b.0]).norm()),
+        )
+    });
+    let back_and_forth = Manoeuvre {
+        kind: ManoeuvreKind::BackAndForth,
+        legs: by_junction
+            .iter()
+            .map(|(j, s)| Leg {
+                junction: *j,
+                sites: vec![*s],
+            })
+            .collect(),
+    };
+    if sites.len() < 2 {
+        return back_and_forth;
+    }
+    let sequential = Manoeuvre {
+        kind: ManoeuvreKind::Sequential,
+        legs: vec![Leg {
+            junction: by_junction[0].0,
+            sites: by_junction.iter().map(|(_, s)| *s).collect(),
+        }],
+    };
+    if sequential.detour_length(path) < back_and_forth.detour_length(path) {
+        sequential
+    } else {
+        back_and_forth
+    }
+}
+
+/// PDoP over a flown timeline: the total violation (sum of excesses over the limits, each
+/// capped at 10) and the largest PDoP seen.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct TimelineCheck {
+    /// Sum over samples of max(0, min(pdop, limit + 10) - limit).
+    pub violation: f64,
+    /// Largest PDoP over all samples (+inf if some sample has fewer than 4 anchors in range).
+    pub max_pdop: f64,
+    /// Samples evaluated.
+    pub samples: u32,
+}
+
+/// Evaluates flown timelines with reusable buffers.
+#[derive(Debug, Default)]
+pub struct Timeline {
+    anchors: Vec<Vec2>,
+    scratch: PdopScratch,
+}
+
+impl Timeline {
+    /// Check the flight from path index `from` to `to` with `manoeuvre` flown on the way, the
+    /// anchors in `base` present from the start and each new anchor present once dropped.
+    /// Path points up to `relaxed_until` (already verified by an earlier plan) are held to
+    /// p^m itself rather than the margin: the margin is there for the drop offsets they were
+    /// planned with.
+    #[allow(clippy::too_many_arguments)]
+    pub fn check(
+        &mut self,
+        base: &[Vec2],
+        path: &[Vec2],
+        from: usize,
+        to: usize,
+        manoeuvre: &Manoeuvre,
+        limits: &Limits,
+        spacing: f64,
+        relaxed_until: Option<usize>,
+    ) -> TimelineCheck {
+        self.anchors.clear();
+        self.anchors.extend_from_slice(base);
+        let mut acc = TimelineCheck {
+            violation: 0.0,
+            max_pdop: 0.0,
+            samples: 0,
+        };
+        let path_limit = |k: usize| {
+            if relaxed_until.is_some_and(|r| k <= r) {
+                limits.pdop_max
+            } else {
+                limits.path_limit()
+            }
+        };
+        let detour_limit = limits.detour_limit();
+        // `at`: the next path index not yet sampled.
+        let mut at = from;
+        for leg in &manoeuvre.legs {
+            for (k, q) in path.iter().enumerate().take(leg.junction + 1).skip(at) {
+                self.sample(*q, path_limit(k), limits.range_max_m, &mut acc);
+            }
+            at = at.max(leg.junction + 1);
+            let q = path[leg.junction];
+            let mut prev = q;
+            for s in &leg.sites {
+                self.segment(
+                    prev,
+                    *s,
+                    detour_limit,
+                    limits.range_max_m,
+                    spacing,
+                    &mut acc,
+                );
+                // The anchor exists once it is on the ground.
+                self.anchors.push(*s);
+                prev = *s;
+            }
+            self.segment(prev, q, detour_limit, limits.range_max_m, spacing, &mut acc);
+        }
+        for (k, q) in path.iter().enumerate().take(to + 1).skip(at) {
+            self.sample(*q, path_limit(k), limits.range_max_m, &mut acc);
+        }
+        acc
+    }
+
+    /// PDoP of the base anchors plus `extra` at point `s` (a helper for fitness sums).
+    pub fn pdop_with(&mut self, base: &[Vec2], extra: &[Vec2], s: Vec2, range_max: f64) -> f64 {
+        self.anchors.clear();
+        self.anchors.extend_from_slice(base);
+        self.anchors.extend_from_slice(extra);
+        best_subset_with(&mut self.scratch, &self.anchors, s, range_max)
+            .map_or(f64::INFINITY, |b| b.pdop)
+    }
+
+    /// Load `base` plus `extra` as the anchor set for [`Timeline::pdop_loaded`].
+    pub fn load(&mut self, base: &[Vec2], extra: &[Vec2]) {
+        self.anchors.clear();
+        self.anchors.extend_from_slice(base);
+        self.anchors.extend_from_slice(extra);
+    }
+
+    /// PDoP at `s` of the anchors given to the last [`Timeline::load`].
+    pub fn pdop_loaded(&mut self, s: Vec2, range_max: f64) -> f64 {
+        best_subset_with(&mut self.scratch, &self.anchors, s, range_max)
+            .map_or(f64::INFINITY, |b| b.pdop)
+    }
+
+    fn sample(&mut self, s: Vec2, limit: f64, range_max: f64, acc: &mut TimelineCheck) {
+        let p = best_subset_with(&mut self.scratch, &self.anchors, s, range_max)
+            .map_or(f64::INFINITY, |b| b.pdop);
+        acc.samples += 1;
+        if p > acc.max_pdop {
+            acc.max_pdop = p;
+        }
+        if p > limit {
+            acc.violation += p.min(limit + 10.0) - limit;
+        }
+    }
+
+    fn segment(
+        &mut self,
+        a: Vec2,
+        b: Vec2,
+        limit: f64,
+        range_max: f64,
+        spacing: f64,
+        acc: &mut TimelineCheck,
+    ) {
+        let n = ((b - a).norm() / spacing).ceil().max(1.0) as usize;
+        // Both ends are sampled: the start of a leg is a path point, its end a site.
+        for k in 0..=n {
+            self.sample(a + (b - a) * (k as f64 / n as f64), limit, range_max, acc);
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::geometry::v2;
+
+    fn line(n: usize) -> Vec<Vec2> {
+        (0..n).map(|k| v2(k as f64, 0.0)).collect()
+    }
+
+    #[test]
+    fn single_anchor_is_back_and_forth_from_the_nearest_point() {
+        let path = line(30);
+        let m = choose(&path, 0, 29, &[v2(12.3, 8.0)]);
+        assert_eq!(m.kind, ManoeuvreKind::BackAndForth);
+        assert_eq!(m.legs[0].junction, 12);
+        assert!((m.detour_length(&path) - 2.0 * (0.3f64.hypot(8.0))).abs() < 1e-12);
+    }
+
+    #[test]
+    fn picks_the_shorter_shape() {
+        let path = line(40);
+        // Two anchors far out on the same side, close to each other: one tour is shorter.
+        let m = choose(&path, 0, 39, &[v2(10.0, 15.0), v2(14.0, 15.0)]);
+        assert_eq!(m.kind, ManoeuvreKind::Sequential);
+        assert_eq!(m.legs.len(), 1);
+        assert_eq!(m.legs[0].junction, 10);
+        assert_eq!(m.anchor_count(), 2);
+        // Two anchors near the path, far apart along it: two short detours.
+        let m = choose(&path, 0, 39, &[v2(30.0, 2.0), v2(5.0, 2.0)]);
+        assert_eq!(m.kind, ManoeuvreKind::BackAndForth);
+        assert_eq!(
+            m.legs.iter().map(|l| l.junction).collect::<Vec<_>>(),
+            vec![5, 30]
+        );
+    }
+
+    #[test]
+    fn timeline_counts_anchors_only_after_their_drop() {
+        // Four anchors around x = 0..10, path to x = 30; an anchor at (25, 5) helps only the
+        // tail of the path, and not the detour to it.
+        let base = [v2(0.0, -5.0), v2(0.0, 5.0), v2(10.0, -5.0), v2(10.0, 5.0)];
+        let path: Vec<Vec2> = (0..31).map(|k| v2(k as f64, 0.0)).collect();
+        let limits = Limits {
+            pdop_max: 1e9,
+            range_max_m: 60.0,
+            margin: 1.0,
+            detour_factor: 1.0,
+        };
+        let m = choose(&path, 0, 30, &[v2(25.0, 5.0)]);
+        let mut t = Timeline::default();
+        let c = t.check(&base, &path, 0, 30, &m, &limits, 0.5, None);
+        assert_eq!(c.violation, 0.0);
+        let n_path = 31;
+        let n_detour = 2 * (11);
+        assert_eq!(c.samples as usize, n_path + n_detour);
+        // Max PDoP is at the drop site itself, before the anchor exists.
+        let at_site = t.pdop_with(&base, &[], v2(25.0, 5.0), 60.0);
+        assert!((c.max_pdop - at_site).abs() < 1e-12 || c.max_pdop > at_site);
+        let tight = Limits {
+            pdop_max: 1.2,
+            ..limits
+        };
+        let c2 = t.check(&base, &path, 0, 30, &m, &tight, 0.5, None);
+        assert!(c2.violation > 0.0);
+    }
+}

@@ -1,0 +1,174 @@
+//! Anchor placement planners: pure functions from a request (anchor map, path, position on it,
+//! limits, budget, seed) to a plan (where to drop which anchor and how to fly there). No I/O,
+//! no clock: the caller measures planning time.
+//!
+//! - [`ganp`]: the paper's Genetic Anchor Node Placement (section III).
+//! - [`trivial`]: the paper's baseline: drop a new set of 4 in the initial pattern.
+//! - [`offline`]: the whole path known before take-off; fewest anchors by greedy cover.
+//! - [`manoeuvre`]: back-and-forth or sequential deployment tours (section III-A) and the flown
+//!   timeline they imply, on which OEPP feasibility is judged.
+
+pub mod ganp;
+pub mod manoeuvre;
+pub mod offline;
+pub mod trivial;
+
+use crate::geometry::Vec2;
+use crate::scenario::GanpSettings;
+use serde::Serialize;
+use std::sync::Arc;
+
+pub use manoeuvre::{Leg, Manoeuvre, ManoeuvreKind};
+
+/// The PDoP limits a plan must respect.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
+pub struct Limits {
+    /// p^m.
+    pub pdop_max: f64,
+    /// rho^m, metres.
+    pub range_max_m: f64,
+    /// Fraction of p^m the path points must stay under (offset margin, 0.95 in the paper).
+    pub margin: f64,
+    /// p* / p^m on the deployment detours.
+    pub detour_factor: f64,
+}
+
+impl Limits {
+    /// Build from p^m, rho^m and the GANP settings.
+    pub fn new(pdop_max: f64, range_max_m: f64, g: &GanpSettings) -> Self {
+        Self {
+            pdop_max,
+            range_max_m,
+            margin: g.margin,
+            detour_factor: g.detour_factor,
+        }
+    }
+
+    /// The limit on path points: margin * p^m.
+    pub fn path_limit(&self) -> f64 {
+        self.margin * self.pdop_max
+    }
+
+    /// The limit on detour samples: p* = detour_factor * p^m.
+    pub fn detour_limit(&self) -> f64 {
+        self.detour_factor * self.pdop_max
+    }
+}
+
+/// Which planner, with its settings.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+#[serde(tag = "kind", rename_all = "snake_case")]
+pub enum PlannerKind {
+    /// GANP with its settings.
+    Ganp(GanpSettings),
+    /// The trivial rule with the pattern of A0 as offsets from the start point.
+    Trivial { pattern: Vec<[f64; 2]> },
+    /// Drops at precomputed sites, each flown back and forth from its junction.
+    Offline { sites: Vec<[f64; 2]> },
+}
+
+/// One planning problem, owned so it can cross to a worker thread.
+#[derive(Debug, Clone)]
+pub struct PlanRequest {
+    /// Believed positions of every anchor in the map (surveyed and dropped).
+    pub anchors: Vec<Vec2>,
+    /// The path points q_1..q_h, map frame.
+    pub path: Arc<[Vec2]>,
+    /// Index i of the path point the drone is at.
+    pub index: usize,
+    /// Anchors still carried.
+    pub budget: usize,
+    /// Limits.
+    pub limits: Limits,
+    /// Seed of the planner's random source for this call.
+    pub seed: u64,
+    /// Which planner and how.
+    pub planner: PlannerKind,
+    /// Index of the first anchor of the latest trivial pattern set (trivial rule only).
+    pub pattern_start: usize,
+    /// Last path index an earlier plan verified, if any: points up to it are held to p^m
+    /// rather than the margin.
+    pub verified_until: Option<usize>,
+}
+
+/// What planning produced.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+#[serde(tag = "outcome", rename_all = "snake_case")]
+pub enum PlanOutcome {
+    /// The horizon is within the limit: fly on.
+    NotNeeded,
+    /// Drop these anchors with this manoeuvre.
+    Plan(Plan),
+    /// No placement within the limits and the budget.
+    Infeasible { reason: String, stats: PlanStats },
+}
+
+/// A placement and how to fly it.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct Plan {
+    /// The manoeuvre; its sites are the new anchors in drop order.
+    pub manoeuvre: Manoeuvre,
+    /// Last path index the plan verified (i + horizon actually used).
+    pub horizon_end: usize,
+    /// Largest PDoP predicted along the flown timeline (path and detours).
+    pub predicted_max_pdop: f64,
+    /// Search statistics.
+    pub stats: PlanStats,
+}
+
+impl Plan {
+    /// A plan made by a rule rather than a search: its timeline PDoP up to `horizon_end` is
+    /// measured and reported, not enforced.
+    pub fn by_rule(req: &PlanRequest, manoeuvre: Manoeuvre, horizon_end: usize) -> Plan {
+        let check = manoeuvre::Timeline::default().check(
+            &req.anchors,
+            &req.path,
+            req.index,
+            horizon_end,
+            &manoeuvre,
+            &req.limits,
+            0.5,
+            None,
+        );
+        Plan {
+            manoeuvre,
+            horizon_end,
+            predicted_max_pdop: check.max_pdop,
+            stats: PlanStats::default(),
+        }
+    }
+}
+
+/// Search statistics of one planning call.
+#[derive(Debug, Clone, Default, PartialEq, Serialize)]
+pub struct PlanStats {
+    /// Fitness and constraint evaluations.
+    pub evaluations: u64,
+    /// GA runs (one per sub-area subset tried).
+    pub ga_runs: u32,
+    /// Horizon (points) of the successful or last attempt.
+    pub horizon_points: usize,
+    /// Fitness Y of the chosen placement.
+    pub fitness: f64,
+    /// Generations run over all GA runs.
+    pub generations: u32,
+}
+
+/// Run the planner the request names.
+pub fn plan(req: &PlanRequest) -> PlanOutcome {
+    match &req.planner {
+        PlannerKind::Ganp(settings) => ganp::plan(req, settings),
+        PlannerKind::Trivial { pattern } => trivial::plan(req, pattern),
+        PlannerKind::Offline { sites } => offline::plan_next(req, sites),
+    }
+}
+
+/// Whether the planner must be asked at path point `index` (cheap; the mission calls it at
+/// every path point).
+pub fn needs_plan(req: &PlanRequest) -> bool {
+    match &req.planner {
+        PlannerKind::Ganp(settings) => ganp::horizon_violated(req, settings.horizon_points),
+        PlannerKind::Trivial { .. } => trivial::triggered(req),
+        PlannerKind::Offline { sites } => offline::next_site_due(req, sites).is_some(),
+    }
+}

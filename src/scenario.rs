@@ -1,0 +1,568 @@
+//! Mission scenarios: the surveyed anchors A0, the exploration path S_p, the limits p^m and
+//! rho^m, the payload, and optional planner and ranging settings, read from TOML.
+//!
+//! Every error names the file and the key (`anchor[2].x`, `path.waypoints[0]`, ...). See
+//! `sitl/scenarios/` for the shipped files and `sitl/README.md` for the format.
+
+use crate::geometry::{Polyline, Vec2, v2};
+use crate::pdop::best_pdop;
+use crate::ranging::RangeCalibration;
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use serde::{Deserialize, Serialize};
+use std::collections::HashSet;
+use std::path::Path;
+
+/// A surveyed or carried anchor: DWM1001 short address and map position.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct AnchorSpec {
+    /// Short address, 4 hex digits, upper case.
+    pub id: String,
+    /// Map position, metres.
+    pub position: Vec2,
+    /// Height of the anchor above the anchors' plane, metres (0 for the plane itself).
+    pub z: f64,
+}
+
+/// GANP tuning (paper section III); every field has a default.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct GanpSettings {
+    /// Horizon r, in path points.
+    pub horizon_points: usize,
+    /// Number of sub-areas n along the horizon.
+    pub sub_areas: usize,
+    /// Width w of the search region, metres (w/2 each side of the chord).
+    pub width_m: f64,
+    /// Fraction of p^m the predicted PDoP must stay under (the paper's 95 % margin for anchor
+    /// offsets).
+    pub margin: f64,
+    /// p* / p^m on the deployment detours (the paper's tighter threshold, p* < p^m).
+    pub detour_factor: f64,
+    /// GA population size.
+    pub population: usize,
+    /// GA generations.
+    pub generations: usize,
+    /// Generations without improvement after which the GA stops early.
+    pub stall_generations: usize,
+    /// Spacing of the samples the constraint checks along detours and path, metres.
+    pub check_spacing_m: f64,
+}
+
+impl Default for GanpSettings {
+    fn default() -> Self {
+        // r, n, w from the paper's Table FactorComb "average" row (27 m rounded to 30 m).
+        Self {
+            horizon_points: 30,
+            sub_areas: 3,
+            width_m: 30.0,
+            margin: 0.95,
+            detour_factor: 0.95,
+            population: 24,
+            generations: 30,
+            stall_generations: 8,
+            check_spacing_m: 0.5,
+        }
+    }
+}
+
+/// A validated scenario.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct Scenario {
+    /// Scenario name.
+    pub name: String,
+    /// p^m.
+    pub pdop_max: f64,
+    /// rho^m, metres.
+    pub range_max_m: f64,
+    /// Flight height above the anchors' plane, metres.
+    pub altitude_m: f64,
+    /// Surveyed anchors A0 (at least 4).
+    pub anchors: Vec<AnchorSpec>,
+    /// Short addresses of the anchors carried, in drop order.
+    pub spare_ids: Vec<String>,
+    /// The exploration path's vertices, map frame.
+    pub waypoints: Vec<Vec2>,
+    /// Spacing of the path points q_i, metres.
+    pub path_spacing_m: f64,
+    /// Cruise speed, m/s.
+    pub speed_m_s: f64,
+    /// Planner settings.
+    pub ganp: GanpSettings,
+    /// Ranging model of the simulated DWM1001.
+    pub ranging: RangeCalibration,
+}
+
+/// Why a scenario was rejected.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum ScenarioError {
+    /// The file could not be read.
+    #[error("{file}: {message}")]
+    Io { file: String, message: String },
+    /// TOML syntax or a key of the wrong type (the message carries line and key).
+    #[error("{file}: {message}")]
+    Parse { file: String, message: String },
+    /// A key with a value the mission cannot use.
+    #[error("{file}: key `{key}`: {message}")]
+    Invalid {
+        file: String,
+        key: String,
+        message: String,
+    },
+}
+
+#[derive(Deserialize)]
+#[serde(deny_unknown_fields)]
+struct RawAnchor {
+    id: String,
+    x: f64,
+    y: f64,
+    #[serde(default)]
+    z: f64,
+}
+
+#[derive(Deserialize)]
+#[serde(deny_unknown_fields)]
+struct RawRrt {
+    seed: u64,
+    start: [f64; 2],
+    bounds: [f64; 4],
+    length_m: f64,
+    #[serde(default = "default_rrt_step")]
+    step_m: f64,
+}
+
+fn default_rrt_step() -> f64 {
+    3.0
+}
+
+#[derive(Deserialize)]
+#[serde(deny_unknown_fields)]
+struct RawPath {
+    waypoints: Option<Vec<[f64; 2]>>,
+    rrt: Option<RawRrt>,
+}
+
+#[derive(Deserialize)]
+#[serde(deny_unknown_fields)]
+struct RawScenario {
+    name: String,
+    pdop_max: f64,
+    range_max_m: f64,
+    altitude_m: f64,
+    spare_anchors: usize,
+    spare_ids: Option<Vec<String>>,
+    anchor: Vec<RawAnchor>,
+    path: RawPath,
+    #[serde(default)]
+    path_spacing_m: Option<f64>,
+    #[serde(default)]
+    speed_m_s: Option<f64>,
+    #[serde(default)]
+    ganp: GanpSettings,
+    #[serde(default)]
+    ranging: Option<RangeCalibration>,
+}
+
+/// A short address: exactly 4 hex digits; returned upper case.
+pub fn parse_short_id(s: &str) -> Option<String> {
+    (s.len() == 4 && s.chars().all(|c| c.is_ascii_hexdigit())).then(|| s.to_ascii_uppercase())
+}
+
+impl Scenario {
+    /// Read and validate a scenario file.
+    pub fn load(path: &Path) -> Result<Self, ScenarioError> {
+        let file = path.display().to_string();
+        let text = std::fs::read_to_string(path).map_err(|e| ScenarioError::Io {
+            file: file.clone(),
+            message: e.to_string(),
+        })?;
+        Self::parse(&file, &text)
+    }
+
+    /// Parse and validate scenario TOML; `file` names the source in errors.
+    pub fn parse(file: &str, text: &str) -> Result<Self, ScenarioError> {
+        let raw: RawScenario = toml::from_str(text).map_err(|e| ScenarioError::Parse {
+            file: file.to_string(),
+            message: e.to_string().trim_end().to_string(),
+        })?;
+        let bad = |key: &str, message: String| ScenarioError::Invalid {
+            file: file.to_string(),
+            key: key.to_string(),
+            message,
+        };
+        let finite_pos = |key: &str, v: f64| -> Result<f64, ScenarioError> {
+            if v.is_finite() && v > 0.0 {
+                Ok(v)
+            } else {
+                Err(bad(key, format!("must be a finite number > 0, got {v}")))
+            }
+        };
+        if raw.name.trim().is_empty() {
+            return Err(bad("name", "must not be empty".into()));
+        }
+        let pdop_max = raw.pdop_max;
+        if !pdop_max.is_finite() || pdop_max <= 1.0 {
+            return Err(bad(
+                "pdop_max",
+                format!(
+                    "must be a finite number above 1.0, the PDoP bound 2/sqrt(4) of four anchors; got {pdop_max}"
+                ),
+            ));
+        }
+        let range_max_m = finite_pos("range_max_m", raw.range_max_m)?;
+        if !raw.altitude_m.is_finite() || raw.altitude_m < 0.0 {
+            return Err(bad(
+                "altitude_m",
+                format!("must be a finite number >= 0, got {}", raw.altitude_m),
+            ));
+        }
+        let path_spacing_m = finite_pos("path_spacing_m", raw.path_spacing_m.unwrap_or(1.0))?;
+        let speed_m_s = finite_pos("speed_m_s", raw.speed_m_s.unwrap_or(2.0))?;
+        if raw.anchor.len() < 4 {
+            return Err(bad(
+                "anchor",
+                format!(
+                    "at least 4 surveyed anchors are needed for a 2-D PDoP, found {}",
+                    raw.anchor.len()
+                ),
+            ));
+        }
+        let mut seen = HashSet::new();
+        let mut anchors = Vec::with_capacity(raw.anchor.len());
+        for (k, a) in raw.anchor.iter().enumerate() {
+            let id = parse_short_id(&a.id).ok_or_else(|| {
+                bad(
+                    &format!("anchor[{k}].id"),
+                    format!("`{}` is not a 4-hex-digit short address", a.id),
+                )
+            })?;
+            if !seen.insert(id.clone()) {
+                return Err(bad(
+                    &format!("anchor[{k}].id"),
+                    format!("duplicate id {id}"),
+                ));
+            }
+            for (name, v) in [("x", a.x), ("y", a.y), ("z", a.z)] {
+                if !v.is_finite() {
+                    return Err(bad(
+                        &format!("anchor[{k}].{name}"),
+                        format!("{v} is not finite"),
+                    ));
+                }
+            }
+            anchors.push(AnchorSpec {
+                id,
+                position: v2(a.x, a.y),
+                z: a.z,
+            });
+        }
+        let spare_ids = match raw.spare_ids {
+            Some(ids) => {
+                if ids.len() != raw.spare_anchors {
+                    return Err(bad(
+                        "spare_ids",
+                        format!(
+                            "{} ids given for spare_anchors = {}",
+                            ids.len(),
+                            raw.spare_anchors
+                        ),
+                    ));
+                }
+                let mut out = Vec::with_capacity(ids.len());
+                for (k, s) in ids.iter().enumerate() {
+                    let id = parse_short_id(s).ok_or_else(|| {
+                        bad(
+                            &format!("spare_ids[{k}]"),
+                            format!("`{s}` is not a 4-hex-digit short address"),
+                        )
+                    })?;
+                    if !seen.insert(id.clone()) {
+                        return Err(bad(
+                            &format!("spare_ids[{k}]"),
+                            format!("duplicate id {id}"),
+                        ));
+                    }
+                    out.push(id);
+                }
+                out
+            }
+            None => {
+                let mut out = Vec::with_capacity(raw.spare_anchors);
+                let mut next = 0xD001u32;
+                while out.len() < raw.spare_anchors {
+                    let id = format!("{next:04X}");
+                    next += 1;
+                    if seen.insert(id.clone()) {
+                        out.push(id);
+                    }
+                }
+                out
+            }
+        };
+        let waypoints: Vec<Vec2> = match (raw.path.waypoints, raw.path.rrt) {
+            (Some(_), Some(_)) => {
+                return Err(bad(
+                    "path",
+                    "give either `waypoints` or `rrt`, not both".into(),
+                ));
+            }
+            (None, None) => return Err(bad("path", "needs `waypoints` or `rrt`".into())),
+            (Some(w), None) => {
+                if w.is_empty() {
+                    return Err(bad("path.waypoints", "the path is empty".into()));
+                }
+                for (k, p) in w.iter().enumerate() {
+                    if !(p[0].is_finite() && p[1].is_finite()) {
+                        return Err(bad(
+                            &format!("path.waypoints[{k}]"),
+                            format!("[{}, {}] is not finite", p[0], p[1]),
+                        ));
+                    }
+                }
+                w.iter().map(|p| v2(p[0], p[1])).collect()
+            }
+            (None, Some(r)) => {
+                rrt_path(&r).map_err(|(key, m)| bad(&format!("path.rrt.{key}"), m))?
+            }
+        };
+        let g = raw.ganp;
+        let checks: [(&str, bool); 9] = [
+            ("ganp.horizon_points", g.horizon_points >= 2),
+            ("ganp.sub_areas", (1..=6).contains(&g.sub_areas)),
+            ("ganp.width_m", g.width_m.is_finite() && g.width_m > 0.0),
+            ("ganp.margin", g.margin > 0.0 && g.margin <= 1.0),
+            (
+                "ganp.detour_factor",
+                g.detour_factor > 0.0 && g.detour_factor <= 1.0,
+            ),
+            ("ganp.population", g.population >= 4),
+            ("ganp.generations", g.generations >= 1),
+            ("ganp.stall_generations", g.stall_generations >= 1),
+            (
+                "ganp.check_spacing_m",
+                g.check_spacing_m.is_finite() && g.check_spacing_m > 0.0,
+            ),
+        ];
+        if let Some((key, _)) = checks.iter().find(|(_, ok)| !ok) {
+            let hint = match *key {
+                "ganp.horizon_points" => "must be >= 2",
+                "ganp.sub_areas" => "must be 1..=6",
+                "ganp.margin" | "ganp.detour_factor" => "must be in (0, 1]",
+                "ganp.population" => "must be >= 4",
+                _ => "must be a finite number > 0 (or >= 1 for counts)",
+            };
+            return Err(bad(key, hint.into()));
+        }
+        if g.margin * pdop_max <= 1.0 || g.detour_factor * pdop_max <= 1.0 {
+            return Err(bad(
+                "ganp.margin",
+                format!(
+                    "margin and detour_factor times pdop_max must stay above 1.0 (got {:.3} and {:.3})",
+                    g.margin * pdop_max,
+                    g.detour_factor * pdop_max
+                ),
+            ));
+        }
+        let ranging = raw.ranging.unwrap_or(RangeCalibration::PAPER);
+        let ranging_ok = ranging.sigma_m.is_finite()
+            && ranging.sigma_m > 0.0
+            && ranging.bias_m.is_finite()
+            && ranging.bias_per_m.is_finite()
+            && ranging.bias_per_m > -0.5;
+        if !ranging_ok {
+            return Err(bad(
+                "ranging",
+                "sigma_m must be > 0, bias_m finite, bias_per_m > -0.5".into(),
+            ));
+        }
+        let s = Scenario {
+            name: raw.name,
+            pdop_max,
+            range_max_m,
+            altitude_m: raw.altitude_m,
+            anchors,
+            spare_ids,
+            waypoints,
+            path_spacing_m,
+            speed_m_s,
+            ganp: g,
+            ranging,
+        };
+        let start = s.waypoints[0];
+        let a0 = s.anchor_positions();
+        let p0 = best_pdop(&a0, start, s.range_max_m);
+        if p0 > s.pdop_max {
+            return Err(bad(
+                "path.waypoints[0]",
+                format!(
+                    "the start ({:.2}, {:.2}) is not covered by the surveyed anchors: PDoP {} > pdop_max {}",
+                    start.x,
+                    start.y,
+                    if p0.is_finite() {
+                        format!("{p0:.3}")
+                    } else {
+                        "inf (fewer than 4 in range)".into()
+                    },
+                    s.pdop_max
+                ),
+            ));
+        }
+        Ok(s)
+    }
+
+    /// Map positions of the surveyed anchors.
+    pub fn anchor_positions(&self) -> Vec<Vec2> {
+        self.anchors.iter().map(|a| a.position).collect()
+    }
+
+    /// The path S_p resampled at `path_spacing_m` with every vertex kept.
+    pub fn path_points(&self) -> Polyline {
+        Polyline::new(self.waypoints.clone())
+            .expect("validated: non-empty and finite")
+            .densify(self.path_spacing_m)
+    }
+}
+
+/// A seeded RRT-like exploration path: grow a tree in `bounds` from `start` by steps of
+/// `step_m` towards uniform samples until a branch is `length_m` long, then return that branch.
+fn rrt_path(r: &RawRrt) -> Result<Vec<Vec2>, (&'static str, String)> {
+    let [x0, y0, x1, y1] = r.bounds;
+    if !(x0.is_finite() && y0.is_finite() && x1.is_finite() && y1.is_finite() && x1 > x0 && y1 > y0)
+    {
+        return Err((
+            "bounds",
+            "must be [xmin, ymin, xmax, ymax] with max > min".into(),
+        ));
+    }
+    if !(r.step_m.is_finite() && r.step_m > 0.0) {
+        return Err(("step_m", "must be > 0".into()));
+    }
+    if !(r.length_m.is_finite() && r.length_m > r.step_m && r.length_m < 1e5) {
+        return Err(("length_m", "must be > step_m and < 100 km".into()));
+    }
+    let start = v2(r.start[0], r.start[1]);
+    if !(start.x >= x0 && start.x <= x1 && start.y >= y0 && start.y <= y1) {
+        return Err(("start", "must lie inside bounds".into()));
+    }
+    let mut rng = ChaCha8Rng::seed_from_u64(r.seed);
+    let mut nodes: Vec<(Vec2, usize, f64)> = vec![(start, usize::MAX, 0.0)];
+    for _ in 0..200_000 {
+        let sample = v2(rng.random_range(x0..x1), rng.random_range(y0..y1));
+        let (near, _) = nodes
+            .iter()
+            .enumerate()
+            .map(|(k, n)| (k, (n.0 - sample).norm_squared()))
+            .fold((0, f64::INFINITY), |b, c| if c.1 < b.1 { c } else { b });
+        let d = sample - nodes[near].0;
+        if d.norm() < 1e-9 {
+            continue;
+        }
+        let p = nodes[near].0 + d * (r.step_m / d.norm()).min(1.0);
+        let len = nodes[near].2 + (p - nodes[near].0).norm();
+        nodes.push((p, near, len));
+        if len >= r.length_m {
+            let mut branch = vec![p];
+            let mut k = near;
+            while k != usize::MAX {
+                branch.push(nodes[k].0);
+                k = nodes[k].1;
+            }
+            branch.reverse();
+            return Ok(branch);
+        }
+    }
+    Err((
+        "length_m",
+        "no branch reached the length inside bounds".into(),
+    ))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    const GOOD: &str = r#"
+name = "t"
+pdop_max = 1.5
+range_max_m = 60.0
+altitude_m = 1.5
+spare_anchors = 3
+[[anchor]]
+id = "1001"
+x = 0.0
+y = 0.0
+[[anchor]]
+id = "1002"
+x = 5.0
+y = 0.0
+[[anchor]]
+id = "1003"
+x = 5.0
+y = 5.0
+[[anchor]]
+id = "1004"
+x = 0.0
+y = 5.0
+[path]
+waypoints = [[2.5, 2.5], [62.5, 2.5]]
+"#;
+
+    fn err(text: &str) -> String {
+        Scenario::parse("s.toml", text).unwrap_err().to_string()
+    }
+
+    #[test]
+    fn parses_a_good_file() {
+        let s = Scenario::parse("s.toml", GOOD).unwrap();
+        assert_eq!(s.anchors.len(), 4);
+        assert_eq!(s.spare_ids, vec!["D001", "D002", "D003"]);
+        assert_eq!(s.path_points().len(), 61);
+        assert_eq!(s.ganp, GanpSettings::default());
+    }
+
+    #[test]
+    fn errors_name_the_key() {
+        assert!(err(&GOOD.replace("pdop_max = 1.5", "pdop_max = 1.0")).contains("key `pdop_max`"));
+        assert!(err(&GOOD.replace("pdop_max = 1.5", "pdop_max = \"x\"")).contains("pdop_max"));
+        assert!(err(&GOOD.replace("pdop_max = 1.5", "")).contains("pdop_max"));
+        let three = GOOD.replacen("[[anchor]]\nid = \"1004\"\nx = 0.0\ny = 5.0\n", "", 1);
+        assert!(err(&three).contains("at least 4 surveyed anchors"));
+        assert!(
+            err(&GOOD.replace("\"1004\"", "\"1001\"")).contains("anchor[3].id`: duplicate id 1001")
+        );
+        assert!(err(&GOOD.replace("\"1004\"", "\"10G4\"")).contains("anchor[3].id"));
+        assert!(err(&GOOD.replace("x = 5.0\ny = 5.0", "x = nan\ny = 5.0")).contains("anchor[2].x"));
+        assert!(err(&GOOD.replace("[[2.5, 2.5], [62.5, 2.5]]", "[]")).contains("path.waypoints"));
+        assert!(
+            err(&GOOD.replace("[[2.5, 2.5], [62.5, 2.5]]", "[[200.0, 0.0]]"))
+                .contains("not covered")
+        );
+        assert!(
+            err(&GOOD.replace("spare_anchors = 3", "spare_anchors = 3\nbogus = 1"))
+                .contains("bogus")
+        );
+        assert!(err(&format!("{GOOD}\n[ganp]\nsub_areas = 9\n")).contains("ganp.sub_areas"));
+        assert!(err(&format!("{GOOD}\n[ganp]\nmargin = 0.5\n")).contains("ganp.margin"));
+        assert!(
+            err(&GOOD.replace(
+                "spare_anchors = 3",
+                "spare_anchors = 2\nspare_ids = [\"1001\", \"AAAA\"]"
+            ))
+            .contains("spare_ids[0]")
+        );
+    }
+
+    #[test]
+    fn rrt_is_seeded() {
+        let text = GOOD.replace(
+            "waypoints = [[2.5, 2.5], [62.5, 2.5]]",
+            "rrt = { seed = 4, start = [2.5, 2.5], bounds = [-10.0, -10.0, 80.0, 40.0], length_m = 80.0 }",
+        );
+        let a = Scenario::parse("s.toml", &text).unwrap();
+        let b = Scenario::parse("s.toml", &text).unwrap();
+        assert_eq!(a.waypoints, b.waypoints);
+        let len = Polyline::new(a.waypoints.clone()).unwrap().length();
+        assert!((80.0..84.0).contains(&len), "{len}");
+    }
+}

@@ -1,0 +1,434 @@
+//! `ganpd simulate`: a whole mission flown kinematically, faster than real time.
+//!
+//! The truth (drone position, true anchor sites) lives here; the mission state machine sees
+//! only ranges, exactly as on the drone: slant ranges drawn from the ranging model at 10 Hz,
+//! bias-corrected and projected by the fusion, WLS fixes, drops at the estimated position, the
+//! offset estimated afterwards. The planner sees only believed anchor positions; PDoP is judged
+//! here on the true sites. The flight controller is a point mass that flies its *estimated*
+//! position to the setpoint at the cruise speed.
+
+use crate::anchors::{AnchorMap, OffsetSettings, OffsetStatus, fmt_id, parse_id};
+use crate::fusion::{FusionSettings, RangeSample};
+use crate::geometry::Vec2;
+use crate::mission::{EndAction, Event, Mission, MissionConfig, Output, State};
+use crate::pdop::best_pdop;
+use crate::planner::{self, Limits, PlanOutcome, PlannerKind, offline};
+use crate::scenario::Scenario;
+use rand::SeedableRng;
+use rand_chacha::ChaCha8Rng;
+use serde::Serialize;
+use std::time::Instant;
+
+/// Which planner to fly.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, clap::ValueEnum)]
+#[serde(rename_all = "snake_case")]
+pub enum PlannerChoice {
+    /// The paper's GANP.
+    Ganp,
+    /// The paper's trivial baseline.
+    Trivial,
+    /// The offline yardstick (path known before take-off).
+    Offline,
+}
+
+impl PlannerChoice {
+    /// Lower-case name.
+    pub fn name(&self) -> &'static str {
+        match self {
+            PlannerChoice::Ganp => "ganp",
+            PlannerChoice::Trivial => "trivial",
+            PlannerChoice::Offline => "offline",
+        }
+    }
+}
+
+/// Simulation options.
+#[derive(Debug, Clone)]
+pub struct SimOptions {
+    /// Planner.
+    pub planner: PlannerChoice,
+    /// Seed of the ranging noise and the planner.
+    pub seed: u64,
+    /// Simulation step (the UWB period), seconds.
+    pub dt: f64,
+    /// End action at the last path point.
+    pub end_action: EndAction,
+}
+
+impl Default for SimOptions {
+    fn default() -> Self {
+        Self {
+            planner: PlannerChoice::Ganp,
+            seed: 1,
+            dt: 0.1,
+            end_action: EndAction::Land,
+        }
+    }
+}
+
+/// One anchor of the report (the JSON contract of `ganpd simulate --json`).
+#[derive(Debug, Clone, Serialize)]
+pub struct AnchorReport {
+    pub id: String,
+    /// True position.
+    pub x: f64,
+    pub y: f64,
+    /// Believed position at the drop (dropped anchors only).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub x_est: Option<f64>,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub y_est: Option<f64>,
+    /// Position after the offset correction, if it was made.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub x_corr: Option<f64>,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub y_corr: Option<f64>,
+    pub deployed: bool,
+    /// Drop time, seconds.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub t: Option<f64>,
+}
+
+/// Mission figures.
+#[derive(Debug, Clone, Serialize)]
+pub struct Metrics {
+    pub anchors_deployed: usize,
+    /// True distance flown, metres.
+    pub distance_m: f64,
+    /// Largest true PDoP along the trajectory (best 4 of the anchors on the ground).
+    pub max_pdop: f64,
+    /// Trajectory rows whose true PDoP exceeds pdop_max.
+    pub violations: usize,
+    pub planning_ms_total: f64,
+    pub planning_ms_max: f64,
+    /// Every waypoint reached.
+    pub completed: bool,
+    pub mission_time_s: f64,
+    pub planning_calls: usize,
+    /// RMS of |estimated - true| position over the trajectory, metres.
+    pub position_error_rms_m: f64,
+    /// RMS of the dropped anchors' map error (believed minus true) at the end, metres.
+    pub anchor_error_rms_m: f64,
+    /// RMS of the drop errors before any correction, metres.
+    pub drop_error_rms_m: f64,
+    /// Dropped anchors whose offset was corrected.
+    pub offsets_corrected: usize,
+    /// Epochs without a fix.
+    pub fix_failures: usize,
+}
+
+/// The report (the JSON contract; extra keys beyond the are documented in README).
+#[derive(Debug, Clone, Serialize)]
+pub struct SimReport {
+    pub scenario: String,
+    pub planner: String,
+    pub seed: u64,
+    pub pdop_max: f64,
+    pub anchors: Vec<AnchorReport>,
+    /// `[t_s, x_m, y_m]`, true positions.
+    pub trajectory: Vec<[f64; 3]>,
+    /// `[t_s, true PDoP, PDoP of the fix]` per trajectory row.
+    pub pdop: Vec<[f64; 3]>,
+    /// The path points q_i.
+    pub path: Vec<[f64; 2]>,
+    pub metrics: Metrics,
+    /// Why the mission did not complete, if it did not.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub reason: Option<String>,
+    pub events: Vec<Event>,
+}
+
+/// The planner configuration for a scenario (solving the offline placement if asked).
+pub fn planner_for(s: &Scenario, choice: PlannerChoice) -> PlannerKind {
+    match choice {
+        PlannerChoice::Ganp => PlannerKind::Ganp(s.ganp),
+        PlannerChoice::Trivial => {
+            let start = s.waypoints[0];
+            PlannerKind::Trivial {
+                pattern: s
+                    .anchors
+                    .iter()
+                    .map(|a| [a.position.x - start.x, a.position.y - start.y])
+                    .collect(),
+            }
+        }
+        PlannerChoice::Offline => {
+            let limits = Limits::new(s.pdop_max, s.range_max_m, &s.ganp);
+            let path: Vec<Vec2> = s.path_points().points().to_vec();
+            let sol = offline::solve(&s.anchor_positions(), &path, &limits, s.ganp.width_m, 2.0);
+            PlannerKind::Offline {
+                sites: sol.sites.iter().map(|p| [p.x, p.y]).collect(),
+            }
+        }
+    }
+}
+
+/// The mission configuration for a scenario.
+pub fn mission_config(
+    s: &Scenario,
+    planner: PlannerKind,
+    seed: u64,
+    end_action: EndAction,
+) -> MissionConfig {
+    MissionConfig {
+        waypoints: s.waypoints.clone(),
+        path_spacing_m: s.path_spacing_m,
+        limits: Limits::new(s.pdop_max, s.range_max_m, &s.ganp),
+        planner,
+        spare_ids: s
+            .spare_ids
+            .iter()
+            .map(|i| parse_id(i).expect("validated id"))
+            .collect(),
+        acceptance_radius_m: 0.3,
+        offset: OffsetSettings::default(),
+        fusion: FusionSettings {
+            calibration: s.ranging,
+            range_max_m: s.range_max_m,
+            ..FusionSettings::default()
+        },
+        end_action,
+        seed,
+        drop_retries: 1,
+    }
+}
+
+/// The surveyed anchor map of a scenario.
+pub fn anchor_map(s: &Scenario) -> AnchorMap {
+    AnchorMap::surveyed(
+        s.anchors
+            .iter()
+            .map(|a| (parse_id(&a.id).expect("validated id"), a.position, a.z)),
+    )
+}
+
+struct TrueAnchor {
+    id: u16,
+    pos: Vec2,
+    z: f64,
+}
+
+/// Fly the scenario.
+pub fn simulate(s: &Scenario, opts: &SimOptions) -> SimReport {
+    let kind = planner_for(s, opts.planner);
+    let mut mission = Mission::new(
+        mission_config(s, kind, opts.seed, opts.end_action.clone()),
+        anchor_map(s),
+    );
+    let mut rng = ChaCha8Rng::seed_from_u64(opts.seed);
+    let mut truth: Vec<TrueAnchor> = s
+        .anchors
+        .iter()
+        .map(|a| TrueAnchor {
+            id: parse_id(&a.id).expect("validated"),
+            pos: a.position,
+            z: a.z,
+        })
+        .collect();
+    let mut drops: Vec<(u16, f64)> = Vec::new();
+    let mut pos = s.waypoints[0];
+    let mut target = pos;
+    let mut t = 0.0;
+    let mut trajectory = Vec::new();
+    let mut pdop_rows = Vec::new();
+    let mut events = Vec::new();
+    let (mut plan_total, mut plan_max, mut plan_calls) = (0.0f64, 0.0f64, 0usize);
+    let (mut distance, mut max_pdop, mut violations) = (0.0, 0.0f64, 0usize);
+    let (mut err2, mut err_n, mut fix_failures) = (0.0, 0usize, 0usize);
+    let path_len = crate::geometry::Polyline::new(mission.path().to_vec())
+        .expect("path")
+        .length();
+    // Generous: the path twice over at cruise speed, plus detours and planning holds.
+    let t_max = 60.0 + 6.0 * path_len / s.speed_m_s;
+    let mut ranges = Vec::with_capacity(16);
+    let mut last_fix: Option<Vec2> = None;
+    let mut reason = None;
+    loop {
+        // The DWM1001: slant ranges to every true anchor within rho^m.
+        ranges.clear();
+        for a in &truth {
+            let h = (pos - a.pos).norm();
+            if h <= s.range_max_m {
+                let d = (h * h + (s.altitude_m - a.z).powi(2)).sqrt();
+                ranges.push(RangeSample {
+                    id: a.id,
+                    range_m: s.ranging.sample(d, &mut rng),
+                });
+            }
+        }
+        if mission.handle_ranges(t, &ranges, s.altitude_m).is_err() {
+            fix_failures += 1;
+        }
+        let est = mission.fix().map(|f| f.fix.position);
+        if let Some(e) = est {
+            last_fix = Some(e);
+            err2 += (e - pos).norm_squared();
+            err_n += 1;
+        }
+        // Drain the mission's outputs; planning and drops take no simulated time.
+        while let Some(out) = mission.poll_output() {
+            match out {
+                Output::Setpoint(p) => target = p,
+                Output::Plan(req) => {
+                    let started = Instant::now();
+                    let outcome: PlanOutcome = planner::plan(&req);
+                    let ms = started.elapsed().as_secs_f64() * 1e3;
+                    plan_total += ms;
+                    plan_max = plan_max.max(ms);
+                    plan_calls += 1;
+                    mission.handle_plan(t, outcome);
+                }
+                Output::Drop { id, .. } => {
+                    truth.push(TrueAnchor { id, pos, z: 0.0 });
+                    drops.push((id, t));
+                    mission.handle_drop_ack(t, id, true);
+                }
+                Output::Land => {}
+                Output::Event(e) => events.push(e),
+            }
+        }
+        let true_pts: Vec<Vec2> = truth.iter().map(|a| a.pos).collect();
+        let p_true = best_pdop(&true_pts, pos, s.range_max_m);
+        let p_fix = mission.fix().map_or(f64::INFINITY, |f| f.pdop);
+        trajectory.push([t, pos.x, pos.y]);
+        pdop_rows.push([t, finite_or(p_true, 99.0), finite_or(p_fix, 99.0)]);
+        max_pdop = max_pdop.max(p_true);
+        if p_true > s.pdop_max {
+            violations += 1;
+        }
+        match mission.state() {
+            State::Finished => break,
+            State::Failed => {
+                reason = mission.failure().map(str::to_string);
+                break;
+            }
+            _ => {}
+        }
+        if t > t_max {
+            reason = Some(format!(
+                "mission not finished after {t_max:.0} s of simulated time"
+            ));
+            break;
+        }
+        // The flight controller flies its estimate to the setpoint.
+        let belief = last_fix.unwrap_or(pos);
+        let d = target - belief;
+        let step = d.norm().min(s.speed_m_s * opts.dt);
+        if step > 1e-12 {
+            let mv = d / d.norm() * step;
+            pos += mv;
+            distance += step;
+        }
+        t += opts.dt;
+    }
+    let completed = mission.state() == State::Finished;
+    let map = mission.map();
+    let mut anchors = Vec::new();
+    let mut anchor_err2 = 0.0;
+    let mut drop_err2 = 0.0;
+    let mut corrected = 0;
+    for a in &truth {
+        let entry = map.index_of(a.id).map(|k| &map.anchors()[k]);
+        match entry.and_then(|e| e.dropped.as_ref().map(|d| (e, d))) {
+            Some((e, d)) => {
+                let corr = matches!(d.status, OffsetStatus::Corrected { .. });
+                corrected += usize::from(corr);
+                anchor_err2 += (e.position - a.pos).norm_squared();
+                drop_err2 += (d.estimate - a.pos).norm_squared();
+                anchors.push(AnchorReport {
+                    id: fmt_id(a.id),
+                    x: a.pos.x,
+                    y: a.pos.y,
+                    x_est: Some(d.estimate.x),
+                    y_est: Some(d.estimate.y),
+                    x_corr: corr.then_some(e.position.x),
+                    y_corr: corr.then_some(e.position.y),
+                    deployed: true,
+                    t: Some(d.t),
+                });
+            }
+            None => anchors.push(AnchorReport {
+                id: fmt_id(a.id),
+                x: a.pos.x,
+                y: a.pos.y,
+                x_est: None,
+                y_est: None,
+                x_corr: None,
+                y_corr: None,
+                deployed: false,
+                t: None,
+            }),
+        }
+    }
+    let deployed = drops.len();
+    let rms = |s2: f64, n: usize| if n == 0 { 0.0 } else { (s2 / n as f64).sqrt() };
+    SimReport {
+        scenario: s.name.clone(),
+        planner: opts.planner.name().into(),
+        seed: opts.seed,
+        pdop_max: s.pdop_max,
+        anchors,
+        trajectory,
+        pdop: pdop_rows,
+        path: mission.path().iter().map(|p| [p.x, p.y]).collect(),
+        metrics: Metrics {
+            anchors_deployed: deployed,
+            distance_m: distance,
+            max_pdop: finite_or(max_pdop, 99.0),
+            violations,
+            planning_ms_total: plan_total,
+            planning_ms_max: plan_max,
+            completed,
+            mission_time_s: t,
+            planning_calls: plan_calls,
+            position_error_rms_m: rms(err2, err_n),
+            anchor_error_rms_m: rms(anchor_err2, deployed),
+            drop_error_rms_m: rms(drop_err2, deployed),
+            offsets_corrected: corrected,
+            fix_failures,
+        },
+        reason,
+        events,
+    }
+}
+
+fn finite_or(v: f64, cap: f64) -> f64 {
+    if v.is_finite() { v } else { cap }
+}
+
+/// A one-screen summary of a report.
+pub fn summary(r: &SimReport) -> String {
+    let m = &r.metrics;
+    let mut s = format!(
+        "scenario {} planner {} seed {}: {}\n",
+        r.scenario,
+        r.planner,
+        r.seed,
+        if m.completed {
+            "completed".to_string()
+        } else {
+            format!("NOT completed: {}", r.reason.as_deref().unwrap_or("?"))
+        }
+    );
+    s += &format!(
+        "  anchors deployed {:>3}   distance {:>7.1} m   mission time {:>6.1} s\n",
+        m.anchors_deployed, m.distance_m, m.mission_time_s
+    );
+    s += &format!(
+        "  max PDoP (true) {:>5.3} (limit {:.2})   rows above the limit {}\n",
+        m.max_pdop, r.pdop_max, m.violations
+    );
+    s += &format!(
+        "  planning: {} calls, {:.1} ms total, {:.1} ms worst\n",
+        m.planning_calls, m.planning_ms_total, m.planning_ms_max
+    );
+    s += &format!(
+        "  position error RMS {:.3} m; drop error RMS {:.3} m, map error after correction {:.3} m ({} of {} corrected)\n",
+        m.position_error_rms_m,
+        m.drop_error_rms_m,
+        m.anchor_error_rms_m,
+        m.offsets_corrected,
+        m.anchors_deployed
+    );
+    s
+}
