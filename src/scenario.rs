@@ -58,9 +58,9 @@ impl Default for GanpSettings {
             width_m: 30.0,
             margin: 0.95,
             detour_factor: 0.95,
-            population: 24,
-            generations: 30,
-            stall_generations: 8,
+            population: 16,
+            generations: 25,
+            stall_generations: 6,
             check_spacing_m: 0.5,
         }
     }

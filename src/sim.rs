@@ -210,6 +210,17 @@ struct TrueAnchor {
 
 /// Fly the scenario.
 pub fn simulate(s: &Scenario, opts: &SimOptions) -> SimReport {
+    simulate_with(s, opts, &mut |_, _| {}, &mut |_| true)
+}
+
+/// Fly the scenario, showing every planning call and its outcome to `on_plan`, and asking
+/// `drop_ok` whether each release succeeds (a test's fault injection; `simulate` says yes).
+pub fn simulate_with(
+    s: &Scenario,
+    opts: &SimOptions,
+    on_plan: &mut dyn FnMut(&planner::PlanRequest, &PlanOutcome),
+    drop_ok: &mut dyn FnMut(u16) -> bool,
+) -> SimReport {
     let kind = planner_for(s, opts.planner);
     let mut mission = Mission::new(
         mission_config(s, kind, opts.seed, opts.end_action.clone()),
@@ -276,12 +287,16 @@ pub fn simulate(s: &Scenario, opts: &SimOptions) -> SimReport {
                     plan_total += ms;
                     plan_max = plan_max.max(ms);
                     plan_calls += 1;
+                    on_plan(&req, &outcome);
                     mission.handle_plan(t, outcome);
                 }
                 Output::Drop { id, .. } => {
-                    truth.push(TrueAnchor { id, pos, z: 0.0 });
-                    drops.push((id, t));
-                    mission.handle_drop_ack(t, id, true);
+                    let ok = drop_ok(id);
+                    if ok {
+                        truth.push(TrueAnchor { id, pos, z: 0.0 });
+                        drops.push((id, t));
+                    }
+                    mission.handle_drop_ack(t, id, ok);
                 }
                 Output::Land => {}
                 Output::Event(e) => events.push(e),

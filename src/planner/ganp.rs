@@ -40,6 +40,8 @@ use rayon::prelude::*;
 /// Largest number of sub-areas (and so of anchors per plan).
 pub const MAX_SUB_AREAS: usize = 6;
 const GENES: usize = 2 * MAX_SUB_AREAS;
+/// Feasible candidates kept for the fine verification.
+const ARCHIVE: usize = 6;
 
 /// True when some point q_i..q_{i+r} not yet verified by an earlier plan exceeds the path
 /// limit with the current anchors (verified points are held to p^m itself).
@@ -184,6 +186,7 @@ impl Problem<'_> {
         tl: &mut Timeline,
         subset: &[usize],
         genes: &[f64; GENES],
+        spacing: f64,
     ) -> (Individual, Vec<Vec2>, Manoeuvre, TimelineCheck) {
         let req = self.req;
         let sites = self.sites(subset, genes);
@@ -195,7 +198,7 @@ impl Problem<'_> {
             self.end,
             &m,
             &req.limits,
-            self.settings.check_spacing_m,
+            spacing,
             req.verified_until,
         );
         let fitness = if check.violation == 0.0 {
@@ -242,11 +245,23 @@ impl Problem<'_> {
         let mut rng = ChaCha8Rng::seed_from_u64(self.req.seed);
         rng.set_stream(stream);
         let mut tl = Timeline::default();
+        tl.cache_base(
+            &self.req.anchors,
+            &self.req.path,
+            self.req.index,
+            self.end,
+            self.req.limits.range_max_m,
+        );
+        // The search samples detours coarsely; the best few feasible candidates are then
+        // verified at the fine spacing, in fitness order.
+        let coarse = (4.0 * s.check_spacing_m).max(s.check_spacing_m);
         let mut evaluations = 0u64;
-        let mut best: Option<(f64, Vec<Vec2>, Manoeuvre, TimelineCheck)> = None;
-        let mut consider = |ind: &Individual, sites: Vec<Vec2>, m: Manoeuvre, c: TimelineCheck| {
-            if ind.feasible() && best.as_ref().is_none_or(|b| ind.fitness < b.0) {
-                best = Some((ind.fitness, sites, m, c));
+        let mut archive: Vec<(f64, [f64; GENES])> = Vec::new();
+        let mut remember = |ind: &Individual| {
+            if ind.feasible() && !archive.iter().any(|a| a.1 == ind.genes) {
+                let pos = archive.partition_point(|a| a.0 <= ind.fitness);
+                archive.insert(pos, (ind.fitness, ind.genes));
+                archive.truncate(ARCHIVE);
             }
         };
         // Initial population: a few structured seeds (deep and mid-area, on and beside the
@@ -269,9 +284,9 @@ impl Problem<'_> {
                     None => rng.random::<f64>(),
                 };
             }
-            let (ind, sites, m, c) = self.evaluate(&mut tl, subset, &g);
+            let (ind, ..) = self.evaluate(&mut tl, subset, &g, coarse);
             evaluations += 1;
-            consider(&ind, sites, m, c);
+            remember(&ind);
             pop.push(ind);
         }
         let mut generations = 0u32;
@@ -296,9 +311,9 @@ impl Problem<'_> {
                 mutate(&mut c2, dims, &mut rng);
                 for c in [c1, c2] {
                     if next.len() < s.population {
-                        let (ind, sites, m, chk) = self.evaluate(&mut tl, subset, &c);
+                        let (ind, ..) = self.evaluate(&mut tl, subset, &c, coarse);
                         evaluations += 1;
-                        consider(&ind, sites, m, chk);
+                        remember(&ind);
                         next.push(ind);
                     }
                 }
@@ -324,6 +339,15 @@ impl Problem<'_> {
                 2 * s.stall_generations
             };
             if stall >= limit {
+                break;
+            }
+        }
+        let mut best = None;
+        for (_, genes) in &archive {
+            let (ind, sites, m, c) = self.evaluate(&mut tl, subset, genes, s.check_spacing_m);
+            evaluations += 1;
+            if ind.feasible() {
+                best = Some((ind.fitness, sites, m, c));
                 break;
             }
         }

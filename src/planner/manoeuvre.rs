@@ -146,6 +146,10 @@ pub struct TimelineCheck {
 pub struct Timeline {
     anchors: Vec<Vec2>,
     scratch: PdopScratch,
+    /// PDoP of the base anchors at path points `base_from..`, set by [`Timeline::cache_base`]:
+    /// the path before the first drop is the same for every candidate of a search.
+    base_from: usize,
+    base_pdop: Vec<f64>,
 }
 
 impl Timeline {
@@ -154,6 +158,27 @@ impl Timeline {
     /// Path points up to `relaxed_until` (already verified by an earlier plan) are held to
     /// p^m itself rather than the margin: the margin is there for the drop offsets they were
     /// planned with.
+    /// Remember the PDoP of `base` at path points `from..=to`, for every later [`check`] with
+    /// the same base anchors (the caller's promise).
+    ///
+    /// [`check`]: Timeline::check
+    pub fn cache_base(
+        &mut self,
+        base: &[Vec2],
+        path: &[Vec2],
+        from: usize,
+        to: usize,
+        range_max: f64,
+    ) {
+        self.base_from = from;
+        self.base_pdop = (from..=to)
+            .map(|k| {
+                best_subset_with(&mut self.scratch, base, path[k], range_max)
+                    .map_or(f64::INFINITY, |b| b.pdop)
+            })
+            .collect();
+    }
+
     #[allow(clippy::too_many_arguments)]
     pub fn check(
         &mut self,
@@ -183,9 +208,19 @@ impl Timeline {
         let detour_limit = limits.detour_limit();
         // `at`: the next path index not yet sampled.
         let mut at = from;
-        for leg in &manoeuvre.legs {
+        for (n, leg) in manoeuvre.legs.iter().enumerate() {
             for (k, q) in path.iter().enumerate().take(leg.junction + 1).skip(at) {
-                self.sample(*q, path_limit(k), limits.range_max_m, &mut acc);
+                let cached = (n == 0)
+                    .then(|| {
+                        k.checked_sub(self.base_from)
+                            .and_then(|i| self.base_pdop.get(i))
+                    })
+                    .flatten()
+                    .copied();
+                match cached {
+                    Some(p) => record(p, path_limit(k), &mut acc),
+                    None => self.sample(*q, path_limit(k), limits.range_max_m, &mut acc),
+                }
             }
             at = at.max(leg.junction + 1);
             let q = path[leg.junction];
@@ -236,13 +271,7 @@ impl Timeline {
     fn sample(&mut self, s: Vec2, limit: f64, range_max: f64, acc: &mut TimelineCheck) {
         let p = best_subset_with(&mut self.scratch, &self.anchors, s, range_max)
             .map_or(f64::INFINITY, |b| b.pdop);
-        acc.samples += 1;
-        if p > acc.max_pdop {
-            acc.max_pdop = p;
-        }
-        if p > limit {
-            acc.violation += p.min(limit + 10.0) - limit;
-        }
+        record(p, limit, acc);
     }
 
     fn segment(
@@ -259,6 +288,16 @@ impl Timeline {
         for k in 0..=n {
             self.sample(a + (b - a) * (k as f64 / n as f64), limit, range_max, acc);
         }
+    }
+}
+
+fn record(p: f64, limit: f64, acc: &mut TimelineCheck) {
+    acc.samples += 1;
+    if p > acc.max_pdop {
+        acc.max_pdop = p;
+    }
+    if p > limit {
+        acc.violation += p.min(limit + 10.0) - limit;
     }
 }
 
