@@ -18,12 +18,15 @@
 //! - [`planner`]: GANP, the trivial rule, the offline yardstick, deployment manoeuvres.
 //! - [`mission`]: the mission state machine (Mission, Deployment, Placed, end actions).
 //! - [`sim`]: the kinematic mission simulator (`ganpd simulate`).
+//! - [`experiments`]: the paper's experiments: planner comparison, Taguchi tuning, PDoP maps.
+//! - [`plot`]: self-contained SVG figures.
 //!
 //! The mathematical modules do no I/O, read no clock and own no random source: callers pass
 //! seeded generators and times in.
 
 pub mod anchors;
 pub mod calibration;
+pub mod experiments;
 pub mod fusion;
 pub mod geometry;
 pub mod mission;
@@ -32,6 +35,7 @@ pub mod multilateration;
 pub mod offset;
 pub mod pdop;
 pub mod planner;
+pub mod plot;
 pub mod ranging;
 pub mod scenario;
 pub mod sim;

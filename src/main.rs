@@ -5,7 +5,7 @@ use clap::{Parser, Subcommand};
 use ganpd::mission::EndAction;
 use ganpd::scenario::Scenario;
 use ganpd::sim::{self, PlannerChoice, SimOptions};
-use ganpd::{calibration, montecarlo, ranging::RangeCalibration};
+use ganpd::{calibration, experiments, montecarlo, ranging::RangeCalibration};
 use indicatif::{ProgressBar, ProgressStyle};
 use std::path::PathBuf;
 use std::process::ExitCode;
@@ -43,21 +43,47 @@ enum Command {
     },
     /// Fly a whole mission kinematically, faster than real time.
     Simulate {
-        /// Scenario TOML (see sitl/scenarios/).
-        #[arg(long)]
-        scenario: PathBuf,
-        /// Planner.
-        #[arg(long, value_enum, default_value_t = PlannerChoice::Ganp)]
-        planner: PlannerChoice,
-        /// Seed of the ranging noise and the planner.
-        #[arg(long, default_value_t = 1)]
-        seed: u64,
+        #[command(flatten)]
+        mission: MissionArgs,
         /// End action at the last path point.
         #[arg(long, value_enum, default_value_t = EndChoice::Land)]
         end: EndChoice,
         /// Write the report (trajectory, anchors, metrics) as JSON.
         #[arg(long)]
         json: Option<PathBuf>,
+    },
+    /// Fly every scenario with every planner and print the comparison table.
+    Compare {
+        /// Scenario files (default: every file in sitl/scenarios/).
+        #[arg(long = "scenario")]
+        scenarios: Vec<PathBuf>,
+        /// Seed of every run.
+        #[arg(long, default_value_t = 1)]
+        seed: u64,
+        /// Write the rows as JSON.
+        #[arg(long)]
+        json: Option<PathBuf>,
+    },
+    /// The paper's Taguchi L9 design over w, r and n (Tables DoE and FactorComb).
+    Tune {
+        /// Scenario TOML.
+        #[arg(long)]
+        scenario: PathBuf,
+        /// Seeds per run (1..=N).
+        #[arg(long, default_value_t = 3)]
+        seeds: u64,
+        /// Write the report as JSON.
+        #[arg(long)]
+        json: Option<PathBuf>,
+    },
+    /// PDoP level map of a flown mission (Figs. HeatmapGANP / HeatmapTrivial), and the PDoP
+    /// along the mission for GANP against the trivial rule (Fig. PDoPComparison) beside it.
+    Heatmap {
+        #[command(flatten)]
+        mission: MissionArgs,
+        /// Output SVG; the comparison goes to <stem>-pdop.svg beside it.
+        #[arg(long)]
+        out: PathBuf,
     },
     /// Fit the ranging model (bias = a + b d, sigma) from surveyed samples.
     Calibrate {
@@ -68,6 +94,20 @@ enum Command {
         #[arg(long)]
         json: Option<PathBuf>,
     },
+}
+
+/// Which mission to fly: scenario, planner, seed.
+#[derive(clap::Args)]
+struct MissionArgs {
+    /// Scenario TOML (see sitl/scenarios/).
+    #[arg(long)]
+    scenario: PathBuf,
+    /// Planner.
+    #[arg(long, value_enum, default_value_t = PlannerChoice::Ganp)]
+    planner: PlannerChoice,
+    /// Seed of the ranging noise and the planner.
+    #[arg(long, default_value_t = 1)]
+    seed: u64,
 }
 
 #[derive(Clone, Copy, clap::ValueEnum)]
@@ -106,13 +146,18 @@ fn dispatch(cli: Cli) -> Result<()> {
             json,
         } => run_montecarlo(trials, deployments, seed, sigma, json),
         Command::Calibrate { samples, json } => run_calibrate(samples, json),
-        Command::Simulate {
-            scenario,
-            planner,
+        Command::Simulate { mission, end, json } => run_simulate(mission, end, json),
+        Command::Compare {
+            scenarios,
             seed,
-            end,
             json,
-        } => run_simulate(scenario, planner, seed, end, json),
+        } => run_compare(scenarios, seed, json),
+        Command::Tune {
+            scenario,
+            seeds,
+            json,
+        } => run_tune(scenario, seeds, json),
+        Command::Heatmap { mission, out } => run_heatmap(mission, out),
     }
 }
 
@@ -169,13 +214,12 @@ fn run_calibrate(samples: PathBuf, json: Option<PathBuf>) -> Result<()> {
     Ok(())
 }
 
-fn run_simulate(
-    scenario: PathBuf,
-    planner: PlannerChoice,
-    seed: u64,
-    end: EndChoice,
-    json: Option<PathBuf>,
-) -> Result<()> {
+fn run_simulate(m: MissionArgs, end: EndChoice, json: Option<PathBuf>) -> Result<()> {
+    let MissionArgs {
+        scenario,
+        planner,
+        seed,
+    } = m;
     let s = Scenario::load(&scenario)?;
     tracing::info!(scenario = %s.name, planner = planner.name(), seed, "simulate");
     let opts = SimOptions {
@@ -202,5 +246,119 @@ fn write_json<T: serde::Serialize>(path: &std::path::Path, value: &T) -> Result<
     let text = serde_json::to_string(value)?;
     std::fs::write(&tmp, text + "\n").with_context(|| format!("writing {}", tmp.display()))?;
     std::fs::rename(&tmp, path).with_context(|| format!("renaming to {}", path.display()))?;
+    Ok(())
+}
+
+fn bar(len: u64, what: &str) -> ProgressBar {
+    let bar = ProgressBar::new(len);
+    bar.set_style(
+        ProgressStyle::with_template(&format!("{{bar:40}} {{pos}}/{{len}} {what} eta {{eta}}"))
+            .expect("static template"),
+    );
+    bar
+}
+
+fn shipped_scenarios() -> Result<Vec<PathBuf>> {
+    let dir = PathBuf::from("sitl/scenarios");
+    let mut v: Vec<PathBuf> = std::fs::read_dir(&dir)
+        .with_context(|| {
+            format!(
+                "listing {} (run from the repository, or pass --scenario)",
+                dir.display()
+            )
+        })?
+        .filter_map(|e| e.ok().map(|e| e.path()))
+        .filter(|p| p.extension().is_some_and(|e| e == "toml"))
+        .collect();
+    v.sort();
+    Ok(v)
+}
+
+fn run_compare(files: Vec<PathBuf>, seed: u64, json: Option<PathBuf>) -> Result<()> {
+    let files = if files.is_empty() {
+        shipped_scenarios()?
+    } else {
+        files
+    };
+    let scenarios = files
+        .iter()
+        .map(|f| Scenario::load(f))
+        .collect::<Result<Vec<_>, _>>()?;
+    let planners = [
+        PlannerChoice::Ganp,
+        PlannerChoice::Trivial,
+        PlannerChoice::Offline,
+    ];
+    tracing::info!(scenarios = scenarios.len(), seed, "compare");
+    let b = bar((scenarios.len() * planners.len()) as u64, "missions");
+    let rows = experiments::compare(&scenarios, &planners, seed, &|| b.inc(1));
+    b.finish_and_clear();
+    print!("{}", experiments::render_compare(&rows));
+    if let Some(path) = json {
+        write_json(&path, &rows)?;
+    }
+    Ok(())
+}
+
+fn run_tune(scenario: PathBuf, seeds: u64, json: Option<PathBuf>) -> Result<()> {
+    anyhow::ensure!(seeds >= 1, "--seeds must be at least 1");
+    let s = Scenario::load(&scenario)?;
+    let seeds: Vec<u64> = (1..=seeds).collect();
+    tracing::info!(scenario = %s.name, ?seeds, "tune");
+    let b = bar(9 * seeds.len() as u64, "missions");
+    let report = experiments::tune(&s, &seeds, &|| b.inc(1));
+    b.finish_and_clear();
+    print!("{}", experiments::render_tune(&report));
+    if let Some(path) = json {
+        write_json(&path, &report)?;
+    }
+    Ok(())
+}
+
+fn run_heatmap(m: MissionArgs, out: PathBuf) -> Result<()> {
+    let MissionArgs {
+        scenario,
+        planner,
+        seed,
+    } = m;
+    anyhow::ensure!(
+        out.extension().is_some_and(|e| e == "svg"),
+        "--out {} must end in .svg",
+        out.display()
+    );
+    let s = Scenario::load(&scenario)?;
+    let opts = |p| SimOptions {
+        planner: p,
+        seed,
+        ..SimOptions::default()
+    };
+    let r = sim::simulate(&s, &opts(planner));
+    std::fs::write(&out, experiments::map_figure(&s, &r, 1000.0))
+        .with_context(|| format!("writing {}", out.display()))?;
+    let ganp = if planner == PlannerChoice::Ganp {
+        r.clone()
+    } else {
+        sim::simulate(&s, &opts(PlannerChoice::Ganp))
+    };
+    let trivial = if planner == PlannerChoice::Trivial {
+        r
+    } else {
+        sim::simulate(&s, &opts(PlannerChoice::Trivial))
+    };
+    let stem = out
+        .file_stem()
+        .map(|s| s.to_string_lossy().to_string())
+        .unwrap_or_default();
+    let cmp = out.with_file_name(format!("{stem}-pdop.svg"));
+    std::fs::write(
+        &cmp,
+        experiments::pdop_comparison(&[&ganp, &trivial], s.pdop_max),
+    )
+    .with_context(|| format!("writing {}", cmp.display()))?;
+    println!(
+        "map written to {}, PDoP comparison to {}",
+        out.display(),
+        cmp.display()
+    );
     Ok(())
 }

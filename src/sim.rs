@@ -138,6 +138,20 @@ pub struct SimReport {
     pub events: Vec<Event>,
 }
 
+impl SimReport {
+    /// "completed", or "not completed: <reason>".
+    pub fn completion(&self) -> String {
+        if self.metrics.completed {
+            "completed".into()
+        } else {
+            format!(
+                "not completed: {}",
+                self.reason.as_deref().unwrap_or("unknown")
+            )
+        }
+    }
+}
+
 /// The planner configuration for a scenario (solving the offline placement if asked).
 pub fn planner_for(s: &Scenario, choice: PlannerChoice) -> PlannerKind {
     match choice {
@@ -221,7 +235,10 @@ pub fn simulate_with(
     on_plan: &mut dyn FnMut(&planner::PlanRequest, &PlanOutcome),
     drop_ok: &mut dyn FnMut(u16) -> bool,
 ) -> SimReport {
+    // The offline yardstick plans the whole path before take-off: that is its planning time.
+    let started = Instant::now();
     let kind = planner_for(s, opts.planner);
+    let preflight_ms = started.elapsed().as_secs_f64() * 1e3;
     let mut mission = Mission::new(
         mission_config(s, kind, opts.seed, opts.end_action.clone()),
         anchor_map(s),
@@ -243,7 +260,11 @@ pub fn simulate_with(
     let mut trajectory = Vec::new();
     let mut pdop_rows = Vec::new();
     let mut events = Vec::new();
-    let (mut plan_total, mut plan_max, mut plan_calls) = (0.0f64, 0.0f64, 0usize);
+    let (mut plan_total, mut plan_max, mut plan_calls) = if opts.planner == PlannerChoice::Offline {
+        (preflight_ms, preflight_ms, 1usize)
+    } else {
+        (0.0f64, 0.0f64, 0usize)
+    };
     let (mut distance, mut max_pdop, mut violations) = (0.0, 0.0f64, 0usize);
     let (mut err2, mut err_n, mut fix_failures) = (0.0, 0usize, 0usize);
     let path_len = crate::geometry::Polyline::new(mission.path().to_vec())
@@ -419,11 +440,7 @@ pub fn summary(r: &SimReport) -> String {
         r.scenario,
         r.planner,
         r.seed,
-        if m.completed {
-            "completed".to_string()
-        } else {
-            format!("NOT completed: {}", r.reason.as_deref().unwrap_or("?"))
-        }
+        r.completion()
     );
     s += &format!(
         "  anchors deployed {:>3}   distance {:>7.1} m   mission time {:>6.1} s\n",
