@@ -99,9 +99,9 @@ enum Command {
 /// Which mission to fly: scenario, planner, seed.
 #[derive(clap::Args)]
 struct MissionArgs {
-    /// Scenario TOML (see sitl/scenarios/).
+    /// Scenario TOML (see sitl/scenarios/); the built-in 60 m corridor when omitted.
     #[arg(long)]
-    scenario: PathBuf,
+    scenario: Option<PathBuf>,
     /// Planner.
     #[arg(long, value_enum, default_value_t = PlannerChoice::Ganp)]
     planner: PlannerChoice,
@@ -220,7 +220,7 @@ fn run_simulate(m: MissionArgs, end: EndChoice, json: Option<PathBuf>) -> Result
         planner,
         seed,
     } = m;
-    let s = Scenario::load(&scenario)?;
+    let s = load_or_default(scenario.as_deref())?;
     tracing::info!(scenario = %s.name, planner = planner.name(), seed, "simulate");
     let opts = SimOptions {
         planner,
@@ -326,7 +326,7 @@ fn run_heatmap(m: MissionArgs, out: PathBuf) -> Result<()> {
         "--out {} must end in .svg",
         out.display()
     );
-    let s = Scenario::load(&scenario)?;
+    let s = load_or_default(scenario.as_deref())?;
     let opts = |p| SimOptions {
         planner: p,
         seed,
@@ -361,4 +361,15 @@ fn run_heatmap(m: MissionArgs, out: PathBuf) -> Result<()> {
         cmp.display()
     );
     Ok(())
+}
+
+/// The scenario at `path`, or the built-in corridor (the paper's set-up) when none is given.
+fn load_or_default(path: Option<&std::path::Path>) -> Result<Scenario> {
+    Ok(match path {
+        Some(p) => Scenario::load(p)?,
+        None => Scenario::parse(
+            "<built-in corridor-60m>",
+            include_str!("../sitl/scenarios/corridor-60m.toml"),
+        )?,
+    })
 }

@@ -143,3 +143,177 @@ fn calibrate_fits_and_reports_errors_by_line() {
         "{err}"
     );
 }
+
+fn scenario(name: &str) -> PathBuf {
+    std::path::Path::new(env!("CARGO_MANIFEST_DIR"))
+        .join("sitl/scenarios")
+        .join(name)
+}
+
+#[test]
+fn simulate_prints_a_summary_and_writes_the_contract() {
+    let json = tmp("sim.json");
+    let out = ganpd()
+        .args(["simulate", "--planner", "ganp", "--seed", "2", "--scenario"])
+        .arg(scenario("corridor-60m.toml"))
+        .arg("--json")
+        .arg(&json)
+        .output()
+        .unwrap();
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    assert!(
+        stdout.contains("planner ganp seed 2: completed"),
+        "{stdout}"
+    );
+    let v: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&json).unwrap()).unwrap();
+    assert_eq!(v["scenario"], "corridor-60m");
+    assert_eq!(v["planner"], "ganp");
+    assert_eq!(v["metrics"]["violations"], 0);
+    assert_eq!(v["metrics"]["completed"], true);
+    assert!(v["trajectory"].as_array().unwrap().len() > 100);
+}
+
+#[test]
+fn simulate_names_the_file_and_key_of_a_bad_scenario() {
+    let bad = tmp("bad-scenario.toml");
+    let text = std::fs::read_to_string(scenario("corridor-60m.toml"))
+        .unwrap()
+        .replace("pdop_max = 1.5", "pdop_max = \"high\"");
+    std::fs::write(&bad, text).unwrap();
+    let out = ganpd()
+        .args(["simulate", "--scenario"])
+        .arg(&bad)
+        .output()
+        .unwrap();
+    assert!(!out.status.success());
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(
+        err.contains(&bad.display().to_string()) && err.contains("pdop_max"),
+        "{err}"
+    );
+    let three = tmp("three-anchors.toml");
+    let text = std::fs::read_to_string(scenario("corridor-60m.toml")).unwrap();
+    let cut = text.rfind("[[anchor]]").unwrap();
+    let end = text[cut..].find("[path]").unwrap() + cut;
+    std::fs::write(&three, format!("{}{}", &text[..cut], &text[end..])).unwrap();
+    let out = ganpd()
+        .args(["simulate", "--scenario"])
+        .arg(&three)
+        .output()
+        .unwrap();
+    assert!(!out.status.success());
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(
+        err.contains("key `anchor`") && err.contains("found 3"),
+        "{err}"
+    );
+}
+
+#[test]
+fn heatmap_writes_two_svg_figures() {
+    let out_svg = tmp("map.svg");
+    let out = ganpd()
+        .args(["heatmap", "--scenario"])
+        .arg(scenario("corridor-60m.toml"))
+        .arg("--out")
+        .arg(&out_svg)
+        .output()
+        .unwrap();
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let map = std::fs::read_to_string(&out_svg).unwrap();
+    assert!(map.starts_with("<svg") && map.ends_with("</svg>"));
+    // Dropped anchors are labelled by short address; the p^m iso-line is drawn.
+    assert!(map.contains(">D001<"), "no dropped anchor label");
+    assert!(map.matches("<rect").count() > 100, "no PDoP grid");
+    let cmp = std::fs::read_to_string(out_svg.with_file_name("map-pdop.svg")).unwrap();
+    assert!(
+        cmp.contains("ganp (") && cmp.contains("trivial ("),
+        "both planners in the comparison"
+    );
+    let out = ganpd()
+        .args(["heatmap", "--scenario"])
+        .arg(scenario("corridor-60m.toml"))
+        .args(["--out", "x.png"])
+        .output()
+        .unwrap();
+    assert!(!out.status.success());
+}
+
+#[test]
+fn tune_runs_the_l9_design() {
+    let json = tmp("tune.json");
+    let out = ganpd()
+        .args(["tune", "--seeds", "1", "--scenario"])
+        .arg(scenario("corridor-60m.toml"))
+        .arg("--json")
+        .arg(&json)
+        .output()
+        .unwrap();
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    assert!(
+        stdout.contains("Table FactorComb") && stdout.contains("| average |"),
+        "{stdout}"
+    );
+    let v: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&json).unwrap()).unwrap();
+    let runs = v["runs"].as_array().unwrap();
+    assert_eq!(runs.len(), 9);
+    // Every factor level appears in exactly three runs (the L9 property).
+    for key in ["w_m", "r", "n"] {
+        let mut counts = std::collections::BTreeMap::new();
+        for r in runs {
+            *counts.entry(r[key].to_string()).or_insert(0) += 1;
+        }
+        assert!(counts.values().all(|c| *c == 3), "{key}: {counts:?}");
+    }
+    // The narrowest region needs more anchors than the widest (the paper's finding).
+    let m = |w: f64| -> f64 {
+        runs.iter()
+            .filter(|r| r["w_m"].as_f64() == Some(w))
+            .map(|r| r["m"][0].as_f64().unwrap())
+            .sum::<f64>()
+    };
+    assert!(
+        m(10.0) > m(50.0),
+        "w=10: {} anchors, w=50: {}",
+        m(10.0),
+        m(50.0)
+    );
+}
+
+#[test]
+fn compare_prints_the_table_for_given_scenarios() {
+    let out = ganpd()
+        .args(["compare", "--scenario"])
+        .arg(scenario("corridor-60m.toml"))
+        .output()
+        .unwrap();
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    for p in [
+        "| corridor-60m | ganp |",
+        "| corridor-60m | trivial |",
+        "| corridor-60m | offline |",
+    ] {
+        assert!(stdout.contains(p), "{stdout}");
+    }
+}
