@@ -8,6 +8,25 @@ fn ganpd() -> Command {
     Command::new(env!("CARGO_BIN_EXE_ganpd"))
 }
 
+/// Run `ganpd` with `args`; on success return its stdout, else panic with its stderr.
+fn ok(args: &[&std::ffi::OsStr]) -> String {
+    let out = ganpd().args(args).output().unwrap();
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    String::from_utf8_lossy(&out.stdout).into_owned()
+}
+
+fn read_json(path: &std::path::Path) -> serde_json::Value {
+    serde_json::from_str(&std::fs::read_to_string(path).unwrap()).unwrap()
+}
+
+fn os(s: &str) -> &std::ffi::OsStr {
+    std::ffi::OsStr::new(s)
+}
+
 fn tmp(name: &str) -> PathBuf {
     let dir = std::env::temp_dir().join(format!("ganpd-cli-{}", std::process::id()));
     std::fs::create_dir_all(&dir).unwrap();
@@ -17,32 +36,22 @@ fn tmp(name: &str) -> PathBuf {
 #[test]
 fn montecarlo_writes_the_json_contract() {
     let json = tmp("mc.json");
-    let out = ganpd()
-        .args([
-            "montecarlo",
-            "--trials",
-            "20000",
-            "--deployments",
-            "20",
-            "--seed",
-            "5",
-            "--json",
-        ])
-        .arg(&json)
-        .output()
-        .unwrap();
-    assert!(
-        out.status.success(),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
-    let stdout = String::from_utf8_lossy(&out.stdout);
+    let stdout = ok(&[
+        os("montecarlo"),
+        os("--trials"),
+        os("20000"),
+        os("--deployments"),
+        os("20"),
+        os("--seed"),
+        os("5"),
+        os("--json"),
+        json.as_ref(),
+    ]);
     assert!(
         stdout.contains("(a) drop error as zero-mean noise"),
         "{stdout}"
     );
-    let v: serde_json::Value =
-        serde_json::from_str(&std::fs::read_to_string(&json).unwrap()).unwrap();
+    let v = read_json(&json);
     assert_eq!(v["trials"], 20000);
     assert_eq!(v["seed"], 5);
     for key in [
@@ -74,8 +83,7 @@ fn montecarlo_writes_the_json_contract() {
         .output()
         .unwrap();
     assert!(out.status.success());
-    let w: serde_json::Value =
-        serde_json::from_str(&std::fs::read_to_string(&json2).unwrap()).unwrap();
+    let w = read_json(&json2);
     assert_eq!(v["bias_uncorrected_m"], w["bias_uncorrected_m"]);
     assert_eq!(v["lm_rmse_m"], w["lm_rmse_m"]);
 }
@@ -110,17 +118,7 @@ fn calibrate_fits_and_reports_errors_by_line() {
     }
     let path = tmp("cal.csv");
     std::fs::write(&path, &csv).unwrap();
-    let out = ganpd()
-        .args(["calibrate", "--samples"])
-        .arg(&path)
-        .output()
-        .unwrap();
-    assert!(
-        out.status.success(),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
-    let stdout = String::from_utf8_lossy(&out.stdout);
+    let stdout = ok(&[os("calibrate"), os("--samples"), path.as_ref()]);
     assert!(stdout.contains("anchor 1151"), "{stdout}");
     assert!(
         stdout.contains("[ranging.anchor_calibration.\"0CA8\"]"),
@@ -153,25 +151,22 @@ fn scenario(name: &str) -> PathBuf {
 #[test]
 fn simulate_prints_a_summary_and_writes_the_contract() {
     let json = tmp("sim.json");
-    let out = ganpd()
-        .args(["simulate", "--planner", "ganp", "--seed", "2", "--scenario"])
-        .arg(scenario("corridor-60m.toml"))
-        .arg("--json")
-        .arg(&json)
-        .output()
-        .unwrap();
-    assert!(
-        out.status.success(),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
-    let stdout = String::from_utf8_lossy(&out.stdout);
+    let stdout = ok(&[
+        os("simulate"),
+        os("--planner"),
+        os("ganp"),
+        os("--seed"),
+        os("2"),
+        os("--scenario"),
+        scenario("corridor-60m.toml").as_ref(),
+        "--json".as_ref(),
+        json.as_ref(),
+    ]);
     assert!(
         stdout.contains("planner ganp seed 2: completed"),
         "{stdout}"
     );
-    let v: serde_json::Value =
-        serde_json::from_str(&std::fs::read_to_string(&json).unwrap()).unwrap();
+    let v = read_json(&json);
     assert_eq!(v["scenario"], "corridor-60m");
     assert_eq!(v["planner"], "ganp");
     assert_eq!(v["metrics"]["violations"], 0);
@@ -218,18 +213,13 @@ fn simulate_names_the_file_and_key_of_a_bad_scenario() {
 #[test]
 fn heatmap_writes_two_svg_figures() {
     let out_svg = tmp("map.svg");
-    let out = ganpd()
-        .args(["heatmap", "--scenario"])
-        .arg(scenario("corridor-60m.toml"))
-        .arg("--out")
-        .arg(&out_svg)
-        .output()
-        .unwrap();
-    assert!(
-        out.status.success(),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
+    ok(&[
+        os("heatmap"),
+        os("--scenario"),
+        scenario("corridor-60m.toml").as_ref(),
+        "--out".as_ref(),
+        out_svg.as_ref(),
+    ]);
     let map = std::fs::read_to_string(&out_svg).unwrap();
     assert!(map.starts_with("<svg") && map.ends_with("</svg>"));
     // Dropped anchors are labelled by short address; the p^m iso-line is drawn.
@@ -252,25 +242,20 @@ fn heatmap_writes_two_svg_figures() {
 #[test]
 fn tune_runs_the_l9_design() {
     let json = tmp("tune.json");
-    let out = ganpd()
-        .args(["tune", "--seeds", "1", "--scenario"])
-        .arg(scenario("corridor-60m.toml"))
-        .arg("--json")
-        .arg(&json)
-        .output()
-        .unwrap();
-    assert!(
-        out.status.success(),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
-    let stdout = String::from_utf8_lossy(&out.stdout);
+    let stdout = ok(&[
+        os("tune"),
+        os("--seeds"),
+        os("1"),
+        os("--scenario"),
+        scenario("corridor-60m.toml").as_ref(),
+        "--json".as_ref(),
+        json.as_ref(),
+    ]);
     assert!(
         stdout.contains("Table FactorComb") && stdout.contains("| average |"),
         "{stdout}"
     );
-    let v: serde_json::Value =
-        serde_json::from_str(&std::fs::read_to_string(&json).unwrap()).unwrap();
+    let v = read_json(&json);
     let runs = v["runs"].as_array().unwrap();
     assert_eq!(runs.len(), 9);
     // Every factor level appears in exactly three runs (the L9 property).
@@ -298,17 +283,11 @@ fn tune_runs_the_l9_design() {
 
 #[test]
 fn compare_prints_the_table_for_given_scenarios() {
-    let out = ganpd()
-        .args(["compare", "--scenario"])
-        .arg(scenario("corridor-60m.toml"))
-        .output()
-        .unwrap();
-    assert!(
-        out.status.success(),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
-    let stdout = String::from_utf8_lossy(&out.stdout);
+    let stdout = ok(&[
+        os("compare"),
+        os("--scenario"),
+        scenario("corridor-60m.toml").as_ref(),
+    ]);
     for p in [
         "| corridor-60m | ganp |",
         "| corridor-60m | trivial |",
