@@ -81,7 +81,7 @@ enum Command {
     Heatmap {
         #[command(flatten)]
         mission: MissionArgs,
-        /// Output SVG; the comparison goes to <stem>-pdop.svg beside it.
+        /// Output .svg or .png; the comparison goes to <stem>-pdop.<ext> beside it.
         #[arg(long)]
         out: PathBuf,
     },
@@ -321,11 +321,24 @@ fn run_heatmap(m: MissionArgs, out: PathBuf) -> Result<()> {
         planner,
         seed,
     } = m;
+    let ext = out
+        .extension()
+        .and_then(|e| e.to_str())
+        .unwrap_or("")
+        .to_ascii_lowercase();
     anyhow::ensure!(
-        out.extension().is_some_and(|e| e == "svg"),
-        "--out {} must end in .svg",
+        ext == "svg" || ext == "png",
+        "--out {} must end in .svg or .png",
         out.display()
     );
+    let write_figure = |path: &std::path::Path, svg: String| -> Result<()> {
+        let bytes = if ext == "png" {
+            ganpd::plot::svg_to_png(&svg)?
+        } else {
+            svg.into_bytes()
+        };
+        std::fs::write(path, bytes).with_context(|| format!("writing {}", path.display()))
+    };
     let s = load_or_default(scenario.as_deref())?;
     let opts = |p| SimOptions {
         planner: p,
@@ -333,8 +346,7 @@ fn run_heatmap(m: MissionArgs, out: PathBuf) -> Result<()> {
         ..SimOptions::default()
     };
     let r = sim::simulate(&s, &opts(planner));
-    std::fs::write(&out, experiments::map_figure(&s, &r, 1000.0))
-        .with_context(|| format!("writing {}", out.display()))?;
+    write_figure(&out, experiments::map_figure(&s, &r, 1000.0))?;
     let ganp = if planner == PlannerChoice::Ganp {
         r.clone()
     } else {
@@ -349,12 +361,11 @@ fn run_heatmap(m: MissionArgs, out: PathBuf) -> Result<()> {
         .file_stem()
         .map(|s| s.to_string_lossy().to_string())
         .unwrap_or_default();
-    let cmp = out.with_file_name(format!("{stem}-pdop.svg"));
-    std::fs::write(
+    let cmp = out.with_file_name(format!("{stem}-pdop.{ext}"));
+    write_figure(
         &cmp,
         experiments::pdop_comparison(&[&ganp, &trivial], s.pdop_max),
-    )
-    .with_context(|| format!("writing {}", cmp.display()))?;
+    )?;
     println!(
         "map written to {}, PDoP comparison to {}",
         out.display(),

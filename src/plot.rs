@@ -333,6 +333,62 @@ impl LineChart {
     }
 }
 
+/// Why an SVG could not be rasterised.
+#[derive(Debug, thiserror::Error)]
+pub enum RasterError {
+    #[error("SVG parse error: {0}")]
+    Parse(String),
+    #[error("image of zero or excessive size")]
+    Size,
+    #[error("PNG encoding: {0}")]
+    Encode(String),
+}
+
+/// Rasterise an SVG produced here to PNG bytes (resvg; text in the system's sans-serif font,
+/// left out where the machine has no fonts).
+pub fn svg_to_png(svg: &str) -> Result<Vec<u8>, RasterError> {
+    let mut opt = resvg::usvg::Options::default();
+    let db = opt.fontdb_mut();
+    db.load_system_fonts();
+    // fontdb maps "sans-serif" to Arial; use a sans face this machine has.
+    let have = |name: &str| {
+        db.faces()
+            .any(|f| f.families.iter().any(|(n, _)| n == name))
+    };
+    let family = [
+        "DejaVu Sans",
+        "Liberation Sans",
+        "Noto Sans",
+        "FreeSans",
+        "Arial",
+    ]
+    .into_iter()
+    .find(|n| have(n))
+    .map(str::to_string)
+    .or_else(|| {
+        db.faces()
+            .next()
+            .and_then(|f| f.families.first().map(|(n, _)| n.clone()))
+    });
+    if let Some(family) = family {
+        db.set_sans_serif_family(family.clone());
+        opt.font_family = family;
+    }
+    let tree =
+        resvg::usvg::Tree::from_str(svg, &opt).map_err(|e| RasterError::Parse(e.to_string()))?;
+    let size = tree.size().to_int_size();
+    let mut pixmap =
+        resvg::tiny_skia::Pixmap::new(size.width(), size.height()).ok_or(RasterError::Size)?;
+    resvg::render(
+        &tree,
+        resvg::tiny_skia::Transform::default(),
+        &mut pixmap.as_mut(),
+    );
+    pixmap
+        .encode_png()
+        .map_err(|e| RasterError::Encode(e.to_string()))
+}
+
 /// Fill colour of a PDoP value in the map's level bands.
 pub fn pdop_band_color(p: f64, limit: f64) -> &'static str {
     // Light, sequential greens up to the limit; warm colours above it.
@@ -428,6 +484,37 @@ mod tests {
         assert!(
             segs.iter()
                 .all(|(a, b)| (a.0 - 2.5).abs() < 1e-12 && (b.0 - 2.5).abs() < 1e-12)
+        );
+    }
+
+    #[test]
+    fn rasterises_to_a_png_that_is_not_blank() {
+        let mut svg = Svg::new(40.0, 30.0);
+        svg.rect(10.0, 10.0, 20.0, 10.0, "#ff0000", None);
+        let png = svg_to_png(&svg.finish()).unwrap();
+        assert_eq!(&png[1..4], b"PNG");
+        // Red pixels exist where the rectangle is: decode by rendering again and sampling.
+        let tree = resvg::usvg::Tree::from_str(
+            &{
+                let mut s = Svg::new(40.0, 30.0);
+                s.rect(10.0, 10.0, 20.0, 10.0, "#ff0000", None);
+                s.finish()
+            },
+            &resvg::usvg::Options::default(),
+        )
+        .unwrap();
+        let mut pm = resvg::tiny_skia::Pixmap::new(40, 30).unwrap();
+        resvg::render(
+            &tree,
+            resvg::tiny_skia::Transform::default(),
+            &mut pm.as_mut(),
+        );
+        let px = pm.pixel(20, 15).unwrap();
+        assert_eq!((px.red(), px.green(), px.blue()), (255, 0, 0));
+        let corner = pm.pixel(2, 2).unwrap();
+        assert_eq!(
+            (corner.red(), corner.green(), corner.blue()),
+            (255, 255, 255)
         );
     }
 

@@ -230,10 +230,28 @@ fn heatmap_writes_two_svg_figures() {
         cmp.contains("ganp (") && cmp.contains("trivial ("),
         "both planners in the comparison"
     );
+    let png = tmp("map.png");
+    ok(&[
+        os("heatmap"),
+        os("--planner"),
+        os("trivial"),
+        os("--scenario"),
+        scenario("corridor-60m.toml").as_ref(),
+        os("--out"),
+        png.as_ref(),
+    ]);
+    let bytes = std::fs::read(&png).unwrap();
+    assert_eq!(&bytes[1..4], b"PNG");
+    assert!(
+        bytes.len() > 10_000,
+        "a near-empty PNG: {} bytes",
+        bytes.len()
+    );
+    assert!(png.with_file_name("map-pdop.png").exists());
     let out = ganpd()
         .args(["heatmap", "--scenario"])
         .arg(scenario("corridor-60m.toml"))
-        .args(["--out", "x.png"])
+        .args(["--out", "x.jpg"])
         .output()
         .unwrap();
     assert!(!out.status.success());
