@@ -14,6 +14,7 @@
 //! - [`montecarlo`]: the paper's Monte Carlo study of the drop error (`ganpd montecarlo`).
 //! - [`scenario`]: mission scenarios (TOML) with validation that names file and key.
 //! - [`anchors`]: the anchor map, dropped anchors and their offset estimation.
+//! - [`dwm`]: the DWM1001 serial protocols (shell `lec` and TLV), sans-IO codecs and session.
 //! - [`fusion`]: DWM1001 ranges to a fix (projection, best 4, WLS, residual test).
 //! - [`planner`]: GANP, the trivial rule, the offline yardstick, deployment manoeuvres.
 //! - [`mission`]: the mission state machine (Mission, Deployment, Placed, end actions).
@@ -26,6 +27,7 @@
 
 pub mod anchors;
 pub mod calibration;
+pub mod dwm;
 pub mod experiments;
 pub mod fusion;
 pub mod geometry;

@@ -1,0 +1,449 @@
+//! Generic (TLV) mode: `[type u8][len u8][value; len]`, integers little-endian.
+//!
+//! The daemon polls `dwm_loc_get` (`0C 00`). A tag answers
+//!
+//! ```text
+//! 40 01 <err>                                    status, 0 = ok
+//! 41 0D x:i32 y:i32 z:i32 qf:u8                  position, millimetres
+//! 49 LL cnt:u8 {addr:u16 dist:u32 dqf:u8 ax:i32 ay:i32 az:i32 aqf:u8}*cnt
+//! ```
+//!
+//! (20 bytes per anchor; an anchor node answers type 48 with `{addr, dist:u32, qf:u8}` entries
+//! whose address width sources disagree on, so the stride is derived as (LL - 1) / cnt).
+//! The decoder checks every length against its type, drops one byte and retries on anything
+//! that does not fit (shell text in TLV mode, line noise), and reports each drop with its
+//! offset: it resynchronises within one frame.
+
+use super::{AnchorRange, LocationFrame};
+
+/// `dwm_loc_get` request.
+pub const LOC_GET: [u8; 2] = [0x0C, 0x00];
+/// `dwm_pos_get` request.
+pub const POS_GET: [u8; 2] = [0x02, 0x00];
+
+const T_STATUS: u8 = 0x40;
+const T_POS: u8 = 0x41;
+const T_RANGES_ANCHOR: u8 = 0x48;
+const T_RANGES_TAG: u8 = 0x49;
+
+/// Status codes of the `40 01 <err>` item.
+pub fn status_text(code: u8) -> &'static str {
+    match code {
+        0 => "ok",
+        1 => "unknown command or broken frame",
+        2 => "internal error",
+        3 => "invalid parameter",
+        4 => "busy",
+        5 => "operation not permitted",
+        _ => "unknown status",
+    }
+}
+
+/// What the decoder found.
+#[derive(Debug, Clone, PartialEq)]
+pub enum TlvEvent {
+    /// A complete `dwm_loc_get` answer.
+    Location(LocationFrame),
+    /// A non-zero status (the request was refused).
+    Error { code: u8, offset: u64 },
+    /// A status-ok answer with no location items (e.g. to another request).
+    Ok { offset: u64 },
+    /// Bytes dropped while resynchronising, from `offset`.
+    Skipped { offset: u64, count: usize },
+}
+
+/// Byte-in, event-out decoder of TLV responses.
+#[derive(Debug, Default, Clone)]
+pub struct TlvDecoder {
+    buf: Vec<u8>,
+    start: u64,
+    skipped_at: Option<(u64, usize)>,
+}
+
+enum Item<'a> {
+    Incomplete,
+    Invalid,
+    Found(u8, &'a [u8]),
+}
+
+fn item(buf: &[u8]) -> Item<'_> {
+    if buf.len() < 2 {
+        return Item::Incomplete;
+    }
+    let (t, len) = (buf[0], buf[1] as usize);
+    let ok = match t {
+        T_STATUS => len == 1,
+        T_POS => len == 13,
+        T_RANGES_TAG => len >= 1 && (len - 1) % 20 == 0,
+        T_RANGES_ANCHOR => len >= 1,
+        _ => false,
+    };
+    if !ok {
+        return Item::Invalid;
+    }
+    if buf.len() < 2 + len {
+        return Item::Incomplete;
+    }
+    let v = &buf[2..2 + len];
+    // Quality factors are 0..100: anything else is a damaged item.
+    let qualities_ok = match t {
+        T_POS => v[12] <= 100,
+        T_RANGES_TAG => {
+            v[0] as usize * 20 + 1 == len
+                && (0..v[0] as usize).all(|i| v[1 + 20 * i + 6] <= 100 && v[1 + 20 * i + 19] <= 100)
+        }
+        _ => true,
+    };
+    if !qualities_ok {
+        return Item::Invalid;
+    }
+    Item::Found(t, v)
+}
+
+fn i32_at(b: &[u8], k: usize) -> i32 {
+    i32::from_le_bytes([b[k], b[k + 1], b[k + 2], b[k + 3]])
+}
+
+fn u32_at(b: &[u8], k: usize) -> u32 {
+    u32::from_le_bytes([b[k], b[k + 1], b[k + 2], b[k + 3]])
+}
+
+fn mm(v: i32) -> f64 {
+    f64::from(v) / 1000.0
+}
+
+impl TlvDecoder {
+    /// A decoder at stream offset 0.
+    pub fn new() -> Self {
+        Self::default()
+    }
+
+    /// Append bytes read from the port.
+    pub fn push(&mut self, data: &[u8]) {
+        self.buf.extend_from_slice(data);
+    }
+
+    fn skip(&mut self, n: usize) {
+        match &mut self.skipped_at {
+            Some((_, c)) => *c += n,
+            None => self.skipped_at = Some((self.start, n)),
+        }
+        self.buf.drain(..n);
+        self.start += n as u64;
+    }
+
+    fn consume(&mut self, n: usize) {
+        self.buf.drain(..n);
+        self.start += n as u64;
+    }
+
+    /// The next event, or `None` until more bytes arrive. `end_of_burst` says the line has
+    /// been silent long enough that a partial answer will not be completed (the caller's
+    /// timer, e.g. 20 ms after the last byte): pending bytes are then dropped and reported.
+    pub fn next_event(&mut self, end_of_burst: bool) -> Option<TlvEvent> {
+        'answers: loop {
+            if self.buf.is_empty() {
+                return self.flush_skipped();
+            }
+            if self.buf[0] != T_STATUS {
+                self.skip(1);
+                continue;
+            }
+            let offset = self.start;
+            match item(&self.buf) {
+                // Silence inside an answer: it will not be completed; drop its first byte and
+                // look for the next answer in what is left.
+                Item::Incomplete if end_of_burst => {
+                    self.skip(1);
+                    continue;
+                }
+                Item::Incomplete => return None,
+                Item::Invalid => {
+                    self.skip(1);
+                    continue;
+                }
+                Item::Found(_, v) => {
+                    let code = v[0];
+                    if code != 0 {
+                        if let Some(e) = self.flush_skipped() {
+                            return Some(e);
+                        }
+                        self.consume(3);
+                        return Some(TlvEvent::Error { code, offset });
+                    }
+                }
+            }
+            // Status ok: the items that follow, up to the range list (the last item of a
+            // location answer), the next status, or bytes that are no item.
+            let mut k = 3;
+            let mut position = None;
+            let mut ranges: Option<Vec<AnchorRange>> = None;
+            while ranges.is_none() {
+                let rest = &self.buf[k..];
+                if rest.is_empty() && !end_of_burst {
+                    return None;
+                }
+                match item(rest) {
+                    Item::Incomplete if !end_of_burst => return None,
+                    // Cut short inside an item (or a damaged length): the answer is dropped
+                    // from its first byte on and the rest is scanned again.
+                    Item::Incomplete if !rest.is_empty() => {
+                        self.skip(1);
+                        continue 'answers;
+                    }
+                    Item::Incomplete | Item::Invalid | Item::Found(T_STATUS, _) => break,
+                    Item::Found(T_POS, v) => {
+                        position = Some((
+                            [mm(i32_at(v, 0)), mm(i32_at(v, 4)), mm(i32_at(v, 8))],
+                            v[12],
+                        ));
+                        k += 2 + v.len();
+                    }
+                    Item::Found(T_RANGES_TAG, v) => {
+                        let cnt = v[0] as usize;
+                        if v.len() != 1 + 20 * cnt {
+                            break;
+                        }
+                        ranges = Some(
+                            (0..cnt)
+                                .map(|i| {
+                                    let e = &v[1 + 20 * i..];
+                                    AnchorRange {
+                                        id: u16::from_le_bytes([e[0], e[1]]),
+                                        dist_m: f64::from(u32_at(e, 2)) / 1000.0,
+                                        quality: e[6],
+                                        anchor_pos: [
+                                            mm(i32_at(e, 7)),
+                                            mm(i32_at(e, 11)),
+                                            mm(i32_at(e, 15)),
+                                        ],
+                                    }
+                                })
+                                .collect(),
+                        );
+                        k += 2 + v.len();
+                    }
+                    Item::Found(T_RANGES_ANCHOR, v) => {
+                        let cnt = v[0] as usize;
+                        let stride = (v.len() - 1).checked_div(cnt).unwrap_or(7);
+                        if stride < 7 || (cnt > 0 && (v.len() - 1) % cnt != 0) {
+                            break;
+                        }
+                        let aw = stride - 5; // address width: 2 or 8 bytes
+                        ranges = Some(
+                            (0..cnt)
+                                .map(|i| {
+                                    let e = &v[1 + stride * i..];
+                                    AnchorRange {
+                                        id: u16::from_le_bytes([e[0], e[1]]),
+                                        dist_m: f64::from(u32_at(e, aw)) / 1000.0,
+                                        quality: e[aw + 4],
+                                        anchor_pos: [0.0; 3],
+                                    }
+                                })
+                                .collect(),
+                        );
+                        k += 2 + v.len();
+                    }
+                    Item::Found(..) => break,
+                }
+            }
+            if let Some(e) = self.flush_skipped() {
+                return Some(e);
+            }
+            self.consume(k);
+            return Some(match (ranges, position) {
+                (Some(ranges), position) => TlvEvent::Location(LocationFrame { ranges, position }),
+                (None, Some(p)) => TlvEvent::Location(LocationFrame {
+                    ranges: Vec::new(),
+                    position: Some(p),
+                }),
+                (None, None) => TlvEvent::Ok { offset },
+            });
+        }
+    }
+
+    fn flush_skipped(&mut self) -> Option<TlvEvent> {
+        self.skipped_at
+            .take()
+            .map(|(offset, count)| TlvEvent::Skipped { offset, count })
+    }
+}
+
+/// Encode a tag's `dwm_loc_get` answer, as the firmware sends it.
+pub fn encode_loc_get_response(f: &LocationFrame) -> Vec<u8> {
+    let to_mm = |v: f64| {
+        ((v * 1000.0).round() as i64).clamp(i64::from(i32::MIN), i64::from(i32::MAX)) as i32
+    };
+    let mut out = vec![T_STATUS, 1, 0];
+    let (p, q) = f.position.unwrap_or(([0.0; 3], 0));
+    out.extend_from_slice(&[T_POS, 13]);
+    for v in p {
+        out.extend_from_slice(&to_mm(v).to_le_bytes());
+    }
+    out.push(q);
+    let n = f.ranges.len().min(12);
+    out.extend_from_slice(&[T_RANGES_TAG, (1 + 20 * n) as u8, n as u8]);
+    for r in &f.ranges[..n] {
+        out.extend_from_slice(&r.id.to_le_bytes());
+        let d = ((r.dist_m * 1000.0).round().max(0.0) as u64).min(u64::from(u32::MAX)) as u32;
+        out.extend_from_slice(&d.to_le_bytes());
+        out.push(r.quality);
+        for v in r.anchor_pos {
+            out.extend_from_slice(&to_mm(v).to_le_bytes());
+        }
+        out.push(100);
+    }
+    out
+}
+
+/// Encode an error answer (`40 01 <code>`).
+pub fn encode_error(code: u8) -> Vec<u8> {
+    vec![T_STATUS, 1, code]
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn frame() -> LocationFrame {
+        LocationFrame {
+            ranges: vec![
+                AnchorRange {
+                    id: 0x1151,
+                    anchor_pos: [5.0, 8.0, 2.25],
+                    dist_m: 6.44,
+                    quality: 100,
+                },
+                AnchorRange {
+                    id: 0x0CA8,
+                    anchor_pos: [-1.0, 8.0, 2.25],
+                    dist_m: 6.5,
+                    quality: 97,
+                },
+            ],
+            position: Some(([2.55, -2.01, 1.71], 98)),
+        }
+    }
+
+    fn all(d: &mut TlvDecoder, eob: bool) -> Vec<TlvEvent> {
+        std::iter::from_fn(|| d.next_event(eob)).collect()
+    }
+
+    #[test]
+    fn round_trip_with_signed_coordinates() {
+        let bytes = encode_loc_get_response(&frame());
+        assert_eq!(&bytes[..5], &[0x40, 0x01, 0x00, 0x41, 0x0D]);
+        assert_eq!(bytes[18], 0x49);
+        assert_eq!(bytes[19], 41);
+        let mut d = TlvDecoder::new();
+        d.push(&bytes);
+        assert_eq!(all(&mut d, false), vec![TlvEvent::Location(frame())]);
+    }
+
+    #[test]
+    fn byte_by_byte() {
+        let bytes = encode_loc_get_response(&frame());
+        let mut d = TlvDecoder::new();
+        let mut got = Vec::new();
+        for b in &bytes {
+            d.push(&[*b]);
+            got.extend(all(&mut d, false));
+        }
+        assert_eq!(got, vec![TlvEvent::Location(frame())]);
+    }
+
+    #[test]
+    fn error_reply_to_a_broken_frame() {
+        // A lone \r in TLV mode is answered 40 01 01.
+        let mut d = TlvDecoder::new();
+        d.push(&encode_error(1));
+        assert_eq!(
+            all(&mut d, false),
+            vec![TlvEvent::Error { code: 1, offset: 0 }]
+        );
+        assert_eq!(status_text(1), "unknown command or broken frame");
+    }
+
+    #[test]
+    fn shell_text_in_tlv_mode_is_skipped_and_reported() {
+        let mut d = TlvDecoder::new();
+        let mut bytes = b"dwm> DIST,4,AN0\r\n".to_vec();
+        let garbage = bytes.len();
+        bytes.extend(encode_loc_get_response(&frame()));
+        d.push(&bytes);
+        let evs = all(&mut d, false);
+        assert_eq!(
+            evs,
+            vec![
+                TlvEvent::Skipped {
+                    offset: 0,
+                    count: garbage
+                },
+                TlvEvent::Location(frame())
+            ]
+        );
+    }
+
+    #[test]
+    fn truncated_answer_is_dropped_at_end_of_burst() {
+        let bytes = encode_loc_get_response(&frame());
+        let mut d = TlvDecoder::new();
+        d.push(&bytes[..30]);
+        assert_eq!(all(&mut d, false), vec![]);
+        assert_eq!(
+            all(&mut d, true),
+            vec![TlvEvent::Skipped {
+                offset: 0,
+                count: 30
+            }]
+        );
+        d.push(&bytes);
+        assert_eq!(all(&mut d, false), vec![TlvEvent::Location(frame())]);
+    }
+
+    #[test]
+    fn wrong_stride_is_not_misread() {
+        // A 13-byte stride (a known driver bug's assumption) must not parse as a tag list.
+        let mut bytes = vec![0x40, 1, 0, 0x41, 13];
+        bytes.extend([0u8; 13]);
+        bytes.extend([0x49, 1 + 13, 1]);
+        bytes.extend([0u8; 13]);
+        let mut d = TlvDecoder::new();
+        d.push(&bytes);
+        let evs = all(&mut d, true);
+        assert!(
+            evs.iter()
+                .all(|e| !matches!(e, TlvEvent::Location(f) if !f.ranges.is_empty())),
+            "{evs:?}"
+        );
+    }
+
+    #[test]
+    fn anchor_node_list_with_derived_stride() {
+        for aw in [2usize, 8] {
+            let stride = aw + 5;
+            let mut v = vec![2u8];
+            for (addr, dist) in [(0x1151u16, 6440u32), (0x0CA8, 6500)] {
+                let mut e = vec![0u8; stride];
+                e[..2].copy_from_slice(&addr.to_le_bytes());
+                e[aw..aw + 4].copy_from_slice(&dist.to_le_bytes());
+                e[aw + 4] = 90;
+                v.extend(e);
+            }
+            let mut bytes = vec![0x40, 1, 0, 0x48, v.len() as u8];
+            bytes.extend(v);
+            let mut d = TlvDecoder::new();
+            d.push(&bytes);
+            match all(&mut d, true).as_slice() {
+                [TlvEvent::Location(f)] => {
+                    assert_eq!(f.ranges.len(), 2);
+                    assert_eq!(f.ranges[1].id, 0x0CA8);
+                    assert_eq!(f.ranges[1].dist_m, 6.5);
+                    assert_eq!(f.ranges[1].quality, 90);
+                }
+                other => panic!("stride {stride}: {other:?}"),
+            }
+        }
+    }
+}
