@@ -21,16 +21,22 @@
 //! - [`sim`]: the kinematic mission simulator (`ganpd simulate`).
 //! - [`experiments`]: the paper's experiments: planner comparison, Taguchi tuning, PDoP maps.
 //! - [`plot`]: self-contained SVG figures.
+//! - [`config`]: the daemon's layered, validated configuration.
+//! - [`mav`]: MAVLink frames and the autopilot link, sans-IO.
+//! - [`daemon`]: `ganpd run`, the tokio drivers around the core.
 //!
 //! The mathematical modules do no I/O, read no clock and own no random source: callers pass
 //! seeded generators and times in.
 
 pub mod anchors;
 pub mod calibration;
+pub mod config;
+pub mod daemon;
 pub mod dwm;
 pub mod experiments;
 pub mod fusion;
 pub mod geometry;
+pub mod mav;
 pub mod mission;
 pub mod montecarlo;
 pub mod multilateration;

@@ -1,0 +1,585 @@
+//! The daemon's configuration: typed, validated, layered.
+//!
+//! Layers, later ones winning: built-in defaults, `config/default.toml` (when present in the
+//! working directory), the file given by `--config` (else `/etc/ganpd/ganpd.toml` when
+//! present), then environment variables `GANPD_<SECTION>__<KEY>` (one underscore after the
+//! prefix, two between section and key, e.g. `GANPD_MAVLINK__SETPOINT_RATE_HZ=50`).
+//!
+//! A key that is unknown, of the wrong type or out of range stops start-up with a message that
+//! names the key and the layer it came from; the binary exits with 78 (`EX_CONFIG`).
+
+use crate::dwm::Interface;
+use crate::ranging::RangeCalibration;
+use serde::{Deserialize, Serialize};
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+
+/// `sysexits.h` EX_CONFIG: the exit code of a configuration error.
+pub const EX_CONFIG: u8 = 78;
+
+/// The built-in defaults, also shipped as `config/default.toml`.
+pub const DEFAULT_TOML: &str = include_str!("../config/default.toml");
+
+/// Which autopilot firmware the daemon talks to.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Autopilot {
+    /// PX4: OFFBOARD (custom main mode 6), setpoints streaming before the switch.
+    Px4,
+    /// ArduPilot Copter: GUIDED (mode 4), NAV_TAKEOFF.
+    Ardupilot,
+}
+
+/// How the fused position reaches the autopilot.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum VisionMessage {
+    /// VISION_POSITION_ESTIMATE (#102).
+    VisionPositionEstimate,
+    /// ODOMETRY (#331).
+    Odometry,
+}
+
+/// The release mechanism of the anchor payload.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum DropMechanism {
+    /// MAV_CMD_DO_GRIPPER (211), release.
+    Gripper,
+    /// MAV_CMD_DO_SET_SERVO (183) to the release PWM.
+    Servo,
+    /// MAV_CMD_DO_SET_ACTUATOR (187) to the release value.
+    Actuator,
+}
+
+/// What to do after a failsafe hold times out.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum FailsafeAction {
+    /// Keep holding.
+    Wait,
+    /// Fly back along the flown path.
+    Return,
+    /// Land where it is.
+    Land,
+}
+
+/// End of the path.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum EndChoice {
+    /// Land and become an anchor.
+    Land,
+    /// Return to the start along the path.
+    Return,
+    /// Continue with `mission.next_path`.
+    Continue,
+}
+
+/// Log output.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum LogFormat {
+    /// Human-readable lines.
+    Pretty,
+    /// JSON lines.
+    Json,
+    /// Plain lines without timestamps (journald adds its own).
+    Journald,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct MissionSection {
+    /// Scenario file (path, A0, spare anchors, p^m, rho^m): the format of `sitl/scenarios/`.
+    pub scenario: PathBuf,
+    /// End action at the last path point.
+    pub end_action: EndChoice,
+    /// Path file for `end_action = "continue"` (a TOML with `waypoints = [[x, y], ...]`).
+    pub next_path: Option<PathBuf>,
+    /// Battery percentage below which the mission ends by landing, whatever `end_action` says.
+    pub battery_land_percent: f64,
+    /// Flight height above the anchors' plane, metres.
+    pub altitude_m: f64,
+    /// A target counts as reached within this distance, metres.
+    pub acceptance_radius_m: f64,
+    /// Seed of the planner (each call adds its number).
+    pub seed: u64,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct SerialSection {
+    /// Serial device of the DWM1001 (e.g. /dev/ttyACM0).
+    pub port: String,
+    /// Baud rate (the DWM1001 uses 115200 8N1).
+    pub baud: u32,
+    /// PANS interface.
+    pub interface: Interface,
+    /// Location update rate, Hz (1..=10; sets `aurs` and the TLV poll rate).
+    pub update_rate_hz: f64,
+    /// Ranges older than this are not used, seconds.
+    pub stale_after_s: f64,
+    /// Reconnect backoff: first delay and cap, seconds.
+    pub reconnect_initial_s: f64,
+    pub reconnect_max_s: f64,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct RangingSection {
+    /// Default calibration for every anchor.
+    pub calibration: RangeCalibration,
+    /// Per-anchor calibrations by short address (output of `ganpd calibrate`).
+    #[serde(default)]
+    pub anchor_calibration: BTreeMap<String, RangeCalibration>,
+    /// Slant ranges up to this much shorter than the height difference are clamped, metres.
+    pub height_tolerance_m: f64,
+    /// Chi-square gate of the residual test.
+    pub residual_gate: f64,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct MavlinkSection {
+    /// `udpin:HOST:PORT`, `udpout:HOST:PORT`, `tcpout:HOST:PORT` or `serial:DEVICE:BAUD`.
+    pub address: String,
+    /// Autopilot flavour.
+    pub autopilot: Autopilot,
+    /// The vehicle's system id (MAV_SYS_ID / SYSID_THISMAV); ours is the same.
+    pub system_id: u8,
+    /// Our component id (191, MAV_COMP_ID_ONBOARD_COMPUTER).
+    pub component_id: u8,
+    /// A ground station whose commands are also acted on, if any.
+    pub gcs_system_id: Option<u8>,
+    /// SET_POSITION_TARGET_LOCAL_NED rate, Hz.
+    pub setpoint_rate_hz: f64,
+    /// Which message carries the fused position.
+    pub vision_message: VisionMessage,
+    /// Autopilot heartbeat silence that counts as lost, seconds.
+    pub heartbeat_timeout_s: f64,
+    /// Command retries before a command is reported failed.
+    pub command_retries: u32,
+    /// Wait for a COMMAND_ACK, seconds.
+    pub command_timeout_s: f64,
+    /// File holding the 32-byte MAVLink 2 signing key (hex or raw); unsigned when absent.
+    pub signing_key_file: Option<PathBuf>,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct FrameSection {
+    /// Angle from north to the map's x axis, degrees clockwise (90 = map x is east).
+    pub map_x_heading_deg: f64,
+    /// The map origin in the autopilot's local NED frame, metres.
+    pub origin_north_m: f64,
+    pub origin_east_m: f64,
+    /// Down of the anchors' plane in local NED, metres (0 when the EKF origin is on it).
+    pub plane_down_m: f64,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct DropSection {
+    /// Release mechanism.
+    pub mechanism: DropMechanism,
+    /// Gripper instance (MAV_CMD_DO_GRIPPER param1).
+    pub gripper_instance: u8,
+    /// Servo output number and release PWM, microseconds.
+    pub servo_number: u8,
+    pub servo_release_pwm: u16,
+    /// Actuator index (1..=6) and release value (-1..=1).
+    pub actuator_index: u8,
+    pub actuator_release_value: f64,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct FailsafeSection {
+    /// No fresh fix for this long: hold, seconds.
+    pub uwb_timeout_s: f64,
+    /// Then this action after `action_after_s`.
+    pub action: FailsafeAction,
+    pub action_after_s: f64,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct StateSection {
+    /// Directory of the persisted anchor map and mission progress.
+    pub dir: PathBuf,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct LogSection {
+    /// Output format.
+    pub format: LogFormat,
+    /// Filter (tracing-subscriber syntax).
+    pub level: String,
+    /// Directory of the flight logs.
+    pub dir: PathBuf,
+}
+
+/// The whole configuration.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct DaemonConfig {
+    pub mission: MissionSection,
+    pub serial: SerialSection,
+    pub ranging: RangingSection,
+    pub mavlink: MavlinkSection,
+    pub frame: FrameSection,
+    pub drop: DropSection,
+    pub failsafe: FailsafeSection,
+    pub state: StateSection,
+    pub log: LogSection,
+}
+
+/// A configuration error; `Display` names the key and the layer.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+#[error("configuration error: {0}")]
+pub struct ConfigError(pub String);
+
+/// Where the layers come from.
+#[derive(Debug, Clone, Default)]
+pub struct Sources {
+    /// `config/default.toml` or another defaults file, if present.
+    pub defaults_file: Option<PathBuf>,
+    /// The user's file (`--config`, or `/etc/ganpd/ganpd.toml`).
+    pub file: Option<PathBuf>,
+    /// Environment variables (name, value); only `GANPD_*` are used.
+    pub env: Vec<(String, String)>,
+}
+
+impl Sources {
+    /// The standard layers for `ganpd run [--config FILE]` in the current process.
+    pub fn standard(config: Option<&Path>) -> Self {
+        let defaults = PathBuf::from("config/default.toml");
+        let etc = PathBuf::from("/etc/ganpd/ganpd.toml");
+        Self {
+            defaults_file: defaults.exists().then_some(defaults),
+            file: config
+                .map(Path::to_path_buf)
+                .or_else(|| etc.exists().then_some(etc)),
+            env: std::env::vars()
+                .filter(|(k, _)| k.starts_with("GANPD_"))
+                .collect(),
+        }
+    }
+}
+
+fn layer_error(layer: &str, e: impl std::fmt::Display) -> ConfigError {
+    ConfigError(format!("{layer}: {e}"))
+}
+
+/// Load and validate the configuration from `sources`.
+pub fn load(sources: &Sources) -> Result<DaemonConfig, ConfigError> {
+    use config::{Config, Environment, File, FileFormat};
+    // Each layer is checked alone first, so that an unknown key or a wrong type is blamed on
+    // the layer that holds it.
+    let mut b = Config::builder().add_source(File::from_str(DEFAULT_TOML, FileFormat::Toml));
+    if let Some(p) = &sources.defaults_file {
+        check_layer(
+            &p.display().to_string(),
+            File::from(p.as_path()).format(FileFormat::Toml),
+        )?;
+        b = b.add_source(File::from(p.as_path()).format(FileFormat::Toml));
+    }
+    if let Some(p) = &sources.file {
+        if !p.exists() {
+            return Err(ConfigError(format!("{}: file not found", p.display())));
+        }
+        check_layer(
+            &p.display().to_string(),
+            File::from(p.as_path()).format(FileFormat::Toml),
+        )?;
+        b = b.add_source(File::from(p.as_path()).format(FileFormat::Toml));
+    }
+    let env_map: config::Map<String, String> = sources
+        .env
+        .iter()
+        .filter(|(k, _)| k.starts_with("GANPD_"))
+        .cloned()
+        .collect();
+    let env = || {
+        Environment::with_prefix("GANPD")
+            .prefix_separator("_")
+            .separator("__")
+            .try_parsing(true)
+            .source(Some(env_map.clone()))
+    };
+    check_layer("environment (GANPD_*)", env())?;
+    b = b.add_source(env());
+    let merged = b.build().map_err(|e| layer_error("merging layers", e))?;
+    let cfg: DaemonConfig = merged
+        .try_deserialize()
+        .map_err(|e| layer_error("merged configuration", e))?;
+    validate(&cfg)?;
+    Ok(cfg)
+}
+
+/// Deserialize the defaults with one layer on top, to blame that layer for what it adds.
+fn check_layer<S>(name: &str, source: S) -> Result<(), ConfigError>
+where
+    S: config::Source + Send + Sync + 'static,
+{
+    use config::{Config, File, FileFormat};
+    let c = Config::builder()
+        .add_source(File::from_str(DEFAULT_TOML, FileFormat::Toml))
+        .add_source(source)
+        .build()
+        .map_err(|e| layer_error(name, e))?;
+    c.try_deserialize::<DaemonConfig>()
+        .map(|_| ())
+        .map_err(|e| layer_error(name, e))
+}
+
+fn range(key: &str, v: f64, lo: f64, hi: f64) -> Result<(), ConfigError> {
+    if v.is_finite() && v >= lo && v <= hi {
+        Ok(())
+    } else {
+        Err(ConfigError(format!(
+            "key `{key}`: {v} is outside {lo}..={hi}"
+        )))
+    }
+}
+
+/// Range checks the types cannot express.
+pub fn validate(c: &DaemonConfig) -> Result<(), ConfigError> {
+    range(
+        "mission.battery_land_percent",
+        c.mission.battery_land_percent,
+        0.0,
+        100.0,
+    )?;
+    range("mission.altitude_m", c.mission.altitude_m, 0.2, 50.0)?;
+    range(
+        "mission.acceptance_radius_m",
+        c.mission.acceptance_radius_m,
+        0.05,
+        5.0,
+    )?;
+    if c.mission.end_action == EndChoice::Continue && c.mission.next_path.is_none() {
+        return Err(ConfigError(
+            "key `mission.next_path`: required when mission.end_action = \"continue\"".into(),
+        ));
+    }
+    if c.serial.port.trim().is_empty() {
+        return Err(ConfigError("key `serial.port`: empty".into()));
+    }
+    if c.serial.baud != 115_200 {
+        return Err(ConfigError(format!(
+            "key `serial.baud`: the DWM1001 UART runs at 115200, got {}",
+            c.serial.baud
+        )));
+    }
+    range("serial.update_rate_hz", c.serial.update_rate_hz, 0.1, 10.0)?;
+    range("serial.stale_after_s", c.serial.stale_after_s, 0.05, 10.0)?;
+    range(
+        "serial.reconnect_initial_s",
+        c.serial.reconnect_initial_s,
+        0.01,
+        60.0,
+    )?;
+    range(
+        "serial.reconnect_max_s",
+        c.serial.reconnect_max_s,
+        c.serial.reconnect_initial_s,
+        600.0,
+    )?;
+    let cal = |key: &str, k: &RangeCalibration| -> Result<(), ConfigError> {
+        range(&format!("{key}.sigma_m"), k.sigma_m, 1e-4, 5.0)?;
+        range(&format!("{key}.bias_m"), k.bias_m, -5.0, 5.0)?;
+        range(&format!("{key}.bias_per_m"), k.bias_per_m, -0.5, 0.5)
+    };
+    cal("ranging.calibration", &c.ranging.calibration)?;
+    for (id, k) in &c.ranging.anchor_calibration {
+        if crate::anchors::parse_id(id).is_none() {
+            return Err(ConfigError(format!(
+                "key `ranging.anchor_calibration.{id}`: `{id}` is not a 4-hex-digit short address"
+            )));
+        }
+        cal(&format!("ranging.anchor_calibration.{id}"), k)?;
+    }
+    range(
+        "ranging.height_tolerance_m",
+        c.ranging.height_tolerance_m,
+        0.0,
+        5.0,
+    )?;
+    range("ranging.residual_gate", c.ranging.residual_gate, 1.0, 1e6)?;
+    crate::daemon::link::Address::parse(&c.mavlink.address)
+        .map_err(|e| ConfigError(format!("key `mavlink.address`: {e}")))?;
+    if c.mavlink.system_id == 0 {
+        return Err(ConfigError(
+            "key `mavlink.system_id`: 0 is the broadcast id".into(),
+        ));
+    }
+    range(
+        "mavlink.setpoint_rate_hz",
+        c.mavlink.setpoint_rate_hz,
+        2.5,
+        100.0,
+    )?;
+    range(
+        "mavlink.heartbeat_timeout_s",
+        c.mavlink.heartbeat_timeout_s,
+        0.5,
+        60.0,
+    )?;
+    range(
+        "mavlink.command_timeout_s",
+        c.mavlink.command_timeout_s,
+        0.05,
+        10.0,
+    )?;
+    if c.mavlink.command_retries > 10 {
+        return Err(ConfigError(
+            "key `mavlink.command_retries`: at most 10".into(),
+        ));
+    }
+    range(
+        "frame.map_x_heading_deg",
+        c.frame.map_x_heading_deg,
+        -360.0,
+        360.0,
+    )?;
+    for (k, v) in [
+        ("frame.origin_north_m", c.frame.origin_north_m),
+        ("frame.origin_east_m", c.frame.origin_east_m),
+        ("frame.plane_down_m", c.frame.plane_down_m),
+    ] {
+        range(k, v, -1e5, 1e5)?;
+    }
+    if !(1..=6).contains(&c.drop.actuator_index) {
+        return Err(ConfigError("key `drop.actuator_index`: 1..=6".into()));
+    }
+    range(
+        "drop.actuator_release_value",
+        c.drop.actuator_release_value,
+        -1.0,
+        1.0,
+    )?;
+    range(
+        "drop.servo_release_pwm",
+        f64::from(c.drop.servo_release_pwm),
+        500.0,
+        2500.0,
+    )?;
+    range(
+        "failsafe.uwb_timeout_s",
+        c.failsafe.uwb_timeout_s,
+        0.1,
+        60.0,
+    )?;
+    range(
+        "failsafe.action_after_s",
+        c.failsafe.action_after_s,
+        0.0,
+        3600.0,
+    )?;
+    if tracing_subscriber::EnvFilter::try_new(&c.log.level).is_err() {
+        return Err(ConfigError(format!(
+            "key `log.level`: `{}` is not a filter",
+            c.log.level
+        )));
+    }
+    Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn with_file(text: &str) -> Result<DaemonConfig, ConfigError> {
+        let dir =
+            std::env::temp_dir().join(format!("ganpd-cfg-{}-{}", std::process::id(), text.len()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let p = dir.join("ganpd.toml");
+        std::fs::write(&p, text).unwrap();
+        load(&Sources {
+            file: Some(p),
+            ..Sources::default()
+        })
+    }
+
+    fn with_env(k: &str, v: &str) -> Result<DaemonConfig, ConfigError> {
+        load(&Sources {
+            env: vec![(k.into(), v.into())],
+            ..Sources::default()
+        })
+    }
+
+    #[test]
+    fn defaults_are_valid() {
+        let c = load(&Sources::default()).unwrap();
+        assert_eq!(c.mavlink.component_id, 191);
+        assert_eq!(c.mavlink.setpoint_rate_hz, 20.0);
+        assert_eq!(c.serial.baud, 115_200);
+    }
+
+    #[test]
+    fn file_and_env_layers_override() {
+        let c =
+            with_file("[mavlink]\nsetpoint_rate_hz = 30.0\nautopilot = \"ardupilot\"\n").unwrap();
+        assert_eq!(c.mavlink.setpoint_rate_hz, 30.0);
+        assert_eq!(c.mavlink.autopilot, Autopilot::Ardupilot);
+        let c = with_env("GANPD_MAVLINK__SETPOINT_RATE_HZ", "50").unwrap();
+        assert_eq!(c.mavlink.setpoint_rate_hz, 50.0);
+        let c = with_env("GANPD_SERIAL__PORT", "/dev/ttyUSB3").unwrap();
+        assert_eq!(c.serial.port, "/dev/ttyUSB3");
+        let c = with_env("GANPD_MAVLINK__GCS_SYSTEM_ID", "255").unwrap();
+        assert_eq!(c.mavlink.gcs_system_id, Some(255));
+    }
+
+    #[test]
+    fn errors_name_key_and_layer() {
+        let e = with_file("[mavlink]\nsetpoint_rate_hz = \"fast\"\n")
+            .unwrap_err()
+            .to_string();
+        assert!(
+            e.contains("ganpd.toml") && e.contains("setpoint_rate_hz"),
+            "{e}"
+        );
+        let e = with_file("[mavlink]\nsetpoint_rate = 20.0\n")
+            .unwrap_err()
+            .to_string();
+        assert!(
+            e.contains("ganpd.toml") && e.contains("setpoint_rate"),
+            "{e}"
+        );
+        let e = with_file("[mavlink]\nsetpoint_rate_hz = 1000.0\n")
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("key `mavlink.setpoint_rate_hz`"), "{e}");
+        let e = with_env("GANPD_SERIAL__BAUD", "lots")
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("environment") && e.contains("baud"), "{e}");
+        let e = with_env("GANPD_SERIAL__PROT", "/dev/x")
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("environment") && e.contains("prot"), "{e}");
+        let e = with_file("[mavlink]\naddress = \"carrier-pigeon:1\"\n")
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("key `mavlink.address`"), "{e}");
+        let e = with_file(
+            "[ranging.anchor_calibration.XYZ]\nbias_m = 0.0\nbias_per_m = 0.0\nsigma_m = 0.03\n",
+        )
+        .unwrap_err()
+        .to_string();
+        assert!(
+            e.contains("ranging.anchor_calibration.XYZ") || e.contains("anchor_calibration.xyz"),
+            "{e}"
+        );
+        let e = load(&Sources {
+            file: Some("/nonexistent/ganpd.toml".into()),
+            ..Sources::default()
+        })
+        .unwrap_err()
+        .to_string();
+        assert!(e.contains("/nonexistent/ganpd.toml: file not found"), "{e}");
+    }
+}

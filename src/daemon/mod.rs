@@ -1,0 +1,3 @@
+//! The onboard daemon (`ganpd run`): drivers around the sans-IO core.
+
+pub mod link;
