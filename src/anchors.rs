@@ -57,7 +57,7 @@ impl Default for OffsetSettings {
 }
 
 /// Where a dropped anchor's offset estimation stands.
-#[derive(Debug, Clone, PartialEq, Serialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, serde::Deserialize)]
 #[serde(tag = "status", rename_all = "snake_case")]
 pub enum OffsetStatus {
     /// Observations still being collected.
@@ -89,6 +89,35 @@ pub struct Dropped {
     block_range2: f64,
     block_n: u32,
     observations: Vec<OffsetObservation>,
+}
+
+impl Dropped {
+    /// A dropped anchor's record as persisted: the drop time and estimate, its covariance and
+    /// the estimation status. Observations are not persisted: an anchor still collecting
+    /// starts collecting again (a failed one stays failed).
+    pub fn restored(
+        t: f64,
+        estimate: Vec2,
+        covariance: Matrix2<f64>,
+        status: OffsetStatus,
+    ) -> Self {
+        let status = match status {
+            OffsetStatus::Collecting { .. } => OffsetStatus::Collecting { observations: 0 },
+            s => s,
+        };
+        Self {
+            t,
+            estimate,
+            covariance,
+            status,
+            attempts: 0,
+            block_pos: Vec2::zeros(),
+            block_pos2: 0.0,
+            block_range2: 0.0,
+            block_n: 0,
+            observations: Vec::new(),
+        }
+    }
 }
 
 /// One anchor of the map.
@@ -196,18 +225,30 @@ impl AnchorMap {
             position: estimate,
             z,
             calibration: None,
-            dropped: Some(Dropped {
+            dropped: Some(Dropped::restored(
                 t,
                 estimate,
                 covariance,
-                status: OffsetStatus::Collecting { observations: 0 },
-                attempts: 0,
-                block_pos: Vec2::zeros(),
-                block_pos2: 0.0,
-                block_range2: 0.0,
-                block_n: 0,
-                observations: Vec::new(),
-            }),
+                OffsetStatus::Collecting { observations: 0 },
+            )),
+        });
+    }
+
+    /// Set the ranging calibration of anchor `index`.
+    pub fn set_calibration(&mut self, index: usize, cal: RangeCalibration) {
+        self.anchors[index].calibration = Some(cal);
+    }
+
+    /// Add a surveyed anchor (e.g. the drone itself after landing and switching its DWM1001
+    /// to anchor mode). An anchor with the same short address is replaced.
+    pub fn add_surveyed(&mut self, id: u16, position: Vec2, z: f64) {
+        self.anchors.retain(|a| a.id != id);
+        self.anchors.push(Anchor {
+            id,
+            position,
+            z,
+            calibration: None,
+            dropped: None,
         });
     }
 

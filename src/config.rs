@@ -76,6 +76,16 @@ pub enum EndChoice {
     Continue,
 }
 
+/// Who starts the flight.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum StartMode {
+    /// The daemon requests the mode, arms and takes off.
+    Auto,
+    /// The operator switches to OFFBOARD/GUIDED and arms; the daemon then takes off.
+    Operator,
+}
+
 /// Log output.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case")]
@@ -103,6 +113,8 @@ pub struct MissionSection {
     pub altitude_m: f64,
     /// A target counts as reached within this distance, metres.
     pub acceptance_radius_m: f64,
+    /// Climb rate of the PX4 take-off ramp, m/s.
+    pub climb_rate_m_s: f64,
     /// Seed of the planner (each call adds its number).
     pub seed: u64,
 }
@@ -123,6 +135,9 @@ pub struct SerialSection {
     /// Reconnect backoff: first delay and cap, seconds.
     pub reconnect_initial_s: f64,
     pub reconnect_max_s: f64,
+    /// The onboard tag's own short address (4 hex digits): after landing as an anchor it joins
+    /// the map under this id.
+    pub tag_id: Option<String>,
 }
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -164,6 +179,11 @@ pub struct MavlinkSection {
     pub command_timeout_s: f64,
     /// File holding the 32-byte MAVLink 2 signing key (hex or raw); unsigned when absent.
     pub signing_key_file: Option<PathBuf>,
+    /// `auto`: request OFFBOARD/GUIDED, arm and take off; `operator`: stream setpoints and
+    /// wait for the operator to switch the mode and arm.
+    pub start: StartMode,
+    /// PX4: setpoints stream this long before OFFBOARD is requested, seconds.
+    pub offboard_lead_s: f64,
 }
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -365,6 +385,20 @@ pub fn validate(c: &DaemonConfig) -> Result<(), ConfigError> {
             "key `mission.next_path`: required when mission.end_action = \"continue\"".into(),
         ));
     }
+    range("mission.climb_rate_m_s", c.mission.climb_rate_m_s, 0.1, 5.0)?;
+    if let Some(t) = &c.serial.tag_id {
+        if crate::anchors::parse_id(t).is_none() {
+            return Err(ConfigError(format!(
+                "key `serial.tag_id`: `{t}` is not a 4-hex-digit short address"
+            )));
+        }
+    }
+    range(
+        "mavlink.offboard_lead_s",
+        c.mavlink.offboard_lead_s,
+        0.5,
+        10.0,
+    )?;
     if c.serial.port.trim().is_empty() {
         return Err(ConfigError("key `serial.port`: empty".into()));
     }

@@ -85,6 +85,15 @@ enum Command {
         #[arg(long)]
         out: PathBuf,
     },
+    /// The onboard service: DWM1001 serial in, MAVLink to the autopilot, GANP in between.
+    Run {
+        /// Configuration file (default /etc/ganpd/ganpd.toml when present).
+        #[arg(long)]
+        config: Option<PathBuf>,
+        /// Start a new mission even though the state file is corrupt (a copy is kept).
+        #[arg(long)]
+        fresh: bool,
+    },
     /// Fit the ranging model (bias = a + b d, sigma) from surveyed samples.
     Calibrate {
         /// CSV of `true_distance_m,measured_m[,anchor]` rows.
@@ -119,6 +128,17 @@ enum EndChoice {
 }
 
 fn main() -> ExitCode {
+    let cli = Cli::parse();
+    if let Command::Run { config, fresh } = cli.command {
+        // The service sets up its own logging from its configuration.
+        return match ganpd::daemon::service::main(config, fresh) {
+            Ok(()) => ExitCode::SUCCESS,
+            Err(stop) => {
+                eprintln!("error: {}", stop.message);
+                ExitCode::from(stop.code)
+            }
+        };
+    }
     tracing_subscriber::fmt()
         .with_env_filter(
             tracing_subscriber::EnvFilter::try_from_default_env()
@@ -126,7 +146,6 @@ fn main() -> ExitCode {
         )
         .with_writer(std::io::stderr)
         .init();
-    let cli = Cli::parse();
     match dispatch(cli) {
         Ok(()) => ExitCode::SUCCESS,
         Err(e) => {
@@ -158,6 +177,7 @@ fn dispatch(cli: Cli) -> Result<()> {
             json,
         } => run_tune(scenario, seeds, json),
         Command::Heatmap { mission, out } => run_heatmap(mission, out),
+        Command::Run { .. } => unreachable!("handled in main"),
     }
 }
 

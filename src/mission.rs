@@ -69,7 +69,7 @@ pub struct MissionConfig {
 }
 
 /// The states of Fig. "Overall logic", plus the end states.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, serde::Deserialize)]
 #[serde(rename_all = "snake_case")]
 pub enum State {
     /// Following the exploration path.
@@ -145,6 +145,23 @@ pub enum Event {
         t: f64,
         action: String,
     },
+}
+
+/// Mission progress, as persisted by the daemon.
+#[derive(Debug, Clone, PartialEq, Serialize, serde::Deserialize)]
+pub struct Progress {
+    /// The path points q_i in use (the continued path after a `continue` end action).
+    pub path: Vec<[f64; 2]>,
+    /// Index of the last path point reached.
+    pub last_reached: usize,
+    /// Short addresses of the anchors still carried, in drop order.
+    pub spares: Vec<u16>,
+    /// State at the time.
+    pub state: State,
+    /// The continue end action was taken.
+    pub continued: bool,
+    /// Why the mission failed, if it did.
+    pub failure: Option<String>,
 }
 
 /// What the mission wants done.
@@ -264,6 +281,16 @@ impl Mission {
         self.last_reached
     }
 
+    /// The PDoP limits of the mission.
+    pub fn limits(&self) -> Limits {
+        self.cfg.limits
+    }
+
+    /// Add a surveyed anchor to the map (the landed drone's own DWM1001 as an anchor).
+    pub fn add_surveyed(&mut self, id: u16, p: Vec2, z: f64) {
+        self.map.add_surveyed(id, p, z);
+    }
+
     /// Anchors still carried.
     pub fn spares_left(&self) -> usize {
         self.spares.len()
@@ -318,13 +345,62 @@ impl Mission {
         ranges: &[RangeSample],
         altitude_m: f64,
     ) -> Result<(), FusionError> {
+        self.observe_ranges(now, ranges, altitude_m)?;
+        self.step();
+        Ok(())
+    }
+
+    /// Like [`Mission::handle_ranges`] but without stepping the state machine: fuse and feed
+    /// the offset estimation only. The daemon uses it while the vehicle is not under its
+    /// control (on the ground, paused, in a failsafe hold), so no path point counts as reached.
+    pub fn observe_ranges(
+        &mut self,
+        now: f64,
+        ranges: &[RangeSample],
+        altitude_m: f64,
+    ) -> Result<(), FusionError> {
         self.now = now;
         let prior = self.fix.as_ref().map(|f| f.fix.position);
         let fused = fuse(&self.map, ranges, altitude_m, prior, None, &self.cfg.fusion)?;
         self.observe_offsets(ranges, altitude_m, fused.fix.position);
         self.fix = Some(fused);
-        self.step();
         Ok(())
+    }
+
+    /// Mission progress for persistence: enough to continue after a restart.
+    pub fn progress(&self) -> Progress {
+        Progress {
+            path: self.path.iter().map(|p| [p.x, p.y]).collect(),
+            last_reached: self.last_reached,
+            spares: self.spares.iter().copied().collect(),
+            state: self.state,
+            continued: self.continued,
+            failure: self.failure.clone(),
+        }
+    }
+
+    /// A mission resumed from persisted progress, with `map` holding the surveyed and every
+    /// dropped anchor. Pending legs are not restored: the drone returns to the stored path
+    /// point q_i and the planner is asked again there with the anchors left.
+    pub fn restore(cfg: MissionConfig, map: AnchorMap, p: &Progress) -> Self {
+        let mut m = Self::new(cfg, map);
+        if p.path.len() >= 2 {
+            m.path = p.path.iter().map(|q| Vec2::new(q[0], q[1])).collect();
+        }
+        m.last_reached = p.last_reached.min(m.path.len() - 1);
+        m.next = m.last_reached;
+        m.spares = p.spares.iter().copied().collect();
+        m.continued = p.continued;
+        m.state = match p.state {
+            State::Finished | State::Failed => p.state,
+            _ => State::Mission,
+        };
+        m.failure = p.failure.clone();
+        m.outputs.clear();
+        m.target = None;
+        let q = m.path[m.last_reached];
+        m.set_target(q);
+        m
     }
 
     /// Offset observations: for each uncorrected dropped anchor heard, a fix without it and

@@ -28,7 +28,12 @@ fn anchors(min: usize, max: usize, r: f64) -> impl Strategy<Value = Vec<Vec2>> {
 }
 
 proptest! {
-    #![proptest_config(ProptestConfig::with_cases(512))]
+    // A fixed seed: the same 512 cases on every run (regressions found earlier replay first).
+    #![proptest_config(ProptestConfig {
+        cases: 512,
+        rng_seed: proptest::test_runner::RngSeed::Fixed(20261212),
+        ..ProptestConfig::default()
+    })]
 
     #[test]
     fn pdop_is_at_least_the_bound(a in anchors(2, 12, 50.0), s in point(60.0)) {
@@ -78,10 +83,11 @@ proptest! {
             anchor: *q, range_m: (s - q).norm(), sigma_m: sig[i],
         }).collect();
         let f = wls(&obs).unwrap();
-        prop_assert!((f.position - s).norm() < 1e-9, "error {}", (f.position - s).norm());
+        // Squared ranges of ~5000 m^2 leave about 1e-12 relative: a few nanometres.
+        prop_assert!((f.position - s).norm() < 1e-8, "error {}", (f.position - s).norm());
         prop_assert!(f.covariance[(0, 0)] > 0.0 && f.covariance[(1, 1)] > 0.0);
         let r = refine(&obs, f.position, RefineOptions::default()).unwrap();
-        prop_assert!((r.fix.position - s).norm() < 1e-9);
+        prop_assert!((r.fix.position - s).norm() < 1e-8);
     }
 
     #[test]

@@ -1,3 +1,13 @@
-//! The onboard daemon (`ganpd run`): drivers around the sans-IO core.
+//! The onboard daemon (`ganpd run`).
+//!
+//! - [`core`]: the sans-IO autonomy core (fusion, mission, autopilot link, failsafes);
+//! - [`run`]: the tokio drivers that move bytes between endpoints and the core;
+//! - [`service`]: start-up checks, logging, signals, exit codes;
+//! - [`state`]: the persisted anchor map and mission progress;
+//! - [`link`]: MAVLink endpoint addresses.
 
+pub mod core;
 pub mod link;
+pub mod run;
+pub mod service;
+pub mod state;

@@ -244,6 +244,13 @@ pub fn encode_lec(f: &LocationFrame) -> String {
     s
 }
 
+/// The shell commands that turn the module into an anchor at `pos_mm` (x, y, z millimetres,
+/// the firmware's anchor coordinates): `aps` sets the position, `nma` the node mode (the
+/// module resets into it).
+pub fn encode_become_anchor(pos_mm: [i32; 3]) -> Vec<u8> {
+    format!("aps {} {} {}\rnma\r", pos_mm[0], pos_mm[1], pos_mm[2]).into_bytes()
+}
+
 /// Where the shell session stands.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum SessionState {

@@ -270,6 +270,20 @@ impl TlvDecoder {
     }
 }
 
+/// The TLV requests that turn the module into an anchor at `pos_mm` (millimetres):
+/// `dwm_pos_set` (0x01, 13 bytes: x, y, z as i32 LE and quality 100), `dwm_cfg_anchor_set`
+/// (0x07, 2 bytes: not initiator, not bridge, LED, BLE and firmware update on, UWB mode
+/// active; no backhaul routing), then `dwm_reset` (0x14) to apply the node mode. Each is one
+/// request, to be written alone and answered before the next.
+pub fn encode_become_anchor(pos_mm: [i32; 3]) -> Vec<Vec<u8>> {
+    let mut pos = vec![0x01, 13];
+    for v in pos_mm {
+        pos.extend_from_slice(&v.to_le_bytes());
+    }
+    pos.push(100);
+    vec![pos, vec![0x07, 0x02, 0b0001_1110, 0x00], vec![0x14, 0x00]]
+}
+
 /// Encode a tag's `dwm_loc_get` answer, as the firmware sends it.
 pub fn encode_loc_get_response(f: &LocationFrame) -> Vec<u8> {
     let to_mm = |v: f64| {

@@ -1,0 +1,431 @@
+//! The tokio drivers around [`Core`]: they move bytes between real endpoints and the core and
+//! run its timers; they make no decisions.
+//!
+//! - serial: opens the DWM1001 port (or anything that opens to an `AsyncRead + AsyncWrite`),
+//!   reconnects with exponential backoff, timestamps every read;
+//! - MAVLink: a UDP socket (`udpin` replies to the last sender, `udpout` sends to a fixed
+//!   peer) or a TCP stream, moved as whole datagrams or chunks;
+//! - planner: each request runs on the rayon pool and answers through a oneshot channel, so
+//!   the setpoint timer, fusion and MAVLink I/O never wait for it;
+//! - state: snapshots are written atomically on a blocking thread, the latest one winning;
+//! - flight log: one JSON line per core record;
+//! - systemd: READY once the endpoints are open, WATCHDOG from the main loop only.
+
+use super::core::{Core, Output, Record};
+use super::link::Address;
+use super::state::{self, Snapshot};
+use crate::planner;
+use std::future::Future;
+use std::io;
+use std::path::PathBuf;
+use std::pin::Pin;
+use std::time::Duration;
+use tokio::io::{AsyncRead, AsyncReadExt, AsyncWrite, AsyncWriteExt};
+use tokio::net::UdpSocket;
+use tokio::sync::{mpsc, oneshot, watch};
+use tokio::time::Instant;
+
+/// A byte stream the serial driver can use.
+pub trait SerialIo: AsyncRead + AsyncWrite + Unpin + Send + 'static {}
+impl<T: AsyncRead + AsyncWrite + Unpin + Send + 'static> SerialIo for T {}
+
+/// Opens the serial endpoint (again, after a failure).
+pub type SerialOpener =
+    Box<dyn FnMut() -> Pin<Box<dyn Future<Output = io::Result<Box<dyn SerialIo>>> + Send>> + Send>;
+
+/// The DWM1001 port at 115200 8N1, no flow control.
+pub fn serial_port_opener(port: String, baud: u32) -> SerialOpener {
+    Box::new(move || {
+        let port = port.clone();
+        Box::pin(async move {
+            use tokio_serial::SerialPortBuilderExt;
+            let s = tokio_serial::new(&port, baud)
+                .data_bits(tokio_serial::DataBits::Eight)
+                .parity(tokio_serial::Parity::None)
+                .stop_bits(tokio_serial::StopBits::One)
+                .flow_control(tokio_serial::FlowControl::None)
+                .open_native_async()
+                .map_err(|e| io::Error::other(format!("{port}: {e}")))?;
+            Ok(Box::new(s) as Box<dyn SerialIo>)
+        })
+    })
+}
+
+/// Where the daemon writes.
+#[derive(Debug, Clone)]
+pub struct Sinks {
+    /// The state file.
+    pub state_file: PathBuf,
+    /// The flight log (JSON lines), if any.
+    pub flight_log: Option<PathBuf>,
+    /// Send READY/WATCHDOG to systemd.
+    pub notify_systemd: bool,
+}
+
+/// Driver settings.
+#[derive(Debug, Clone)]
+pub struct DriverSettings {
+    /// MAVLink endpoint.
+    pub mavlink: Address,
+    /// First reconnect delay, seconds.
+    pub reconnect_initial_s: f64,
+    /// Longest reconnect delay, seconds.
+    pub reconnect_max_s: f64,
+}
+
+enum SerialEvent {
+    Up(mpsc::UnboundedSender<Vec<u8>>),
+    Data(Vec<u8>, Instant),
+    Down(String),
+}
+
+async fn serial_task(
+    mut open: SerialOpener,
+    tx: mpsc::UnboundedSender<SerialEvent>,
+    initial: Duration,
+    max: Duration,
+) {
+    let mut backoff = initial;
+    loop {
+        match open().await {
+            Ok(port) => {
+                backoff = initial;
+                let (mut rd, mut wr) = tokio::io::split(port);
+                let (wtx, mut wrx) = mpsc::unbounded_channel::<Vec<u8>>();
+                if tx.send(SerialEvent::Up(wtx)).is_err() {
+                    return;
+                }
+                let writer = async {
+                    while let Some(b) = wrx.recv().await {
+                        wr.write_all(&b).await?;
+                        wr.flush().await?;
+                    }
+                    Ok::<(), io::Error>(())
+                };
+                let reader = async {
+                    let mut buf = vec![0u8; 4096];
+                    loop {
+                        let n = rd.read(&mut buf).await?;
+                        if n == 0 {
+                            return Err(io::Error::new(
+                                io::ErrorKind::UnexpectedEof,
+                                "port closed",
+                            ));
+                        }
+                        if tx
+                            .send(SerialEvent::Data(buf[..n].to_vec(), Instant::now()))
+                            .is_err()
+                        {
+                            return Ok(());
+                        }
+                    }
+                };
+                let why = tokio::select! {
+                    r = reader => r.err().map(|e| e.to_string()).unwrap_or_default(),
+                    r = writer => r.err().map(|e| e.to_string()).unwrap_or_else(|| "writer closed".into()),
+                };
+                if tx.send(SerialEvent::Down(why)).is_err() {
+                    return;
+                }
+            }
+            Err(e) => {
+                if tx.send(SerialEvent::Down(e.to_string())).is_err() {
+                    return;
+                }
+            }
+        }
+        tokio::time::sleep(backoff).await;
+        backoff = (backoff * 2).min(max);
+    }
+}
+
+enum Mav {
+    Udp {
+        sock: UdpSocket,
+        peer: Option<std::net::SocketAddr>,
+        /// `udpout`: the peer never changes.
+        fixed: bool,
+    },
+    Stream {
+        rx: mpsc::UnboundedReceiver<Vec<u8>>,
+        tx: mpsc::UnboundedSender<Vec<u8>>,
+    },
+}
+
+async fn open_mavlink(addr: &Address) -> io::Result<Mav> {
+    match addr {
+        Address::UdpIn(a) => Ok(Mav::Udp {
+            sock: UdpSocket::bind(a).await?,
+            peer: None,
+            fixed: false,
+        }),
+        Address::UdpOut(a) => {
+            let local: std::net::SocketAddr = if a.is_ipv6() {
+                "[::]:0".parse().expect("literal")
+            } else {
+                "0.0.0.0:0".parse().expect("literal")
+            };
+            Ok(Mav::Udp {
+                sock: UdpSocket::bind(local).await?,
+                peer: Some(*a),
+                fixed: true,
+            })
+        }
+        Address::TcpOut(a) => {
+            let s = tokio::net::TcpStream::connect(a).await?;
+            s.set_nodelay(true)?;
+            Ok(stream_mav(Box::new(s)))
+        }
+        Address::Serial { device, baud } => {
+            let s = (serial_port_opener(device.clone(), *baud))().await?;
+            Ok(stream_mav(s))
+        }
+    }
+}
+
+fn stream_mav(s: Box<dyn SerialIo>) -> Mav {
+    let (mut rd, mut wr) = tokio::io::split(s);
+    let (in_tx, in_rx) = mpsc::unbounded_channel();
+    let (out_tx, mut out_rx) = mpsc::unbounded_channel::<Vec<u8>>();
+    tokio::spawn(async move {
+        let mut buf = vec![0u8; 4096];
+        while let Ok(n) = rd.read(&mut buf).await {
+            if n == 0 || in_tx.send(buf[..n].to_vec()).is_err() {
+                break;
+            }
+        }
+    });
+    tokio::spawn(async move {
+        while let Some(b) = out_rx.recv().await {
+            if wr.write_all(&b).await.is_err() {
+                break;
+            }
+        }
+    });
+    Mav::Stream {
+        rx: in_rx,
+        tx: out_tx,
+    }
+}
+
+fn log_record(r: &Record) {
+    match r {
+        Record::Fix { .. } => tracing::trace!(record = ?r),
+        Record::Failsafe { what, .. } => tracing::warn!(failsafe = %what),
+        Record::SerialInput { what, .. } => tracing::warn!(serial = %what),
+        Record::MavlinkInput { what, .. } => tracing::warn!(mavlink = %what),
+        Record::NoFix { reason, .. } => tracing::debug!(no_fix = %reason),
+        Record::PlanLatency {
+            id,
+            latency_ms,
+            outcome,
+            ..
+        } => {
+            tracing::info!(plan = id, latency_ms = format!("{latency_ms:.1}"), %outcome, "plan done")
+        }
+        Record::Mission { event } => tracing::info!(event = ?event, "mission"),
+        Record::Serial {
+            connected, gap_s, ..
+        } => tracing::info!(connected, gap_s = ?gap_s, "serial"),
+        Record::Link { what, .. } => tracing::info!(link = %what),
+        Record::BecameAnchor { id, x, y, .. } => tracing::info!(?id, x, y, "became an anchor"),
+    }
+}
+
+/// Run the daemon until `shutdown` resolves. Returns the last snapshot written.
+pub async fn run(
+    mut core: Core,
+    serial: SerialOpener,
+    drivers: DriverSettings,
+    sinks: Sinks,
+    shutdown: impl Future<Output = ()>,
+) -> io::Result<Option<Snapshot>> {
+    let t0 = Instant::now();
+    let secs = move |t: Instant| t.duration_since(t0).as_secs_f64();
+    let mut mav = open_mavlink(&drivers.mavlink).await.map_err(|e| {
+        io::Error::new(
+            e.kind(),
+            format!("mavlink endpoint {:?}: {e}", drivers.mavlink),
+        )
+    })?;
+    let (serial_tx, mut serial_rx) = mpsc::unbounded_channel();
+    let serial_handle = tokio::spawn(serial_task(
+        serial,
+        serial_tx,
+        Duration::from_secs_f64(drivers.reconnect_initial_s),
+        Duration::from_secs_f64(drivers.reconnect_max_s),
+    ));
+    let (plan_tx, mut plan_rx) = mpsc::unbounded_channel::<(u64, planner::PlanOutcome)>();
+    // State writer: the latest snapshot wins; writes happen off the event loop.
+    let (state_tx, mut state_rx) = watch::channel::<Option<Snapshot>>(None);
+    let state_file = sinks.state_file.clone();
+    let writer = tokio::spawn(async move {
+        let mut last = None;
+        while state_rx.changed().await.is_ok() {
+            let snap = state_rx.borrow_and_update().clone();
+            if let Some(s) = snap {
+                let path = state_file.clone();
+                let s2 = s.clone();
+                match tokio::task::spawn_blocking(move || state::write_atomic(&path, &s2)).await {
+                    Ok(Ok(())) => last = Some(s),
+                    Ok(Err(e)) => tracing::error!("writing {}: {e}", state_file.display()),
+                    Err(e) => tracing::error!("state writer: {e}"),
+                }
+            }
+        }
+        last
+    });
+    let mut flight_log = match &sinks.flight_log {
+        Some(p) => {
+            if let Some(d) = p.parent() {
+                std::fs::create_dir_all(d)?;
+            }
+            Some(std::io::BufWriter::new(
+                std::fs::OpenOptions::new()
+                    .create(true)
+                    .append(true)
+                    .open(p)?,
+            ))
+        }
+        None => None,
+    };
+    if sinks.notify_systemd {
+        let _ = sd_notify::notify(&[sd_notify::NotifyState::Ready]);
+    }
+    let watchdog = if sinks.notify_systemd {
+        sd_notify::watchdog_enabled().map(|d| d / 2)
+    } else {
+        None
+    };
+    let mut next_watchdog = Instant::now();
+    let mut serial_out: Option<mpsc::UnboundedSender<Vec<u8>>> = None;
+    let mut buf = vec![0u8; 65536];
+    tokio::pin!(shutdown);
+    loop {
+        // Outputs first: everything the last input produced leaves before the next wait.
+        while let Some(o) = core.poll_output() {
+            match o {
+                Output::Serial(b) => {
+                    if let Some(tx) = &serial_out {
+                        let _ = tx.send(b);
+                    }
+                }
+                Output::Mavlink(b) => match &mut mav {
+                    Mav::Udp { sock, peer, .. } => {
+                        if let Some(p) = peer {
+                            // A full socket buffer drops the frame rather than blocking the loop.
+                            let _ = sock.try_send_to(&b, *p);
+                        }
+                    }
+                    Mav::Stream { tx, .. } => {
+                        let _ = tx.send(b);
+                    }
+                },
+                Output::Plan { id, request } => {
+                    let (tx, rx) = oneshot::channel();
+                    rayon::spawn(move || {
+                        let _ = tx.send(planner::plan(&request));
+                    });
+                    let ptx = plan_tx.clone();
+                    tokio::spawn(async move {
+                        if let Ok(out) = rx.await {
+                            let _ = ptx.send((id, out));
+                        }
+                    });
+                }
+                Output::Persist(s) => {
+                    let _ = state_tx.send(Some(*s));
+                }
+                Output::Record(r) => {
+                    log_record(&r);
+                    if let Some(w) = flight_log.as_mut() {
+                        use std::io::Write;
+                        if let Ok(line) = serde_json::to_string(&r) {
+                            let _ = writeln!(w, "{line}");
+                        }
+                    }
+                }
+            }
+        }
+        if let Some(w) = flight_log.as_mut() {
+            use std::io::Write;
+            let _ = w.flush();
+        }
+        if let Some(period) = watchdog {
+            if Instant::now() >= next_watchdog {
+                let _ = sd_notify::notify(&[sd_notify::NotifyState::Watchdog]);
+                next_watchdog = Instant::now() + period;
+            }
+        }
+        let due = core.poll_timeout();
+        let deadline = if due.is_finite() {
+            t0 + Duration::from_secs_f64(due.max(0.0))
+        } else {
+            Instant::now() + Duration::from_secs(3600)
+        };
+        let deadline = match watchdog {
+            Some(_) => deadline.min(next_watchdog),
+            None => deadline,
+        };
+        tokio::select! {
+            biased;
+            _ = &mut shutdown => break,
+            ev = serial_rx.recv() => match ev {
+                Some(SerialEvent::Up(tx)) => {
+                    serial_out = Some(tx);
+                    core.serial_connected(secs(Instant::now()));
+                }
+                Some(SerialEvent::Data(b, at)) => core.handle_serial(secs(at), &b),
+                Some(SerialEvent::Down(why)) => {
+                    if serial_out.take().is_some() {
+                        tracing::warn!("serial port lost: {why}");
+                    } else {
+                        tracing::debug!("serial port not open: {why}");
+                    }
+                    core.serial_disconnected(secs(Instant::now()));
+                }
+                None => break,
+            },
+            r = recv_mav(&mut mav, &mut buf) => match r {
+                Ok(Some(n)) => {
+                    let now = secs(Instant::now());
+                    core.handle_datagram(now, &buf[..n]);
+                }
+                Ok(None) => {}
+                Err(e) if matches!(mav, Mav::Stream { .. }) => return Err(e),
+                // UDP: an ICMP port-unreachable from a peer not yet up; keep listening.
+                Err(e) => tracing::debug!("mavlink receive: {e}"),
+            },
+            Some((id, out)) = plan_rx.recv() => core.handle_plan(secs(Instant::now()), id, out),
+            _ = tokio::time::sleep_until(deadline) => core.handle_timeout(secs(Instant::now())),
+        }
+    }
+    serial_handle.abort();
+    drop(state_tx);
+    let last = writer.await.unwrap_or(None);
+    Ok(last)
+}
+
+async fn recv_mav(mav: &mut Mav, buf: &mut [u8]) -> io::Result<Option<usize>> {
+    match mav {
+        Mav::Udp { sock, peer, fixed } => {
+            let (n, from) = sock.recv_from(buf).await?;
+            if !*fixed {
+                // udpin: reply to the last sender.
+                *peer = Some(from);
+            }
+            Ok(Some(n))
+        }
+        Mav::Stream { rx, .. } => match rx.recv().await {
+            Some(b) => {
+                let n = b.len().min(buf.len());
+                buf[..n].copy_from_slice(&b[..n]);
+                Ok(Some(n))
+            }
+            None => Err(io::Error::new(
+                io::ErrorKind::UnexpectedEof,
+                "mavlink stream closed",
+            )),
+        },
+    }
+}

@@ -1,0 +1,172 @@
+//! `ganpd run`: load and check everything, then hand the core to the drivers.
+//!
+//! Start-up order: configuration (exit 78 on any error, naming key and layer), logging, the
+//! mission scenario (exit 78, naming file and key), the persisted state (a corrupt file is
+//! copied aside and start-up refused with exit 65 unless `--fresh`), then the endpoints.
+
+use super::core::Core;
+use super::link::Address;
+use super::run::{self, DriverSettings, Sinks};
+use super::state::{self, Loaded};
+use crate::config::{self, DaemonConfig, EX_CONFIG, EndChoice, LogFormat};
+use crate::scenario::Scenario;
+use std::path::{Path, PathBuf};
+
+/// `sysexits.h` EX_DATAERR: the state file is corrupt.
+pub const EX_DATAERR: u8 = 65;
+/// `sysexits.h` EX_IOERR: an endpoint could not be opened or written.
+pub const EX_IOERR: u8 = 74;
+
+/// Why the service stopped.
+#[derive(Debug)]
+pub struct Stop {
+    /// Process exit code.
+    pub code: u8,
+    /// What to tell the operator.
+    pub message: String,
+}
+
+fn stop(code: u8, message: impl Into<String>) -> Stop {
+    Stop {
+        code,
+        message: message.into(),
+    }
+}
+
+/// Install the tracing subscriber the configuration asks for.
+pub fn init_logging(format: LogFormat, level: &str) {
+    use tracing_subscriber::EnvFilter;
+    let filter = EnvFilter::try_from_default_env().unwrap_or_else(|_| EnvFilter::new(level));
+    // Under systemd stdout/stderr go to the journal, which stamps its own time.
+    let format = if format == LogFormat::Pretty && std::env::var_os("JOURNAL_STREAM").is_some() {
+        LogFormat::Journald
+    } else {
+        format
+    };
+    let b = tracing_subscriber::fmt()
+        .with_env_filter(filter)
+        .with_writer(std::io::stderr);
+    let _ = match format {
+        LogFormat::Pretty => b.try_init(),
+        LogFormat::Json => b.json().flatten_event(true).try_init(),
+        LogFormat::Journald => b.without_time().with_ansi(false).try_init(),
+    };
+}
+
+/// The waypoints of a `continue` path file: `waypoints = [[x, y], ...]` (map frame, metres).
+pub fn load_next_path(path: &Path) -> Result<Vec<[f64; 2]>, String> {
+    #[derive(serde::Deserialize)]
+    #[serde(deny_unknown_fields)]
+    struct NextPath {
+        waypoints: Vec<[f64; 2]>,
+    }
+    let name = path.display();
+    let text = std::fs::read_to_string(path).map_err(|e| format!("{name}: {e}"))?;
+    let p: NextPath = toml::from_str(&text).map_err(|e| format!("{name}: {e}"))?;
+    if p.waypoints.is_empty() || p.waypoints.iter().flatten().any(|v| !v.is_finite()) {
+        return Err(format!(
+            "{name}: key `waypoints`: needs at least one finite point"
+        ));
+    }
+    Ok(p.waypoints)
+}
+
+/// What start-up loaded: the configuration, the mission scenario and the `continue` path.
+pub type Prepared = (DaemonConfig, Scenario, Option<Vec<[f64; 2]>>);
+
+/// Load the configuration and everything it names; errors carry their exit code.
+pub fn prepare(config_file: Option<&Path>) -> Result<Prepared, Stop> {
+    let cfg = config::load(&config::Sources::standard(config_file))
+        .map_err(|e| stop(EX_CONFIG, e.to_string()))?;
+    let scenario = Scenario::load(&cfg.mission.scenario)
+        .map_err(|e| stop(EX_CONFIG, format!("mission.scenario: {e}")))?;
+    let next = match (&cfg.mission.end_action, &cfg.mission.next_path) {
+        (EndChoice::Continue, Some(p)) => Some(
+            load_next_path(p).map_err(|e| stop(EX_CONFIG, format!("mission.next_path: {e}")))?,
+        ),
+        _ => None,
+    };
+    Ok((cfg, scenario, next))
+}
+
+/// Run the service until SIGINT/SIGTERM.
+pub fn main(config_file: Option<PathBuf>, fresh: bool) -> Result<(), Stop> {
+    let (cfg, scenario, next) = prepare(config_file.as_deref())?;
+    init_logging(cfg.log.format, &cfg.log.level);
+    tracing::info!(
+        scenario = %scenario.name,
+        seed = cfg.mission.seed,
+        autopilot = ?cfg.mavlink.autopilot,
+        mavlink = %cfg.mavlink.address,
+        serial = %cfg.serial.port,
+        interface = ?cfg.serial.interface,
+        "ganpd run starting"
+    );
+    let state_file = state::state_path(&cfg.state.dir);
+    let restored = match state::load(&state_file) {
+        Ok(Loaded::Fresh) => None,
+        Ok(Loaded::State(s)) => {
+            tracing::info!(
+                dropped = s.dropped.len(),
+                last_reached = s.progress.last_reached,
+                "resuming from {}",
+                state_file.display()
+            );
+            Some(*s)
+        }
+        Ok(Loaded::Corrupt { reason, kept_as }) => {
+            let msg = format!(
+                "{} is corrupt ({reason}); a copy is kept at {}. It may list anchors already in \
+                 the field: repair it, or start afresh with `ganpd run --fresh`",
+                state_file.display(),
+                kept_as.display()
+            );
+            if !fresh {
+                return Err(stop(EX_DATAERR, msg));
+            }
+            tracing::error!("{msg}; --fresh given: starting a new mission");
+            None
+        }
+        Err(e) => return Err(stop(EX_IOERR, format!("{}: {e}", state_file.display()))),
+    };
+    let core = Core::new(cfg.clone(), &scenario, next, restored.as_ref())
+        .map_err(|e| stop(EX_DATAERR, format!("{}: {e}", state_file.display())))?;
+    let mavlink = Address::parse(&cfg.mavlink.address)
+        .map_err(|e| stop(EX_CONFIG, format!("key `mavlink.address`: {e}")))?;
+    let unix = std::time::SystemTime::now()
+        .duration_since(std::time::UNIX_EPOCH)
+        .map(|d| d.as_secs())
+        .unwrap_or(0);
+    let sinks = Sinks {
+        state_file,
+        flight_log: Some(cfg.log.dir.join(format!("flight-{unix}.jsonl"))),
+        notify_systemd: std::env::var_os("NOTIFY_SOCKET").is_some(),
+    };
+    let drivers = DriverSettings {
+        mavlink,
+        reconnect_initial_s: cfg.serial.reconnect_initial_s,
+        reconnect_max_s: cfg.serial.reconnect_max_s,
+    };
+    let serial = run::serial_port_opener(cfg.serial.port.clone(), cfg.serial.baud);
+    let rt = tokio::runtime::Builder::new_current_thread()
+        .enable_all()
+        .build()
+        .map_err(|e| stop(EX_IOERR, format!("tokio runtime: {e}")))?;
+    let result = rt.block_on(async move {
+        let shutdown = async {
+            let mut term =
+                tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate())
+                    .expect("SIGTERM handler");
+            tokio::select! {
+                _ = tokio::signal::ctrl_c() => {}
+                _ = term.recv() => {}
+            }
+            tracing::info!("shutting down");
+        };
+        run::run(core, serial, drivers, sinks, shutdown).await
+    });
+    match result {
+        Ok(_) => Ok(()),
+        Err(e) => Err(stop(EX_IOERR, e.to_string())),
+    }
+}

@@ -1,0 +1,263 @@
+//! The persisted state: every dropped anchor and the mission progress, written atomically
+//! (temporary file, fsync, rename, fsync of the directory) on every change, reloaded on start.
+//!
+//! A state file that does not parse is never overwritten silently: it is copied aside
+//! (`state.json.corrupt-<unix seconds>`) and reported, and the daemon refuses to start a new
+//! mission over it unless told to (`--fresh`), since it may list anchors already in the field.
+//! (Copied, not moved: a service manager restarting the daemon must meet the same refusal.)
+
+use crate::anchors::{AnchorMap, Dropped, OffsetStatus};
+use crate::geometry::Vec2;
+use crate::mission::Progress;
+use nalgebra::Matrix2;
+use serde::{Deserialize, Serialize};
+use std::io::Write;
+use std::path::{Path, PathBuf};
+
+/// Format version of the state file.
+pub const STATE_VERSION: u32 = 1;
+
+/// One dropped anchor as persisted.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct DroppedRecord {
+    /// Short address, 4 hex digits.
+    pub id: String,
+    /// Mission time of the drop, seconds.
+    pub t: f64,
+    /// The drone's estimate at the drop, map frame, metres.
+    pub estimate: [f64; 2],
+    /// Its covariance (row-major 2x2), m^2.
+    pub covariance: [f64; 4],
+    /// The position in use (corrected once the offset is estimated), map frame, metres.
+    pub position: [f64; 2],
+    /// Height above the anchors' plane, metres.
+    pub z: f64,
+    /// Offset estimation status.
+    pub offset: OffsetStatus,
+}
+
+/// An anchor added after landing (the drone's own DWM1001 switched to anchor mode).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct SurveyedRecord {
+    /// Short address.
+    pub id: String,
+    /// Position, map frame, metres.
+    pub position: [f64; 2],
+    /// Height above the plane, metres.
+    pub z: f64,
+}
+
+/// The whole persisted state.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Snapshot {
+    /// [`STATE_VERSION`].
+    pub version: u32,
+    /// Name of the scenario the mission came from (a different one is refused).
+    pub scenario: String,
+    /// Mission progress.
+    pub progress: Progress,
+    /// Every dropped anchor, in drop order.
+    pub dropped: Vec<DroppedRecord>,
+    /// Anchors added to the map after the survey (the landed drone).
+    #[serde(default)]
+    pub added: Vec<SurveyedRecord>,
+    /// Anchors lost at a failed drop (not in the map; kept for the record).
+    #[serde(default)]
+    pub lost: Vec<String>,
+}
+
+impl Snapshot {
+    /// The snapshot of a map and mission progress.
+    pub fn of(
+        scenario: &str,
+        map: &AnchorMap,
+        progress: Progress,
+        lost: &[u16],
+        added_ids: &[u16],
+    ) -> Self {
+        let mut dropped = Vec::new();
+        let mut added = Vec::new();
+        for a in map.anchors() {
+            if let Some(d) = &a.dropped {
+                let c = d.covariance;
+                dropped.push(DroppedRecord {
+                    id: crate::anchors::fmt_id(a.id),
+                    t: d.t,
+                    estimate: [d.estimate.x, d.estimate.y],
+                    covariance: [c[(0, 0)], c[(0, 1)], c[(1, 0)], c[(1, 1)]],
+                    position: [a.position.x, a.position.y],
+                    z: a.z,
+                    offset: d.status.clone(),
+                });
+            } else if added_ids.contains(&a.id) {
+                added.push(SurveyedRecord {
+                    id: crate::anchors::fmt_id(a.id),
+                    position: [a.position.x, a.position.y],
+                    z: a.z,
+                });
+            }
+        }
+        Self {
+            version: STATE_VERSION,
+            scenario: scenario.to_string(),
+            progress,
+            dropped,
+            added,
+            lost: lost.iter().map(|&i| crate::anchors::fmt_id(i)).collect(),
+        }
+    }
+
+    /// Put the persisted anchors into `map` (which holds the surveyed ones).
+    pub fn restore_into(&self, map: &mut AnchorMap) -> Result<(), String> {
+        for r in &self.dropped {
+            let id = crate::anchors::parse_id(&r.id).ok_or_else(|| {
+                format!("dropped anchor `{}`: not a 4-hex-digit short address", r.id)
+            })?;
+            let c = Matrix2::new(
+                r.covariance[0],
+                r.covariance[1],
+                r.covariance[2],
+                r.covariance[3],
+            );
+            let d = Dropped::restored(
+                r.t,
+                Vec2::new(r.estimate[0], r.estimate[1]),
+                c,
+                r.offset.clone(),
+            );
+            map.restore_dropped(id, d, Vec2::new(r.position[0], r.position[1]), r.z);
+        }
+        for r in &self.added {
+            let id = crate::anchors::parse_id(&r.id).ok_or_else(|| {
+                format!("added anchor `{}`: not a 4-hex-digit short address", r.id)
+            })?;
+            map.add_surveyed(id, Vec2::new(r.position[0], r.position[1]), r.z);
+        }
+        Ok(())
+    }
+}
+
+/// The state file in `dir`.
+pub fn state_path(dir: &Path) -> PathBuf {
+    dir.join("state.json")
+}
+
+/// Write `snap` to `path` atomically: a crash leaves either the old or the new file.
+pub fn write_atomic(path: &Path, snap: &Snapshot) -> std::io::Result<()> {
+    let dir = path.parent().unwrap_or(Path::new("."));
+    std::fs::create_dir_all(dir)?;
+    let tmp = path.with_extension("json.tmp");
+    let text = serde_json::to_vec_pretty(snap).map_err(std::io::Error::other)?;
+    {
+        let mut f = std::fs::File::create(&tmp)?;
+        f.write_all(&text)?;
+        f.sync_all()?;
+    }
+    std::fs::rename(&tmp, path)?;
+    // The rename is durable only once the directory entry is.
+    if let Ok(d) = std::fs::File::open(dir) {
+        let _ = d.sync_all();
+    }
+    Ok(())
+}
+
+/// What loading found.
+#[derive(Debug)]
+pub enum Loaded {
+    /// No state file: a fresh mission.
+    Fresh,
+    /// A valid state.
+    State(Box<Snapshot>),
+    /// The file did not parse; a copy was kept at `kept_as`.
+    Corrupt { reason: String, kept_as: PathBuf },
+}
+
+/// Load the state file at `path`, copying a corrupt one aside.
+pub fn load(path: &Path) -> std::io::Result<Loaded> {
+    let bytes = match std::fs::read(path) {
+        Ok(b) => b,
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound => return Ok(Loaded::Fresh),
+        Err(e) => return Err(e),
+    };
+    let parsed: Result<Snapshot, String> = serde_json::from_slice::<Snapshot>(&bytes)
+        .map_err(|e| e.to_string())
+        .and_then(|s| {
+            if s.version == STATE_VERSION {
+                Ok(s)
+            } else {
+                Err(format!(
+                    "state version {} (expected {STATE_VERSION})",
+                    s.version
+                ))
+            }
+        });
+    match parsed {
+        Ok(s) => Ok(Loaded::State(Box::new(s))),
+        Err(reason) => {
+            let secs = std::time::SystemTime::now()
+                .duration_since(std::time::UNIX_EPOCH)
+                .map(|d| d.as_secs())
+                .unwrap_or(0);
+            let kept_as = path.with_extension(format!("json.corrupt-{secs}"));
+            std::fs::copy(path, &kept_as)?;
+            Ok(Loaded::Corrupt { reason, kept_as })
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::mission::State;
+
+    fn progress() -> Progress {
+        Progress {
+            path: vec![[0.0, 0.0], [1.0, 0.0]],
+            last_reached: 1,
+            spares: vec![0x2001],
+            state: State::Mission,
+            continued: false,
+            failure: None,
+        }
+    }
+
+    #[test]
+    fn round_trip_keeps_every_dropped_anchor() {
+        let mut map = AnchorMap::surveyed([(1, Vec2::new(0.0, 0.0), 0.0)]);
+        map.add_dropped(
+            0x2000,
+            12.5,
+            Vec2::new(3.0, 4.0),
+            Matrix2::identity() * 0.01,
+            0.0,
+        );
+        let snap = Snapshot::of("s", &map, progress(), &[0x2002], &[]);
+        let dir = std::env::temp_dir().join(format!("ganpd-state-{}", std::process::id()));
+        let path = state_path(&dir);
+        write_atomic(&path, &snap).unwrap();
+        let Loaded::State(back) = load(&path).unwrap() else {
+            panic!("not loaded")
+        };
+        assert_eq!(*back, snap);
+        let mut m2 = AnchorMap::surveyed([(1, Vec2::new(0.0, 0.0), 0.0)]);
+        back.restore_into(&mut m2).unwrap();
+        assert_eq!(m2.len(), 2);
+        assert_eq!(m2.anchors()[1].id, 0x2000);
+        assert_eq!(m2.anchors()[1].position, Vec2::new(3.0, 4.0));
+        std::fs::remove_dir_all(&dir).unwrap();
+    }
+
+    #[test]
+    fn corrupt_file_is_kept_aside() {
+        let dir = std::env::temp_dir().join(format!("ganpd-corrupt-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let path = state_path(&dir);
+        std::fs::write(&path, b"{\"version\": 1, \"scen").unwrap();
+        let Loaded::Corrupt { kept_as, reason } = load(&path).unwrap() else {
+            panic!("not reported corrupt")
+        };
+        assert_eq!(std::fs::read(&kept_as).unwrap(), b"{\"version\": 1, \"scen");
+        assert!(reason.contains("EOF"), "{reason}");
+        std::fs::remove_dir_all(&dir).unwrap();
+    }
+}

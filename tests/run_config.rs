@@ -1,0 +1,165 @@
+//! `ganpd run` refuses bad configuration with exit code 78 and a message naming the key and
+//! the layer (file or environment variable) it came from; a corrupt state file stops it with
+//! 65 and is kept.
+
+use std::path::{Path, PathBuf};
+use std::process::Command;
+
+fn dir(tag: &str) -> PathBuf {
+    let d = std::env::temp_dir().join(format!("ganpd-runcfg-{}-{tag}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&d);
+    std::fs::create_dir_all(&d).unwrap();
+    d
+}
+
+fn scenario_path() -> String {
+    format!(
+        "{}/sitl/scenarios/corridor-60m.toml",
+        env!("CARGO_MANIFEST_DIR")
+    )
+}
+
+/// Run `ganpd run --config <file>` in `d` with extra environment; (exit code, stderr).
+fn run(d: &Path, toml: &str, env: &[(&str, &str)]) -> (i32, String) {
+    let cfg = d.join("ganpd.toml");
+    std::fs::write(&cfg, toml).unwrap();
+    let mut c = Command::new(env!("CARGO_BIN_EXE_ganpd"));
+    c.args(["run", "--config"]).arg(&cfg).current_dir(d);
+    // Only this test's GANPD_* variables.
+    for (k, _) in std::env::vars().filter(|(k, _)| k.starts_with("GANPD_")) {
+        c.env_remove(k);
+    }
+    for (k, v) in env {
+        c.env(k, v);
+    }
+    let out = c.output().unwrap();
+    (
+        out.status.code().unwrap_or(-1),
+        String::from_utf8_lossy(&out.stderr).into_owned(),
+    )
+}
+
+fn base(d: &Path) -> String {
+    format!(
+        "[mission]\nscenario = \"{}\"\n[state]\ndir = \"{}\"\n[log]\ndir = \"{}\"\n",
+        scenario_path(),
+        d.join("state").display(),
+        d.join("log").display()
+    )
+}
+
+/// A config text, extra environment, and what the error must mention.
+type Case = (String, Vec<(&'static str, &'static str)>, Vec<String>);
+
+#[test]
+fn each_kind_of_bad_value_is_named_with_exit_78() {
+    let d = dir("bad");
+    let cfg_name = d.join("ganpd.toml").display().to_string();
+    let cases: Vec<Case> = vec![
+        // Unknown key in the file.
+        (
+            format!("{}[mavlink]\nsetpoint_hz = 20\n", base(&d)),
+            vec![],
+            vec![cfg_name.clone(), "setpoint_hz".into()],
+        ),
+        // Wrong type.
+        (
+            format!("{}[mavlink]\nsetpoint_rate_hz = \"fast\"\n", base(&d)),
+            vec![],
+            vec![cfg_name.clone(), "setpoint_rate_hz".into()],
+        ),
+        // Out of range.
+        (
+            format!("{}[mavlink]\nsetpoint_rate_hz = 500.0\n", base(&d)),
+            vec![],
+            vec!["mavlink.setpoint_rate_hz".into(), "500".into()],
+        ),
+        // Bad enum value.
+        (
+            format!("{}[mavlink]\nautopilot = \"inav\"\n", base(&d)),
+            vec![],
+            vec![cfg_name.clone(), "inav".into()],
+        ),
+        // Environment variable of the wrong type, blamed on the environment.
+        (
+            base(&d),
+            vec![("GANPD_MAVLINK__SYSTEM_ID", "one")],
+            vec!["environment".into(), "system_id".into()],
+        ),
+        // A bad address.
+        (
+            format!("{}[mavlink]\naddress = \"udp:1.2.3.4\"\n", base(&d)),
+            vec![],
+            vec!["mavlink.address".into()],
+        ),
+        // The mission scenario has fewer than 4 anchors.
+        (
+            "SCENARIO3".into(),
+            vec![],
+            vec!["anchor".into(), "mission.scenario".into()],
+        ),
+        // Missing file.
+        (
+            format!("[mission]\nscenario = \"{}/nope.toml\"\n", d.display()),
+            vec![],
+            vec!["nope.toml".into()],
+        ),
+    ];
+    for (toml, env, needles) in cases {
+        let toml = if toml == "SCENARIO3" {
+            let s = d.join("three.toml");
+            let text = std::fs::read_to_string(scenario_path()).unwrap();
+            // Drop the last surveyed anchor.
+            let cut = text.rfind("[[anchor]]").unwrap();
+            let rest = &text[cut..];
+            let end = rest.find("\n\n").map_or(text.len(), |k| cut + k);
+            std::fs::write(&s, format!("{}{}", &text[..cut], &text[end..])).unwrap();
+            base(&d).replace(&scenario_path(), &s.display().to_string())
+        } else {
+            toml
+        };
+        let (code, err) = run(&d, &toml, &env);
+        assert_eq!(code, 78, "{toml}\n{err}");
+        for n in needles {
+            assert!(err.contains(&n), "`{n}` not in: {err}");
+        }
+    }
+    // Environment overrides really reach the config (the prefix separator is `_`): a valid
+    // value passes the config stage and fails later only on the serial-free run... so check
+    // through a range error that only the env layer can cause.
+    let (code, err) = run(
+        &d,
+        &base(&d),
+        &[("GANPD_MAVLINK__SETPOINT_RATE_HZ", "1000")],
+    );
+    assert_eq!(code, 78);
+    assert!(err.contains("mavlink.setpoint_rate_hz"), "{err}");
+    std::fs::remove_dir_all(&d).unwrap();
+}
+
+#[test]
+fn a_corrupt_state_file_is_kept_and_start_up_refused() {
+    let d = dir("corrupt");
+    std::fs::create_dir_all(d.join("state")).unwrap();
+    std::fs::write(d.join("state/state.json"), b"{\"version\": 1, \"drop").unwrap();
+    let (code, err) = run(&d, &base(&d), &[]);
+    assert_eq!(code, 65, "{err}");
+    assert!(err.contains("corrupt") && err.contains("--fresh"), "{err}");
+    // The original is still there, and a copy beside it.
+    assert_eq!(
+        std::fs::read(d.join("state/state.json")).unwrap(),
+        b"{\"version\": 1, \"drop"
+    );
+    let copies = std::fs::read_dir(d.join("state"))
+        .unwrap()
+        .filter(|e| {
+            e.as_ref()
+                .unwrap()
+                .file_name()
+                .to_string_lossy()
+                .contains("corrupt-")
+        })
+        .count();
+    assert_eq!(copies, 1);
+    std::fs::remove_dir_all(&d).unwrap();
+}
