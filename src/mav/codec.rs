@@ -171,17 +171,35 @@ impl Decoder {
                 let b = &self.buf;
                 (b[2], b[3], b[4], u32::from(b[5]))
             };
+            // A stray magic byte with a random length must not swallow real frames: whatever
+            // it claims, it is not a frame if a CRC-valid frame of ours starts inside it.
+            let mut inner = false;
+            for k in 1..need {
+                match known_frame_at(&self.buf[k..]) {
+                    Check::Valid => {
+                        inner = true;
+                        break;
+                    }
+                    // A frame may start inside and end in bytes not yet here: wait for them.
+                    Check::Incomplete if !end_of_input => return None,
+                    _ => {}
+                }
+            }
+            if MavMessage::default_message_from_id(msgid).is_none() {
+                // No CRC_EXTRA to check an unknown message against: skip it whole, unless it
+                // would hide a real frame.
+                if inner {
+                    self.garbage(1);
+                    continue;
+                }
+                self.drop_bytes(need);
+                return Some(Decoded::Error(DecodeError::Unknown { offset, msgid }));
+            }
             let crc_at = header_len + len;
             let crc = u16::from_le_bytes([self.buf[crc_at], self.buf[crc_at + 1]]);
-            let extra = MavMessage::extra_crc(msgid);
-            let computed = mavlink::calculate_crc(&self.buf[1..crc_at], extra);
-            if computed != crc {
-                // Unknown messages have no CRC_EXTRA to check against: skip them whole when
-                // their id is not in the dialect.
-                if MavMessage::default_message_from_id(msgid).is_none() {
-                    self.drop_bytes(need);
-                    return Some(Decoded::Error(DecodeError::Unknown { offset, msgid }));
-                }
+            let computed =
+                mavlink::calculate_crc(&self.buf[1..crc_at], MavMessage::extra_crc(msgid));
+            if computed != crc || inner {
                 self.garbage(1);
                 return Some(Decoded::Error(DecodeError::BadCrc { offset, msgid }));
             }
@@ -220,12 +238,60 @@ impl Decoder {
             return None;
         }
         let have = self.buf.len();
-        self.drop_bytes(have);
+        // Drop up to the next possible start, not the whole rest: the "frame" may be a stray
+        // magic byte with real frames after it in the same datagram.
+        let skip = self.buf[1..]
+            .iter()
+            .position(|&b| b == STX_V2 || b == STX_V1)
+            .map_or(have, |k| k + 1);
+        self.drop_bytes(skip);
         Some(Decoded::Error(DecodeError::Truncated {
             offset,
             have,
             need,
         }))
+    }
+}
+
+#[derive(PartialEq)]
+enum Check {
+    Valid,
+    Invalid,
+    Incomplete,
+}
+
+/// Does `b` start with a complete MAVLink frame of a known message whose CRC checks?
+fn known_frame_at(b: &[u8]) -> Check {
+    let v2 = match b.first() {
+        Some(&STX_V2) => true,
+        Some(&STX_V1) => false,
+        _ => return Check::Invalid,
+    };
+    let header_len = if v2 { 10 } else { 6 };
+    if b.len() < header_len {
+        return Check::Incomplete;
+    }
+    let len = b[1] as usize;
+    if v2 && b[2] & !IFLAG_SIGNED != 0 {
+        return Check::Invalid;
+    }
+    let msgid = if v2 {
+        u32::from_le_bytes([b[7], b[8], b[9], 0])
+    } else {
+        u32::from(b[5])
+    };
+    if MavMessage::default_message_from_id(msgid).is_none() {
+        return Check::Invalid;
+    }
+    let crc_at = header_len + len;
+    if b.len() < crc_at + 2 {
+        return Check::Incomplete;
+    }
+    let crc = u16::from_le_bytes([b[crc_at], b[crc_at + 1]]);
+    if mavlink::calculate_crc(&b[1..crc_at], MavMessage::extra_crc(msgid)) == crc {
+        Check::Valid
+    } else {
+        Check::Invalid
     }
 }
 
