@@ -179,6 +179,10 @@ pub struct MavlinkSection {
     pub command_timeout_s: f64,
     /// File holding the 32-byte MAVLink 2 signing key (hex or raw); unsigned when absent.
     pub signing_key_file: Option<PathBuf>,
+    /// MAVLink 2 signing link id of our frames.
+    pub signing_link_id: u8,
+    /// With signing on, act on unsigned frames too (e.g. a radio link that cannot sign).
+    pub accept_unsigned: bool,
     /// `auto`: request OFFBOARD/GUIDED, arm and take off; `operator`: stream setpoints and
     /// wait for the operator to switch the mode and arm.
     pub start: StartMode,

@@ -7,39 +7,13 @@ use ganpd::daemon::core::{Core, Output, Record};
 use ganpd::dwm::shell::encode_lec;
 use ganpd::dwm::{AnchorRange, LocationFrame};
 use ganpd::mav::codec::{Decoded, Decoder, encode};
+use ganpd::mav::signing::Signing;
 use ganpd::planner;
 use ganpd::scenario::Scenario;
 use mavlink::dialects::common::*;
 
-const SCENARIO: &str = r#"
-name = "core-corridor"
-pdop_max = 1.5
-range_max_m = 60.0
-altitude_m = 1.5
-spare_anchors = 4
-spare_ids = ["2001", "2002", "2003", "2004"]
-path_spacing_m = 0.5
-
-[[anchor]]
-id = "1001"
-x = 0.0
-y = 0.0
-[[anchor]]
-id = "1002"
-x = 5.0
-y = 0.0
-[[anchor]]
-id = "1003"
-x = 5.0
-y = 5.0
-[[anchor]]
-id = "1004"
-x = 0.0
-y = 5.0
-
-[path]
-waypoints = [[2.5, 2.5], [40.0, 2.5]]
-"#;
+mod common;
+use common::peer::SCENARIO;
 
 struct Rig {
     core: Core,
@@ -64,6 +38,8 @@ struct Rig {
     next_line: f64,
     next_hb: f64,
     seq: u8,
+    /// The autopilot's own signing, when the link is signed.
+    signer: Option<Signing>,
 }
 
 fn config() -> DaemonConfig {
@@ -104,12 +80,16 @@ impl Rig {
             next_line: 0.0,
             next_hb: 0.0,
             seq: 0,
+            signer: None,
         }
     }
 
     fn send_to_core(&mut self, m: &MavMessage) {
-        let b = encode(1, 1, self.seq, m);
+        let mut b = encode(1, 1, self.seq, m);
         self.seq = self.seq.wrapping_add(1);
+        if let Some(s) = self.signer.as_mut() {
+            s.sign(&mut b, (self.t * 1e5) as u64 + 1_000_000);
+        }
         self.core.handle_datagram(self.t, &b);
     }
 
@@ -480,4 +460,58 @@ fn landing_at_the_end_turns_the_onboard_dwm1001_into_an_anchor() {
         r.core.mission().map().index_of(0x0C2A).is_some(),
         "the drone joins the map"
     );
+}
+
+#[test]
+fn signed_link_refuses_unsigned_frames_and_signs_its_own() {
+    let key = [0x5au8; 32];
+    let mut r = Rig::new(config(), SCENARIO);
+    r.core
+        .enable_signing(Signing::new(key, 1, 1_000, false), 1_000);
+    // An unsigned autopilot is not latched onto.
+    r.run(3.0);
+    assert!(r.core.link().target().is_none());
+    assert!(
+        r.records.iter().any(
+            |x| matches!(x, Record::MavlinkInput { what, .. } if what.starts_with("Unsigned"))
+        )
+    );
+    // Signed with the right key: latched, and it flies.
+    r.signer = Some(Signing::new(key, 0, 0, false));
+    r.flying();
+    // Everything the core sent is signed with the key, timestamps increasing.
+    let mut check = Signing::new(key, 9, 0, false);
+    let mut n = 0;
+    let mut frames = Vec::new();
+    // The raw frames the core sends over one more second.
+    let mut dec = Decoder::new();
+    for _ in 0..100 {
+        r.t += 0.01;
+        r.core.handle_timeout(r.t);
+        while let Some(o) = r.core.poll_output() {
+            if let Output::Mavlink(b) = o {
+                dec.push(&b);
+                while let Some(Decoded::Frame(f)) = dec.next(true) {
+                    frames.push(*f);
+                }
+            }
+        }
+    }
+    for f in &frames {
+        assert!(f.signed, "unsigned frame sent");
+        assert_eq!(
+            check.check(&f.raw, true),
+            Ok(()),
+            "bad signature or replayed timestamp"
+        );
+        n += 1;
+    }
+    assert!(n >= 20, "{n} frames");
+    // A wrong key is refused.
+    r.signer = Some(Signing::new([1u8; 32], 0, 0, false));
+    let before = r.records.len();
+    r.run(1.5);
+    assert!(r.records[before..].iter().any(
+        |x| matches!(x, Record::MavlinkInput { what, .. } if what.starts_with("BadSignature"))
+    ));
 }

@@ -35,6 +35,12 @@ use serde::Serialize;
 use std::collections::VecDeque;
 
 use super::state::Snapshot;
+use crate::mav::signing::Signing;
+use mavlink::Message;
+
+/// The persisted signing timestamp runs 20 s (in 10 us units) ahead of the one in use, and is
+/// moved every 10 s: a restart never reuses a timestamp.
+const SIGNING_PERSIST_MARGIN: u64 = 20 * 100_000;
 
 /// A record for the flight log (JSON lines) and the console.
 #[derive(Debug, Clone, PartialEq, Serialize)]
@@ -167,6 +173,11 @@ pub struct Core {
     battery_low: bool,
     became_anchor: bool,
     status_id: u16,
+    now: f64,
+    /// MAVLink 2 signing and the signing timestamp at core time 0.
+    signing: Option<(Signing, u64)>,
+    signing_persisted: Option<u64>,
+    next_signing_persist: f64,
     vision_resets: u8,
     height_default_warned: bool,
 }
@@ -314,6 +325,10 @@ impl Core {
             battery_low: false,
             became_anchor: false,
             status_id: 0,
+            now: 0.0,
+            signing: None,
+            signing_persisted: None,
+            next_signing_persist: 0.0,
             vision_resets: 0,
             height_default_warned: false,
             cfg,
@@ -324,6 +339,14 @@ impl Core {
         }
         core.persist_if_changed();
         Ok(core)
+    }
+
+    /// Sign every frame sent and check every frame received; `base` is the signing timestamp
+    /// at core time 0 (from the wall clock, never below the persisted one).
+    pub fn enable_signing(&mut self, signing: Signing, base: u64) {
+        self.signing = Some((signing, base));
+        self.signing_persisted = self.signing_checkpoint();
+        self.persist_if_changed();
     }
 
     /// The mission state machine.
@@ -346,14 +369,25 @@ impl Core {
     }
 
     fn send(&mut self, msg: &MavMessage) {
-        let bytes = codec::encode(
+        let mut bytes = codec::encode(
             self.cfg.mavlink.system_id,
             self.cfg.mavlink.component_id,
             self.mav_seq,
             msg,
         );
         self.mav_seq = self.mav_seq.wrapping_add(1);
+        if let Some((s, base)) = self.signing.as_mut() {
+            let ts = *base + (self.now.max(0.0) * 1e5) as u64;
+            s.sign(&mut bytes, ts);
+        }
         self.out.push_back(Output::Mavlink(bytes));
+    }
+
+    /// Signing timestamp to persist: ahead of anything sent before the next persist.
+    fn signing_checkpoint(&self) -> Option<u64> {
+        self.signing
+            .as_ref()
+            .map(|(s, _)| s.timestamp() + SIGNING_PERSIST_MARGIN)
     }
 
     fn status(&mut self, severity: MavSeverity, text: &str) {
@@ -367,6 +401,7 @@ impl Core {
 
     /// The serial port opened at `now`.
     pub fn serial_connected(&mut self, now: f64) {
+        self.now = now;
         self.serial_up = true;
         let gap = self.serial_down_since.take().map(|t| now - t);
         self.record(Record::Serial {
@@ -398,6 +433,7 @@ impl Core {
 
     /// The serial port closed or failed at `now`.
     pub fn serial_disconnected(&mut self, now: f64) {
+        self.now = now;
         if self.serial_up {
             self.serial_up = false;
             self.serial_down_since = Some(now);
@@ -422,6 +458,7 @@ impl Core {
 
     /// Bytes read from the serial port at `now`.
     pub fn handle_serial(&mut self, now: f64, data: &[u8]) {
+        self.now = now;
         let mut frames = Vec::new();
         let mut notes = Vec::new();
         match &mut self.uwb {
@@ -656,10 +693,25 @@ impl Core {
 
     /// A datagram (or stream chunk) from the autopilot link at `now`.
     pub fn handle_datagram(&mut self, now: f64, data: &[u8]) {
+        self.now = now;
         self.mav_in.push(data);
         while let Some(d) = self.mav_in.next(true) {
             match d {
-                Decoded::Frame(f) => self.link.handle_frame(now, &f.header, &f.msg),
+                Decoded::Frame(f) => {
+                    if let Some((s, _)) = self.signing.as_mut() {
+                        if let Err(why) = s.check(&f.raw, f.signed) {
+                            let what = format!(
+                                "{why:?} frame refused: message {} from {}/{}",
+                                f.msg.message_id(),
+                                f.header.system_id,
+                                f.header.component_id
+                            );
+                            self.record(Record::MavlinkInput { t: now, what });
+                            continue;
+                        }
+                    }
+                    self.link.handle_frame(now, &f.header, &f.msg)
+                }
                 Decoded::Error(e) => self.record(Record::MavlinkInput {
                     t: now,
                     what: e.to_string(),
@@ -743,6 +795,7 @@ impl Core {
 
     /// A planning result for request `id`.
     pub fn handle_plan(&mut self, now: f64, id: u64, outcome: PlanOutcome) {
+        self.now = now;
         let Some((pid, asked)) = self.pending_plan else {
             return;
         };
@@ -1026,6 +1079,7 @@ impl Core {
 
     /// Advance every timer to `now`.
     pub fn handle_timeout(&mut self, now: f64) {
+        self.now = now;
         // Serial session.
         let mut frames = Vec::new();
         let mut notes = Vec::new();
@@ -1161,6 +1215,11 @@ impl Core {
     }
 
     fn heartbeat_and_telemetry(&mut self, now: f64) {
+        // Every 10 s, move the persisted signing timestamp ahead of what will be sent.
+        if self.signing.is_some() && now >= self.next_signing_persist {
+            self.next_signing_persist = now + 10.0;
+            self.signing_persisted = self.signing_checkpoint();
+        }
         let state = if self.failsafe.is_some() {
             MavState::MAV_STATE_CRITICAL
         } else if self.link.flying() {
@@ -1190,13 +1249,14 @@ impl Core {
     }
 
     fn persist_if_changed(&mut self) {
-        let snap = Snapshot::of(
+        let mut snap = Snapshot::of(
             &self.scenario_name,
             self.mission.map(),
             self.mission.progress(),
             &self.lost,
             &self.added,
         );
+        snap.signing_timestamp = self.signing_persisted;
         if self.last_snapshot.as_ref() != Some(&snap) {
             self.last_snapshot = Some(snap.clone());
             self.out.push_back(Output::Persist(Box::new(snap)));

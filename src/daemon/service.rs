@@ -9,6 +9,7 @@ use super::link::Address;
 use super::run::{self, DriverSettings, Sinks};
 use super::state::{self, Loaded};
 use crate::config::{self, DaemonConfig, EX_CONFIG, EndChoice, LogFormat};
+use crate::mav::signing;
 use crate::scenario::Scenario;
 use std::path::{Path, PathBuf};
 
@@ -129,8 +130,39 @@ pub fn main(config_file: Option<PathBuf>, fresh: bool) -> Result<(), Stop> {
         }
         Err(e) => return Err(stop(EX_IOERR, format!("{}: {e}", state_file.display()))),
     };
-    let core = Core::new(cfg.clone(), &scenario, next, restored.as_ref())
+    let mut core = Core::new(cfg.clone(), &scenario, next, restored.as_ref())
         .map_err(|e| stop(EX_DATAERR, format!("{}: {e}", state_file.display())))?;
+    if let Some(path) = &cfg.mavlink.signing_key_file {
+        let key = signing::key_from_file(path)
+            .map_err(|e| stop(EX_CONFIG, format!("key `mavlink.signing_key_file`: {e}")))?;
+        let now_us = std::time::SystemTime::now()
+            .duration_since(std::time::UNIX_EPOCH)
+            .map(|d| d.as_micros())
+            .unwrap_or(0);
+        // A companion without a real-time clock can boot in the past: never go below the
+        // persisted timestamp.
+        let base = signing::timestamp_from_unix_us(now_us).max(
+            restored
+                .as_ref()
+                .and_then(|s| s.signing_timestamp)
+                .unwrap_or(0),
+        );
+        tracing::info!(
+            link_id = cfg.mavlink.signing_link_id,
+            accept_unsigned = cfg.mavlink.accept_unsigned,
+            "MAVLink 2 signing on (key from {})",
+            path.display()
+        );
+        core.enable_signing(
+            signing::Signing::new(
+                key,
+                cfg.mavlink.signing_link_id,
+                base,
+                cfg.mavlink.accept_unsigned,
+            ),
+            base,
+        );
+    }
     let mavlink = Address::parse(&cfg.mavlink.address)
         .map_err(|e| stop(EX_CONFIG, format!("key `mavlink.address`: {e}")))?;
     let unix = std::time::SystemTime::now()

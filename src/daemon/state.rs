@@ -64,6 +64,9 @@ pub struct Snapshot {
     /// Anchors lost at a failed drop (not in the map; kept for the record).
     #[serde(default)]
     pub lost: Vec<String>,
+    /// MAVLink signing: a timestamp ahead of every one already sent.
+    #[serde(default)]
+    pub signing_timestamp: Option<u64>,
 }
 
 impl Snapshot {
@@ -104,6 +107,7 @@ impl Snapshot {
             dropped,
             added,
             lost: lost.iter().map(|&i| crate::anchors::fmt_id(i)).collect(),
+            signing_timestamp: None,
         }
     }
 
