@@ -200,6 +200,9 @@ pub struct FrameSection {
     pub origin_east_m: f64,
     /// Down of the anchors' plane in local NED, metres (0 when the EKF origin is on it).
     pub plane_down_m: f64,
+    /// ArduPilot: EKF origin sent with SET_GPS_GLOBAL_ORIGIN on latching (any fixed point;
+    /// the site's real coordinates make logs georeferenced). Degrees, degrees, metres AMSL.
+    pub ekf_origin: Option<[f64; 3]>,
 }
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]

@@ -278,6 +278,7 @@ impl Core {
                 auto_start: m.start == StartMode::Auto,
                 takeoff_height_m: cfg.mission.altitude_m,
                 drop: cfg.drop.clone(),
+                ekf_origin: cfg.frame.ekf_origin,
             },
             cfg.frame.plane_down_m,
         );

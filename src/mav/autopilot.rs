@@ -54,6 +54,9 @@ pub struct LinkSettings {
     pub takeoff_height_m: f64,
     /// Drop mechanism and its parameters.
     pub drop: DropSection,
+    /// ArduPilot: the EKF origin to set on latching (latitude, longitude degrees, altitude
+    /// metres AMSL).
+    pub ekf_origin: Option<[f64; 3]>,
 }
 
 /// Where the flight stands.
@@ -317,6 +320,20 @@ impl Autopilot {
                 system_id: sys,
                 component_id: h.component_id,
             });
+            if let (Flavour::Ardupilot, Some(o)) = (self.s.flavour, self.s.ekf_origin) {
+                // EKF3 on external navigation needs an origin before it can arm in GUIDED.
+                // The message is deprecated in favour of MAV_CMD_DO_SET_GLOBAL_ORIGIN (2025),
+                // which released ArduPilot versions do not all accept yet.
+                #[allow(deprecated)]
+                let m = MavMessage::SET_GPS_GLOBAL_ORIGIN(SET_GPS_GLOBAL_ORIGIN_DATA {
+                    latitude: (o[0] * 1e7).round() as i32,
+                    longitude: (o[1] * 1e7).round() as i32,
+                    altitude: (o[2] * 1e3).round() as i32,
+                    target_system: sys,
+                    time_usec: 0,
+                });
+                self.out.push_back(LinkOutput::Send(Box::new(m)));
+            }
             self.set_phase(Phase::Standby);
         }
         if self.target != Some((sys, h.component_id)) {
@@ -694,6 +711,7 @@ mod tests {
             offboard_lead_s: 1.0,
             auto_start,
             takeoff_height_m: 1.5,
+            ekf_origin: Some([46.07, 11.12, 200.0]),
             drop: DropSection {
                 mechanism: DropMechanism::Gripper,
                 gripper_instance: 1,
@@ -884,6 +902,12 @@ mod tests {
     fn ardupilot_takes_off_with_nav_takeoff_and_drops_are_acked() {
         let mut a = Autopilot::new(settings(Flavour::Ardupilot, true), 0.0);
         a.handle_frame(0.0, &hdr(1, 1), &hb(4, false));
+        // The EKF origin goes out on latching.
+        let (m, _) = drain(&mut a);
+        #[allow(deprecated)]
+        let origin_sent = matches!(&m[..], [MavMessage::SET_GPS_GLOBAL_ORIGIN(o)]
+            if o.latitude == 460_700_000 && o.longitude == 111_200_000 && o.altitude == 200_000);
+        assert!(origin_sent, "{m:?}");
         a.start(0.0);
         a.handle_timeout(1.0);
         let (m, _) = drain(&mut a);
