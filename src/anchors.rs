@@ -40,6 +40,10 @@ pub struct OffsetSettings {
     pub min_bearing_spread_deg: f64,
     /// Observations kept (oldest dropped first) while waiting for the geometry.
     pub max_observations: usize,
+    /// An estimate whose squared Mahalanobis distance from 0 under the drop covariance Xi
+    /// exceeds this is refused: the drop error is Xi-distributed, so a larger "offset" is the
+    /// estimator's own noise (chi-square, 2 degrees of freedom: 13.8 is the 99.9 % quantile).
+    pub max_mahalanobis2: f64,
 }
 
 impl Default for OffsetSettings {
@@ -52,6 +56,7 @@ impl Default for OffsetSettings {
             max_attempts: 5,
             min_bearing_spread_deg: 30.0,
             max_observations: 8,
+            max_mahalanobis2: 13.8,
         }
     }
 }
@@ -323,7 +328,18 @@ impl AnchorMap {
             return OffsetUpdate::Pending;
         }
         let result = estimate_offset_lm(d.estimate, &d.observations, &LmOptions::default());
+        let m2 = |delta: Vec2| {
+            d.covariance
+                .try_inverse()
+                .map_or(0.0, |inv| (delta.transpose() * inv * delta)[(0, 0)])
+        };
         let verdict = match result {
+            Ok(e) if e.converged() && m2(e.delta) > settings.max_mahalanobis2 => Err(format!(
+                "offset {:.2} m is implausible for the drop covariance (Mahalanobis^2 {:.1} > {:.1})",
+                e.delta.norm(),
+                m2(e.delta),
+                settings.max_mahalanobis2
+            )),
             Ok(e) if e.converged() && e.delta.norm() <= settings.max_offset_m => Ok(e),
             Ok(e) if !e.converged() => Err("LM did not converge".to_string()),
             Ok(e) => Err(format!(

@@ -150,6 +150,9 @@ pub struct RangingSection {
     pub anchor_calibration: BTreeMap<String, RangeCalibration>,
     /// Slant ranges up to this much shorter than the height difference are clamped, metres.
     pub height_tolerance_m: f64,
+    /// Which 4 anchors the planner assumes the tag ranges to: `nearest` (what the DWM1001
+    /// firmware does) or `best` (the paper's best-PDoP subset).
+    pub selection: crate::pdop::Selection,
     /// Chi-square gate of the residual test.
     pub residual_gate: f64,
 }

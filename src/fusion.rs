@@ -76,6 +76,10 @@ pub enum FusionError {
     /// Fewer than 3 usable ranges.
     #[error("{usable} usable ranges ({unusable} unusable), at least 3 are needed")]
     TooFewRanges { usable: usize, unusable: usize },
+    /// The ranges do not fit one position (a long non-line-of-sight range that could not be
+    /// singled out).
+    #[error("{ranges} ranges fail the residual test (chi-square {chi2:.1})")]
+    Inconsistent { chi2: f64, ranges: usize },
     /// The estimator failed.
     #[error(transparent)]
     Position(#[from] PositionError),
@@ -149,10 +153,13 @@ pub fn fuse(
     }
     let mut rejected = Vec::new();
     let (mut fix, mut used, mut chi2) = solve(anchors, &usable, prior, settings.refine)?;
-    // Residual test: with a spare range (5 or more), leave each used range out in turn, keep
-    // the subset that fits best, and repeat while the fit fails the gate. With 4 ranges a
-    // failing fit cannot tell which range is long, and with 3 every fit is exact.
-    while chi2 > settings.residual_gate && usable.len() >= 5 {
+    // Residual test: leave each used range out in turn, keep the subset that fits best, and
+    // repeat while the fit fails the gate. The range-domain refinement leaves one degree of
+    // freedom even with 3 ranges, so a tag that hears only 4 anchors (a DWM1001) can still
+    // single out one long range. A fit that still fails the gate is refused, not returned:
+    // a biased position would become the position of the next dropped anchor.
+    let min_ranges = if settings.refine { 4 } else { 5 };
+    while chi2 > settings.residual_gate && usable.len() >= min_ranges {
         let mut best: Option<(usize, Fix, Vec<usize>, f64)> = None;
         for &k in &used {
             let mut rest = usable.clone();
@@ -167,6 +174,12 @@ pub fn fuse(
         rejected.push(usable[k].index);
         usable.remove(k);
         (fix, used, chi2) = (f, u, c);
+    }
+    if chi2 > settings.residual_gate && (settings.refine || used.len() > 3) {
+        return Err(FusionError::Inconsistent {
+            chi2,
+            ranges: used.len(),
+        });
     }
     let pts: Vec<Vec2> = used
         .iter()

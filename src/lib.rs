@@ -47,3 +47,4 @@ pub mod plot;
 pub mod ranging;
 pub mod scenario;
 pub mod sim;
+pub mod sitl;

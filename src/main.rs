@@ -85,6 +85,30 @@ enum Command {
         #[arg(long)]
         out: PathBuf,
     },
+    /// The daemon against a simulated vehicle and DWM1001 (software in the loop).
+    Sitl {
+        /// Scenario TOML; the built-in 60 m corridor when omitted.
+        #[arg(long)]
+        scenario: Option<PathBuf>,
+        /// Autopilot of the simulated vehicle (and of the daemon's config).
+        #[arg(long, value_enum, default_value_t = AutopilotChoice::Px4)]
+        autopilot: AutopilotChoice,
+        /// Simulated seconds per wall-clock second.
+        #[arg(long, default_value_t = 10.0)]
+        speedup: f64,
+        /// Timed faults (see sitl/faults/).
+        #[arg(long)]
+        faults: Option<PathBuf>,
+        /// Flight log, state and scenario copy go here.
+        #[arg(long, default_value = "sitl-logs")]
+        log_dir: PathBuf,
+        /// Seed of the simulated ranging noise.
+        #[arg(long, default_value_t = 1)]
+        seed: u64,
+        /// Write the report (the `simulate` contract plus `daemon`) as JSON.
+        #[arg(long)]
+        json: Option<PathBuf>,
+    },
     /// The onboard service: DWM1001 serial in, MAVLink to the autopilot, GANP in between.
     Run {
         /// Configuration file (default /etc/ganpd/ganpd.toml when present).
@@ -117,6 +141,14 @@ struct MissionArgs {
     /// Seed of the ranging noise and the planner.
     #[arg(long, default_value_t = 1)]
     seed: u64,
+}
+
+#[derive(Clone, Copy, clap::ValueEnum)]
+enum AutopilotChoice {
+    /// PX4 (OFFBOARD).
+    Px4,
+    /// ArduPilot Copter (GUIDED).
+    Ardupilot,
 }
 
 #[derive(Clone, Copy, clap::ValueEnum)]
@@ -178,6 +210,15 @@ fn dispatch(cli: Cli) -> Result<()> {
         } => run_tune(scenario, seeds, json),
         Command::Heatmap { mission, out } => run_heatmap(mission, out),
         Command::Run { .. } => unreachable!("handled in main"),
+        Command::Sitl {
+            scenario,
+            autopilot,
+            speedup,
+            faults,
+            log_dir,
+            seed,
+            json,
+        } => run_sitl(scenario, autopilot, speedup, faults, log_dir, seed, json),
     }
 }
 
@@ -253,6 +294,47 @@ fn run_simulate(m: MissionArgs, end: EndChoice, json: Option<PathBuf>) -> Result
     };
     let report = sim::simulate(&s, &opts);
     print!("{}", sim::summary(&report));
+    if let Some(path) = json {
+        write_json(&path, &report)?;
+        println!("report written to {}", path.display());
+    }
+    Ok(())
+}
+
+fn run_sitl(
+    scenario: Option<PathBuf>,
+    autopilot: AutopilotChoice,
+    speedup: f64,
+    faults: Option<PathBuf>,
+    log_dir: PathBuf,
+    seed: u64,
+    json: Option<PathBuf>,
+) -> Result<()> {
+    if !(speedup.is_finite() && (0.1..=100.0).contains(&speedup)) {
+        anyhow::bail!("--speedup {speedup}: must be within 0.1..=100");
+    }
+    let s = load_or_default(scenario.as_deref())?;
+    let faults = match &faults {
+        Some(p) => ganpd::sitl::faults::load(p).map_err(anyhow::Error::msg)?,
+        None => Vec::new(),
+    };
+    let autopilot = match autopilot {
+        AutopilotChoice::Px4 => ganpd::config::Autopilot::Px4,
+        AutopilotChoice::Ardupilot => ganpd::config::Autopilot::Ardupilot,
+    };
+    tracing::info!(scenario = %s.name, ?autopilot, speedup, seed, faults = faults.len(), "sitl");
+    let opts = ganpd::sitl::run::SitlOptions {
+        scenario: s,
+        scenario_path: scenario,
+        autopilot,
+        speedup,
+        seed,
+        log_dir,
+        faults,
+        status_line: true,
+    };
+    let report = ganpd::sitl::run::run_sitl(&opts).map_err(anyhow::Error::msg)?;
+    print!("{}", ganpd::sitl::run::summary(&report));
     if let Some(path) = json {
         write_json(&path, &report)?;
         println!("report written to {}", path.display());

@@ -141,6 +141,102 @@ pub fn best_pdop(anchors: &[Vec2], s: Vec2, range_max: f64) -> f64 {
     best_subset(anchors, s, range_max).map_or(f64::INFINITY, |b| b.pdop)
 }
 
+/// Which 4 anchors the tag positions itself with.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Selection {
+    /// The 4 that minimise PDoP (the paper's D_k(s)).
+    #[default]
+    Best,
+    /// The 4 nearest within range: what the DWM1001 PANS firmware ranges to (it picks at
+    /// most four anchors itself and cannot be told otherwise).
+    Nearest,
+}
+
+/// The subset `sel` chooses at `s` among the anchors within `range_max`, with its PDoP.
+pub fn subset_with(
+    scratch: &mut PdopScratch,
+    anchors: &[Vec2],
+    s: Vec2,
+    range_max: f64,
+    sel: Selection,
+) -> Option<BestSubset> {
+    match sel {
+        Selection::Best => best_subset_with(scratch, anchors, s, range_max),
+        Selection::Nearest => nearest_subset(anchors, s, range_max),
+    }
+}
+
+/// PDoP at `s` of the subset `sel` chooses, +infinity when there is none.
+pub fn selected_pdop(anchors: &[Vec2], s: Vec2, range_max: f64, sel: Selection) -> f64 {
+    match sel {
+        Selection::Best => best_pdop(anchors, s, range_max),
+        Selection::Nearest => {
+            nearest_subset(anchors, s, range_max).map_or(f64::INFINITY, |b| b.pdop)
+        }
+    }
+}
+
+/// The 4 nearest anchors within `range_max` of `s` (ties by index), with their PDoP.
+pub fn nearest_subset(anchors: &[Vec2], s: Vec2, range_max: f64) -> Option<BestSubset> {
+    let mut best: [(f64, usize); SUBSET_SIZE] = [(f64::INFINITY, usize::MAX); SUBSET_SIZE];
+    for (i, a) in anchors.iter().enumerate() {
+        let d = (s - *a).norm();
+        if d.is_nan() || d > range_max {
+            continue;
+        }
+        // Insertion into the 4 smallest so far.
+        if d < best[SUBSET_SIZE - 1].0 {
+            let mut k = SUBSET_SIZE - 1;
+            while k > 0 && best[k - 1].0 > d {
+                best[k] = best[k - 1];
+                k -= 1;
+            }
+            best[k] = (d, i);
+        }
+    }
+    if best[SUBSET_SIZE - 1].1 == usize::MAX {
+        return None;
+    }
+    let mut indices = [0usize; SUBSET_SIZE];
+    for (k, b) in best.iter().enumerate() {
+        indices[k] = b.1;
+    }
+    indices.sort_unstable();
+    let pts: [Vec2; SUBSET_SIZE] = indices.map(|i| anchors[i]);
+    let p = pdop(&pts, s);
+    p.is_finite().then_some(BestSubset { indices, pdop: p })
+}
+
+#[cfg(test)]
+mod selection_tests {
+    use super::*;
+
+    #[test]
+    fn nearest_subset_is_the_four_nearest_in_range() {
+        let a = [
+            Vec2::new(0.0, 0.0),
+            Vec2::new(10.0, 0.0),
+            Vec2::new(0.0, 10.0),
+            Vec2::new(3.0, 1.0),
+            Vec2::new(1.0, 3.0),
+            Vec2::new(100.0, 0.0),
+        ];
+        let s = Vec2::new(1.0, 1.0);
+        let n = nearest_subset(&a, s, 50.0).unwrap();
+        assert_eq!(n.indices, [0, 1, 3, 4]);
+        let pts: Vec<Vec2> = n.indices.iter().map(|&i| a[i]).collect();
+        assert!((n.pdop - pdop(&pts, s)).abs() < 1e-12);
+        // Never better than the best subset; fewer than 4 in range gives none.
+        assert!(n.pdop >= best_pdop(&a, s, 50.0) - 1e-12);
+        assert!(nearest_subset(&a, s, 3.0).is_none());
+        assert_eq!(
+            selected_pdop(&a, s, 50.0, Selection::Best),
+            best_pdop(&a, s, 50.0)
+        );
+    }
+}
+
 /// [`best_subset`] with caller-owned buffers.
 pub fn best_subset_with(
     scratch: &mut PdopScratch,

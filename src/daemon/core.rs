@@ -210,6 +210,7 @@ pub fn mission_config(
         end,
     );
     m.acceptance_radius_m = cfg.mission.acceptance_radius_m;
+    m.limits.selection = cfg.ranging.selection;
     m.fusion = FusionSettings {
         calibration: cfg.ranging.calibration,
         height_tolerance_m: cfg.ranging.height_tolerance_m,

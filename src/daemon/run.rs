@@ -71,6 +71,11 @@ pub struct DriverSettings {
     pub reconnect_initial_s: f64,
     /// Longest reconnect delay, seconds.
     pub reconnect_max_s: f64,
+    /// The core's clock runs this many times faster than the wall clock (1 on a drone; SITL
+    /// flies faster than real time with its simulated endpoints on the same clock).
+    pub speedup: f64,
+    /// Wall-clock instant of core time 0 (shared with simulated endpoints), or now.
+    pub epoch: Option<Instant>,
 }
 
 enum SerialEvent {
@@ -240,8 +245,9 @@ pub async fn run(
     sinks: Sinks,
     shutdown: impl Future<Output = ()>,
 ) -> io::Result<Option<Snapshot>> {
-    let t0 = Instant::now();
-    let secs = move |t: Instant| t.duration_since(t0).as_secs_f64();
+    let t0 = drivers.epoch.unwrap_or_else(Instant::now);
+    let speedup = drivers.speedup.max(1e-3);
+    let secs = move |t: Instant| t.duration_since(t0).as_secs_f64() * speedup;
     let mut mav = open_mavlink(&drivers.mavlink).await.map_err(|e| {
         io::Error::new(
             e.kind(),
@@ -359,7 +365,7 @@ pub async fn run(
         }
         let due = core.poll_timeout();
         let deadline = if due.is_finite() {
-            t0 + Duration::from_secs_f64(due.max(0.0))
+            t0 + Duration::from_secs_f64(due.max(0.0) / speedup)
         } else {
             Instant::now() + Duration::from_secs(3600)
         };

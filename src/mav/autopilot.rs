@@ -157,6 +157,7 @@ pub struct Autopilot {
     plane_down_m: f64,
     height_m: Option<f64>,
     was_in_our_mode: bool,
+    mode_retried: bool,
 }
 
 impl Autopilot {
@@ -177,6 +178,7 @@ impl Autopilot {
             plane_down_m,
             height_m: None,
             was_in_our_mode: false,
+            mode_retried: false,
         }
     }
 
@@ -412,6 +414,14 @@ impl Autopilot {
                         [0.0, 0.0, 0.0, f32::NAN, 0.0, 0.0, h],
                     );
                 }
+            }
+            (Purpose::SetMode, false)
+                if detail == "MAV_RESULT_TEMPORARILY_REJECTED" && !self.mode_retried =>
+            {
+                // "Temporarily": PX4 says so when the stream has not run long enough. One more
+                // lead period, once; a second refusal stands.
+                self.mode_retried = true;
+                self.set_phase(Phase::Lead { since: now });
             }
             (Purpose::SetMode | Purpose::Arm | Purpose::Takeoff, false) => {
                 self.set_phase(Phase::Paused {
@@ -801,9 +811,10 @@ mod tests {
         a.handle_timeout(1.1);
         let (m, _) = drain(&mut a);
         assert_eq!(commands(&m), vec![(MavCmd::MAV_CMD_DO_SET_MODE, 0)]);
-        if let MavMessage::COMMAND_LONG(c) = &m[0] {
-            assert_eq!((c.param1, c.param2), (1.0, 6.0));
-        }
+        let MavMessage::COMMAND_LONG(c) = &m[0] else {
+            panic!("{m:?}")
+        };
+        assert_eq!((c.param1, c.param2), (1.0, 6.0));
         // No ACK: resent with confirmation 1.
         a.handle_timeout(2.1);
         assert_eq!(
@@ -876,9 +887,11 @@ mod tests {
         a.start(0.0);
         a.handle_timeout(1.0);
         let (m, _) = drain(&mut a);
-        if let MavMessage::COMMAND_LONG(c) = &m[0] {
-            assert_eq!(c.param2, 4.0, "ArduPilot GUIDED");
-        }
+        let mode = m.iter().find_map(|x| match x {
+            MavMessage::COMMAND_LONG(c) => Some(c.param2),
+            _ => None,
+        });
+        assert_eq!(mode, Some(4.0), "ArduPilot GUIDED");
         a.handle_frame(
             1.1,
             &hdr(1, 1),
@@ -895,6 +908,34 @@ mod tests {
         )));
         assert!(matches!(a.phase(), Phase::Paused { .. }));
         a.handle_timeout(5.0);
+        assert!(commands(&drain(&mut a).0).is_empty());
+    }
+
+    #[test]
+    fn temporarily_rejected_offboard_is_asked_once_more_after_another_lead() {
+        let mut a = Autopilot::new(settings(Flavour::Px4, true), 0.0);
+        a.handle_frame(0.0, &hdr(1, 1), &hb(0, false));
+        a.start(0.0);
+        a.handle_timeout(1.0);
+        drain(&mut a);
+        let rej = ack(
+            MavCmd::MAV_CMD_DO_SET_MODE,
+            MavResult::MAV_RESULT_TEMPORARILY_REJECTED,
+        );
+        a.handle_frame(1.1, &hdr(1, 1), &rej);
+        assert!(matches!(a.phase(), Phase::Lead { .. }));
+        a.handle_frame(1.5, &hdr(1, 1), &hb(0, false));
+        a.handle_timeout(2.1);
+        assert_eq!(
+            commands(&drain(&mut a).0),
+            vec![(MavCmd::MAV_CMD_DO_SET_MODE, 0)]
+        );
+        a.handle_frame(2.2, &hdr(1, 1), &rej);
+        assert!(
+            matches!(a.phase(), Phase::Paused { .. }),
+            "a second refusal stands"
+        );
+        a.handle_timeout(4.0);
         assert!(commands(&drain(&mut a).0).is_empty());
     }
 
@@ -926,9 +967,10 @@ mod tests {
         );
         let (m, _) = drain(&mut a);
         assert_eq!(commands(&m), vec![(MavCmd::MAV_CMD_NAV_TAKEOFF, 0)]);
-        if let MavMessage::COMMAND_LONG(c) = &m[0] {
-            assert_eq!(c.param7, 1.5);
-        }
+        let MavMessage::COMMAND_LONG(c) = &m[0] else {
+            panic!("{m:?}")
+        };
+        assert_eq!(c.param7, 1.5);
         a.handle_frame(
             1.2,
             &hdr(1, 1),

@@ -31,7 +31,7 @@
 use super::manoeuvre::{Manoeuvre, Timeline, TimelineCheck, choose};
 use super::{Plan, PlanOutcome, PlanRequest, PlanStats};
 use crate::geometry::{Vec2, left_normal};
-use crate::pdop::best_pdop;
+use crate::pdop::selected_pdop;
 use crate::scenario::GanpSettings;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
@@ -54,7 +54,12 @@ pub fn horizon_violated(req: &PlanRequest, r: usize) -> bool {
         } else {
             req.limits.path_limit()
         };
-        best_pdop(&req.anchors, req.path[j], req.limits.range_max_m) > limit
+        selected_pdop(
+            &req.anchors,
+            req.path[j],
+            req.limits.range_max_m,
+            req.limits.selection,
+        ) > limit
     })
 }
 
@@ -231,7 +236,13 @@ impl Problem<'_> {
                 let t = (area as f64 + a as f64 / 4.0) / n;
                 let lateral = (b as f64 / 4.0 - 0.5) * self.settings.width_m;
                 let p = self.region.point(t, lateral);
-                if best_pdop(&self.req.anchors, p, self.req.limits.range_max_m) <= limit {
+                if selected_pdop(
+                    &self.req.anchors,
+                    p,
+                    self.req.limits.range_max_m,
+                    self.req.limits.selection,
+                ) <= limit
+                {
                     return false;
                 }
             }
@@ -244,7 +255,7 @@ impl Problem<'_> {
         let dims = 2 * subset.len();
         let mut rng = ChaCha8Rng::seed_from_u64(self.req.seed);
         rng.set_stream(stream);
-        let mut tl = Timeline::default();
+        let mut tl = Timeline::new(self.req.limits.selection);
         tl.cache_base(
             &self.req.anchors,
             &self.req.path,

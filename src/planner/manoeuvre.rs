@@ -12,7 +12,7 @@
 
 use super::Limits;
 use crate::geometry::Vec2;
-use crate::pdop::{PdopScratch, best_subset_with};
+use crate::pdop::{PdopScratch, Selection, subset_with};
 use serde::Serialize;
 
 /// Which shape a manoeuvre has.
@@ -150,9 +150,18 @@ pub struct Timeline {
     /// the path before the first drop is the same for every candidate of a search.
     base_from: usize,
     base_pdop: Vec<f64>,
+    selection: Selection,
 }
 
 impl Timeline {
+    /// A timeline judging PDoP with the subsets `selection` picks.
+    pub fn new(selection: Selection) -> Self {
+        Self {
+            selection,
+            ..Self::default()
+        }
+    }
+
     /// Check the flight from path index `from` to `to` with `manoeuvre` flown on the way, the
     /// anchors in `base` present from the start and each new anchor present once dropped.
     /// Path points up to `relaxed_until` (already verified by an earlier plan) are held to
@@ -173,7 +182,7 @@ impl Timeline {
         self.base_from = from;
         self.base_pdop = (from..=to)
             .map(|k| {
-                best_subset_with(&mut self.scratch, base, path[k], range_max)
+                subset_with(&mut self.scratch, base, path[k], range_max, self.selection)
                     .map_or(f64::INFINITY, |b| b.pdop)
             })
             .collect();
@@ -251,8 +260,14 @@ impl Timeline {
         self.anchors.clear();
         self.anchors.extend_from_slice(base);
         self.anchors.extend_from_slice(extra);
-        best_subset_with(&mut self.scratch, &self.anchors, s, range_max)
-            .map_or(f64::INFINITY, |b| b.pdop)
+        subset_with(
+            &mut self.scratch,
+            &self.anchors,
+            s,
+            range_max,
+            self.selection,
+        )
+        .map_or(f64::INFINITY, |b| b.pdop)
     }
 
     /// Load `base` plus `extra` as the anchor set for [`Timeline::pdop_loaded`].
@@ -264,13 +279,25 @@ impl Timeline {
 
     /// PDoP at `s` of the anchors given to the last [`Timeline::load`].
     pub fn pdop_loaded(&mut self, s: Vec2, range_max: f64) -> f64 {
-        best_subset_with(&mut self.scratch, &self.anchors, s, range_max)
-            .map_or(f64::INFINITY, |b| b.pdop)
+        subset_with(
+            &mut self.scratch,
+            &self.anchors,
+            s,
+            range_max,
+            self.selection,
+        )
+        .map_or(f64::INFINITY, |b| b.pdop)
     }
 
     fn sample(&mut self, s: Vec2, limit: f64, range_max: f64, acc: &mut TimelineCheck) {
-        let p = best_subset_with(&mut self.scratch, &self.anchors, s, range_max)
-            .map_or(f64::INFINITY, |b| b.pdop);
+        let p = subset_with(
+            &mut self.scratch,
+            &self.anchors,
+            s,
+            range_max,
+            self.selection,
+        )
+        .map_or(f64::INFINITY, |b| b.pdop);
         record(p, limit, acc);
     }
 
@@ -344,13 +371,14 @@ mod tests {
         let base = [v2(0.0, -5.0), v2(0.0, 5.0), v2(10.0, -5.0), v2(10.0, 5.0)];
         let path: Vec<Vec2> = (0..31).map(|k| v2(k as f64, 0.0)).collect();
         let limits = Limits {
+            selection: crate::pdop::Selection::Best,
             pdop_max: 1e9,
             range_max_m: 60.0,
             margin: 1.0,
             detour_factor: 1.0,
         };
         let m = choose(&path, 0, 30, &[v2(25.0, 5.0)]);
-        let mut t = Timeline::default();
+        let mut t = Timeline::new(Selection::Best);
         let c = t.check(&base, &path, 0, 30, &m, &limits, 0.5, None);
         assert_eq!(c.violation, 0.0);
         let n_path = 31;

@@ -31,6 +31,8 @@ pub struct Limits {
     pub margin: f64,
     /// p* / p^m on the deployment detours.
     pub detour_factor: f64,
+    /// Which 4 anchors the tag uses (the paper: the best 4; a DWM1001: the nearest 4).
+    pub selection: crate::pdop::Selection,
 }
 
 impl Limits {
@@ -41,6 +43,7 @@ impl Limits {
             range_max_m,
             margin: g.margin,
             detour_factor: g.detour_factor,
+            selection: crate::pdop::Selection::Best,
         }
     }
 
@@ -120,7 +123,7 @@ impl Plan {
     /// A plan made by a rule rather than a search: its timeline PDoP up to `horizon_end` is
     /// measured and reported, not enforced.
     pub fn by_rule(req: &PlanRequest, manoeuvre: Manoeuvre, horizon_end: usize) -> Plan {
-        let check = manoeuvre::Timeline::default().check(
+        let check = manoeuvre::Timeline::new(req.limits.selection).check(
             &req.anchors,
             &req.path,
             req.index,

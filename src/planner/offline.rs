@@ -16,7 +16,7 @@
 use super::manoeuvre::{Leg, Manoeuvre, ManoeuvreKind, Timeline, junction_for};
 use super::{Limits, Plan, PlanOutcome, PlanRequest, PlanStats};
 use crate::geometry::{Vec2, left_normal};
-use crate::pdop::best_pdop;
+use crate::pdop::selected_pdop;
 
 /// How the offline search ran.
 #[derive(Debug, Clone, PartialEq)]
@@ -107,7 +107,7 @@ fn uncovered(
     (0..path.len())
         .filter(|&j| {
             present(base, chosen, j, &mut buf);
-            best_pdop(&buf, path[j], limits.range_max_m) > limits.path_limit()
+            selected_pdop(&buf, path[j], limits.range_max_m, limits.selection) > limits.path_limit()
         })
         .collect()
 }
@@ -126,7 +126,7 @@ pub fn solve(
         .map(|c| junction_for(path, 0, path.len() - 1, *c))
         .collect();
     let mut chosen: Vec<(usize, Vec2)> = Vec::new();
-    let mut tl = Timeline::default();
+    let mut tl = Timeline::new(limits.selection);
     let mut buf = Vec::new();
     let mut open = uncovered(base, &chosen, path, limits);
     while !open.is_empty() {
@@ -142,7 +142,8 @@ pub fn solve(
                 .filter(|&&j| j >= jc && (path[j] - c).norm() <= limits.range_max_m)
                 .filter(|&&j| {
                     present(base, &trial, j, &mut buf);
-                    best_pdop(&buf, path[j], limits.range_max_m) <= limits.path_limit()
+                    selected_pdop(&buf, path[j], limits.range_max_m, limits.selection)
+                        <= limits.path_limit()
                 })
                 .count();
             if gain == 0 || best.is_some_and(|(g, b)| gain < g || (gain == g && jc <= junctions[b]))

@@ -7,14 +7,19 @@
 use super::manoeuvre::{Leg, Manoeuvre, ManoeuvreKind};
 use super::{Plan, PlanOutcome, PlanRequest, PlanStats};
 use crate::geometry::{Vec2, v2};
-use crate::pdop::best_pdop;
+use crate::pdop::selected_pdop;
 
 /// True when the rule fires at `req.index`: judged at the next path point.
 pub fn triggered(req: &PlanRequest) -> bool {
     let next = (req.index + 1).min(req.path.len() - 1);
     let q = req.path[next];
     let latest = &req.anchors[req.pattern_start.min(req.anchors.len())..];
-    best_pdop(&req.anchors, q, req.limits.range_max_m) >= req.limits.pdop_max
+    selected_pdop(
+        &req.anchors,
+        q,
+        req.limits.range_max_m,
+        req.limits.selection,
+    ) >= req.limits.pdop_max
         || latest
             .iter()
             .any(|a| (a - q).norm() >= req.limits.range_max_m)

@@ -1,0 +1,799 @@
+//! `ganpd sitl`: the real daemon (core and drivers, unmodified) against the simulated vehicle
+//! and DWM1001, over a loopback UDP socket and an in-process byte stream, on one clock that runs
+//! `speedup` times faster than the wall clock. Scripted faults act on the endpoints.
+
+use super::dwm::{DwmConfig, DwmEmulator};
+use super::faults::{Fault, FaultKind};
+use super::vehicle::{SimVehicle, VehicleConfig};
+use crate::anchors::{fmt_id, parse_id};
+use crate::config::{Autopilot as Flavour, DEFAULT_TOML, DaemonConfig, StartMode};
+use crate::daemon::core::Core;
+use crate::daemon::link::Address;
+use crate::daemon::run::{self, DriverSettings, SerialIo, SerialOpener, Sinks};
+use crate::daemon::state::{self, Loaded, Snapshot};
+use crate::geometry::{Polyline, Vec2};
+use crate::mav::codec::{Decoded, Decoder, encode};
+use crate::mav::frame::NedFromMap;
+use crate::pdop::best_pdop;
+use crate::scenario::Scenario;
+use crate::sim::{AnchorReport, Metrics, SimReport};
+use mavlink::MavHeader;
+use serde::Serialize;
+use std::io::IsTerminal;
+use std::path::{Path, PathBuf};
+use std::sync::{Arc, Mutex};
+use std::time::{Duration, Instant};
+use tokio::io::{AsyncReadExt, AsyncWriteExt, DuplexStream};
+use tokio::sync::mpsc;
+
+/// What to fly.
+#[derive(Debug, Clone)]
+pub struct SitlOptions {
+    /// The mission.
+    pub scenario: Scenario,
+    /// Where the scenario came from (the daemon reads it by path); written to `log_dir` if
+    /// the scenario is the embedded default.
+    pub scenario_path: Option<PathBuf>,
+    /// Autopilot flavour of the simulated vehicle and the daemon.
+    pub autopilot: Flavour,
+    /// Simulated seconds per wall second.
+    pub speedup: f64,
+    /// Seed of the DWM1001 noise (the planner's seed is the daemon's `mission.seed`).
+    pub seed: u64,
+    /// Flight log, state and the daemon's config go here.
+    pub log_dir: PathBuf,
+    /// Timed faults.
+    pub faults: Vec<Fault>,
+    /// Print a live status line on a terminal.
+    pub status_line: bool,
+}
+
+/// The daemon's own figures, beside the truth.
+#[derive(Debug, Clone, Serialize)]
+pub struct DaemonFigures {
+    /// Longest gap between setpoints the vehicle received while the daemon was running and
+    /// the link up, simulated seconds.
+    pub setpoint_max_gap_s: f64,
+    /// Setpoint rate at the vehicle, Hz (simulated time).
+    pub setpoint_rate_hz: f64,
+    /// RMS of the vision position error at the vehicle, metres.
+    pub vision_error_rms_m: f64,
+    /// Vision messages received.
+    pub vision_messages: usize,
+    /// Largest true PDoP of the 4 anchors the firmware ranged to (nearest 4), against the
+    /// paper's best-4 figure in `metrics.max_pdop`.
+    pub max_pdop_nearest4: f64,
+    /// Daemon starts (1 + restarts).
+    pub starts: usize,
+    /// Times the scripted pilot handed the vehicle back to the daemon (OFFBOARD/GUIDED).
+    pub pilot_handbacks: usize,
+    /// Every dropped anchor is in the final state file.
+    pub no_anchor_forgotten: bool,
+    /// STATUSTEXT lines the vehicle received.
+    pub statustext: Vec<String>,
+    /// The flight log.
+    pub flight_log: String,
+    /// Wall-clock duration, seconds.
+    pub wall_s: f64,
+    /// Mission events from the flight log.
+    pub events: Vec<serde_json::Value>,
+}
+
+/// The `--json` contract: `ganpd simulate`'s, plus `daemon`.
+#[derive(Debug, Clone, Serialize)]
+pub struct SitlReport {
+    #[serde(flatten)]
+    pub sim: SimReport,
+    pub daemon: DaemonFigures,
+}
+
+/// Events the simulated world shares with the runner.
+struct World {
+    vehicle: SimVehicle,
+    dwm: DwmEmulator,
+    truth: Vec<(u16, [f64; 3])>,
+    port_gone_until: f64,
+    link_down_until: f64,
+}
+
+/// A running daemon: its task (returning the last snapshot written) and its stop switch.
+type Daemon = (
+    tokio::task::JoinHandle<std::io::Result<Option<Snapshot>>>,
+    tokio::sync::oneshot::Sender<()>,
+);
+
+/// A scaled clock: simulated seconds since `epoch`.
+#[derive(Clone, Copy)]
+struct Clock {
+    epoch: Instant,
+    speedup: f64,
+}
+
+impl Clock {
+    fn now(&self) -> f64 {
+        self.epoch.elapsed().as_secs_f64() * self.speedup
+    }
+}
+
+fn daemon_config(o: &SitlOptions, scenario_path: &Path, vehicle_port: u16) -> DaemonConfig {
+    let mut c: DaemonConfig = toml::from_str(DEFAULT_TOML).expect("built-in defaults");
+    c.mission.scenario = scenario_path.to_path_buf();
+    c.mission.altitude_m = o.scenario.altitude_m;
+    c.mavlink.address = format!("udpout:127.0.0.1:{vehicle_port}");
+    c.mavlink.autopilot = o.autopilot;
+    c.mavlink.start = StartMode::Auto;
+    c.ranging.calibration = o.scenario.ranging;
+    c.serial.port = "sitl".into();
+    c.serial.tag_id = Some("0C2A".into());
+    c.state.dir = o.log_dir.join("state");
+    c.log.dir = o.log_dir.clone();
+    c.failsafe.action_after_s = 10.0;
+    c
+}
+
+/// Fly `o`; blocks until the mission ends or the time runs out.
+pub fn run_sitl(o: &SitlOptions) -> Result<SitlReport, String> {
+    std::fs::create_dir_all(&o.log_dir).map_err(|e| format!("{}: {e}", o.log_dir.display()))?;
+    let scen_path = match &o.scenario_path {
+        Some(p) => p.clone(),
+        None => {
+            let p = o.log_dir.join("scenario.toml");
+            let text =
+                toml::to_string(&ScenarioToml::from(&o.scenario)).map_err(|e| e.to_string())?;
+            std::fs::write(&p, text).map_err(|e| format!("{}: {e}", p.display()))?;
+            p
+        }
+    };
+    let state_dir = o.log_dir.join("state");
+    let _ = std::fs::remove_dir_all(&state_dir);
+    let rt = tokio::runtime::Builder::new_multi_thread()
+        .worker_threads(2)
+        .enable_all()
+        .build()
+        .map_err(|e| e.to_string())?;
+    rt.block_on(fly(o, &scen_path))
+}
+
+/// The scenario as TOML, for the daemon to read by path.
+#[derive(Serialize)]
+struct ScenarioToml {
+    name: String,
+    pdop_max: f64,
+    range_max_m: f64,
+    altitude_m: f64,
+    spare_anchors: usize,
+    spare_ids: Vec<String>,
+    path_spacing_m: f64,
+    speed_m_s: f64,
+    ganp: crate::scenario::GanpSettings,
+    ranging: crate::ranging::RangeCalibration,
+    anchor: Vec<AnchorToml>,
+    path: PathToml,
+}
+
+#[derive(Serialize)]
+struct AnchorToml {
+    id: String,
+    x: f64,
+    y: f64,
+    z: f64,
+}
+
+#[derive(Serialize)]
+struct PathToml {
+    waypoints: Vec<[f64; 2]>,
+}
+
+impl From<&Scenario> for ScenarioToml {
+    fn from(s: &Scenario) -> Self {
+        Self {
+            name: s.name.clone(),
+            pdop_max: s.pdop_max,
+            range_max_m: s.range_max_m,
+            altitude_m: s.altitude_m,
+            spare_anchors: s.spare_ids.len(),
+            spare_ids: s.spare_ids.clone(),
+            path_spacing_m: s.path_spacing_m,
+            speed_m_s: s.speed_m_s,
+            ganp: s.ganp,
+            ranging: s.ranging,
+            anchor: s
+                .anchors
+                .iter()
+                .map(|a| AnchorToml {
+                    id: a.id.clone(),
+                    x: a.position.x,
+                    y: a.position.y,
+                    z: a.z,
+                })
+                .collect(),
+            path: PathToml {
+                waypoints: s.waypoints.iter().map(|p| [p.x, p.y]).collect(),
+            },
+        }
+    }
+}
+
+async fn fly(o: &SitlOptions, scen_path: &Path) -> Result<SitlReport, String> {
+    let wall0 = Instant::now();
+    let clock = Clock {
+        epoch: Instant::now(),
+        speedup: o.speedup.max(0.1),
+    };
+    let sock = tokio::net::UdpSocket::bind("127.0.0.1:0")
+        .await
+        .map_err(|e| e.to_string())?;
+    let port = sock.local_addr().map_err(|e| e.to_string())?.port();
+    let cfg = daemon_config(o, scen_path, port);
+    let ned = NedFromMap {
+        map_x_heading_deg: cfg.frame.map_x_heading_deg,
+        origin_north_m: cfg.frame.origin_north_m,
+        origin_east_m: cfg.frame.origin_east_m,
+        plane_down_m: cfg.frame.plane_down_m,
+    };
+    let s = &o.scenario;
+    let payload: Vec<u16> = s.spare_ids.iter().filter_map(|i| parse_id(i)).collect();
+    let world = Arc::new(Mutex::new(World {
+        vehicle: SimVehicle::new(VehicleConfig {
+            flavour: o.autopilot,
+            system_id: cfg.mavlink.system_id,
+            max_speed_m_s: s.speed_m_s.max(0.5),
+            max_climb_m_s: 1.0,
+            max_accel_m_s2: 3.0,
+            offboard_loss_s: 1.0,
+            payload,
+            start: s.waypoints[0],
+            ned,
+            endurance_s: 3600.0,
+        }),
+        dwm: DwmEmulator::new(DwmConfig {
+            calibration: s.ranging,
+            range_max_m: s.range_max_m,
+            dropout: 0.015,
+            update_hz: 10.0,
+            seed: o.seed,
+        }),
+        truth: s
+            .anchors
+            .iter()
+            .map(|a| {
+                (
+                    parse_id(&a.id).expect("validated"),
+                    [a.position.x, a.position.y, a.z],
+                )
+            })
+            .collect(),
+        port_gone_until: f64::NEG_INFINITY,
+        link_down_until: f64::NEG_INFINITY,
+    }));
+    // The serial "device": each open makes a new byte stream; the emulator gets the other end.
+    let (port_tx, mut port_rx) = mpsc::unbounded_channel::<DuplexStream>();
+    let make_opener =
+        |world: Arc<Mutex<World>>, port_tx: mpsc::UnboundedSender<DuplexStream>| -> SerialOpener {
+            Box::new(move || {
+                let gone = {
+                    let w = world.lock().expect("world");
+                    clock.now() < w.port_gone_until
+                };
+                let res = if gone {
+                    Err(std::io::Error::new(
+                        std::io::ErrorKind::NotFound,
+                        "sitl: no such device (unplugged)",
+                    ))
+                } else {
+                    let (daemon_end, device_end) = tokio::io::duplex(1 << 16);
+                    let _ = port_tx.send(device_end);
+                    Ok(Box::new(daemon_end) as Box<dyn SerialIo>)
+                };
+                Box::pin(async move { res })
+            })
+        };
+    let unix = std::time::SystemTime::now()
+        .duration_since(std::time::UNIX_EPOCH)
+        .map(|d| d.as_secs())
+        .unwrap_or(0);
+    let flight_log = o.log_dir.join(format!("flight-{unix}.jsonl"));
+    let sinks = Sinks {
+        state_file: state::state_path(&cfg.state.dir),
+        flight_log: Some(flight_log.clone()),
+        notify_systemd: false,
+    };
+    let drivers = DriverSettings {
+        mavlink: Address::UdpOut(format!("127.0.0.1:{port}").parse().expect("literal")),
+        reconnect_initial_s: cfg.serial.reconnect_initial_s / clock.speedup,
+        reconnect_max_s: cfg.serial.reconnect_max_s / clock.speedup,
+        speedup: clock.speedup,
+        epoch: Some(tokio::time::Instant::from_std(clock.epoch)),
+    };
+    let start_daemon = |restored: Option<Snapshot>| -> Result<Daemon, String> {
+        let core = Core::new(cfg.clone(), s, None, restored.as_ref())?;
+        let (stop_tx, stop_rx) = tokio::sync::oneshot::channel::<()>();
+        let opener = make_opener(world.clone(), port_tx.clone());
+        let h = tokio::spawn(run::run(
+            core,
+            opener,
+            drivers.clone(),
+            sinks.clone(),
+            async move {
+                let _ = stop_rx.await;
+            },
+        ));
+        Ok((h, stop_tx))
+    };
+    let (mut daemon, mut stop) = start_daemon(None)?;
+    let mut starts = 1usize;
+
+    let path = Polyline::new(s.waypoints.clone())
+        .map_err(|e| e.to_string())?
+        .densify(s.path_spacing_m);
+    let path_pts: Vec<Vec2> = path.points().to_vec();
+    let t_max = 120.0 + 8.0 * path.length() / s.speed_m_s.max(0.5);
+    let mut faults = o.faults.clone();
+    faults.sort_by(|a, b| a.at_s.total_cmp(&b.at_s));
+    let mut fault_k = 0;
+
+    let mut dec = Decoder::new();
+    let mut peer: Option<std::net::SocketAddr> = None;
+    let mut seq = 0u8;
+    let mut buf = vec![0u8; 65536];
+    let mut device: Option<(
+        tokio::io::WriteHalf<DuplexStream>,
+        mpsc::UnboundedReceiver<Vec<u8>>,
+    )> = None;
+    let mut trajectory = Vec::new();
+    let mut pdop_rows = Vec::new();
+    let (mut distance, mut max_pdop, mut violations, mut max_near) = (0.0, 0.0f64, 0usize, 0.0f64);
+    let mut next_row = 0.0;
+    let mut last_t = 0.0;
+    let mut last_xy = Vec2::new(s.waypoints[0].x, s.waypoints[0].y);
+    let mut progress = 0usize;
+    let mut next_status = Instant::now();
+    let mut pending_restart: Option<f64> = None;
+    let mut handbacks = 0usize;
+    let mut airborne_at: Option<f64> = None;
+    let mut landing_at: Option<f64> = None;
+    let tty = o.status_line && std::io::stderr().is_terminal();
+    let mut reason: Option<String> = None;
+    let mut ticker = tokio::time::interval(Duration::from_millis(2));
+    ticker.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Delay);
+    let end_t;
+    loop {
+        ticker.tick().await;
+        let now = clock.now();
+        let dt = (now - last_t).clamp(0.0, 0.05);
+        last_t = now;
+        // A new serial connection from the daemon.
+        while let Ok(dev) = port_rx.try_recv() {
+            let (mut rd, wr) = tokio::io::split(dev);
+            let (tx, rx) = mpsc::unbounded_channel();
+            tokio::spawn(async move {
+                let mut b = vec![0u8; 4096];
+                while let Ok(n) = rd.read(&mut b).await {
+                    if n == 0 || tx.send(b[..n].to_vec()).is_err() {
+                        break;
+                    }
+                }
+            });
+            world.lock().expect("world").dwm.reconnected();
+            device = Some((wr, rx));
+        }
+        // Faults due now.
+        while fault_k < faults.len() && faults[fault_k].at_s <= now {
+            let f = faults[fault_k].clone();
+            fault_k += 1;
+            let mut w = world.lock().expect("world");
+            match f.kind {
+                FaultKind::UwbDropout { duration_s } => w.dwm.silent_until = now + duration_s,
+                FaultKind::NlosBurst { anchor, duration_s } => {
+                    if let Some(id) = parse_id(&anchor) {
+                        w.dwm.nlos_burst(id, now + duration_s);
+                    }
+                }
+                FaultKind::SerialGarbage { bytes } => {
+                    let g: Vec<u8> = (0..bytes)
+                        .map(|k| (k as u8).wrapping_mul(37).wrapping_add(11))
+                        .collect();
+                    w.dwm.inject(&g);
+                }
+                FaultKind::SerialVanish { duration_s } => {
+                    w.port_gone_until = now + duration_s;
+                    device = None; // the daemon reads EOF
+                }
+                FaultKind::LinkLoss { duration_s } => w.link_down_until = now + duration_s,
+                FaultKind::RejectMode => w.vehicle.reject_next_mode = true,
+                FaultKind::ReleaseFails { times } => {
+                    // The next `times` releases answer FAILED.
+                    w.vehicle.fail_releases = times;
+                }
+                FaultKind::Wind {
+                    east_m_s,
+                    north_m_s,
+                } => w.vehicle.wind = Vec2::new(east_m_s, north_m_s),
+                FaultKind::Restart { down_s } => pending_restart = Some(now + down_s),
+            }
+        }
+        if let Some(at) = pending_restart {
+            if !daemon.is_finished() && stop_is_open(&stop) {
+                // Killed: the task is dropped without a graceful stop.
+                daemon.abort();
+                device = None;
+            }
+            if now >= at {
+                pending_restart = None;
+                let restored = match state::load(&state::state_path(&cfg.state.dir)) {
+                    Ok(Loaded::State(s)) => Some(*s),
+                    Ok(Loaded::Fresh) => None,
+                    Ok(Loaded::Corrupt { reason, .. }) => {
+                        return Err(format!("state corrupt after restart: {reason}"));
+                    }
+                    Err(e) => return Err(e.to_string()),
+                };
+                let (d, st) = start_daemon(restored)?;
+                daemon = d;
+                stop = st;
+                starts += 1;
+            }
+        }
+        // MAVLink in.
+        let link_up = now >= world.lock().expect("world").link_down_until;
+        while let Ok((n, from)) = sock.try_recv_from(&mut buf) {
+            if !link_up {
+                continue;
+            }
+            peer = Some(from);
+            dec.push(&buf[..n]);
+            while let Some(d) = dec.next(true) {
+                if let Decoded::Frame(f) = d {
+                    let h = MavHeader {
+                        system_id: f.header.system_id,
+                        component_id: f.header.component_id,
+                        sequence: f.header.sequence,
+                    };
+                    world.lock().expect("world").vehicle.handle(now, &h, &f.msg);
+                }
+            }
+        }
+        // Physics, ranging, and outputs.
+        let (serial_out, mav_out, pos, truth_pts, state, landed, flew, armed) = {
+            let mut w = world.lock().expect("world");
+            if w.vehicle.scripted_pilot(now, 3.0) {
+                handbacks += 1;
+            }
+            w.vehicle.step(now, dt);
+            let released: Vec<(u16, [f64; 3])> = w
+                .vehicle
+                .released()
+                .iter()
+                .map(|r| (r.id, [r.pos.x, r.pos.y, 0.0]))
+                .collect();
+            for r in released {
+                if !w.truth.iter().any(|(id, _)| *id == r.0) {
+                    w.truth.push(r);
+                }
+            }
+            let pos = w.vehicle.pos;
+            let truth = w.truth.clone();
+            w.dwm.tick(now, pos, &truth);
+            let so = w.dwm.poll_output();
+            let mut mo = Vec::new();
+            while let Some(m) = w.vehicle.poll() {
+                mo.push(m);
+            }
+            (
+                so,
+                mo,
+                pos,
+                truth,
+                w.vehicle.companion_state,
+                w.vehicle.landed(),
+                w.vehicle.ever_flew(),
+                w.vehicle.armed(),
+            )
+        };
+        if let (Some(b), Some((wr, _))) = (serial_out, device.as_mut()) {
+            if wr.write_all(&b).await.is_err() {
+                device = None;
+            }
+        }
+        if let Some((_, rx)) = device.as_mut() {
+            while let Ok(b) = rx.try_recv() {
+                world.lock().expect("world").dwm.handle_input(now, &b);
+            }
+        }
+        if link_up {
+            if let Some(p) = peer {
+                for m in &mav_out {
+                    let b = encode(1, 1, seq, m);
+                    seq = seq.wrapping_add(1);
+                    let _ = sock.try_send_to(&b, p);
+                }
+            }
+        }
+        if airborne_at.is_none() && pos[2] >= s.altitude_m - 0.2 {
+            airborne_at = Some(now);
+        }
+        if landing_at.is_none()
+            && airborne_at.is_some()
+            && world.lock().expect("world").vehicle.landing()
+        {
+            landing_at = Some(now);
+        }
+        // The truth, 10 rows per simulated second.
+        let xy = Vec2::new(pos[0], pos[1]);
+        distance += (xy - last_xy).norm();
+        last_xy = xy;
+        if now >= next_row {
+            next_row = now + 0.1;
+            let pts: Vec<Vec2> = truth_pts
+                .iter()
+                .map(|(_, a)| Vec2::new(a[0], a[1]))
+                .collect();
+            let airborne = pos[2] > 0.3;
+            let p_true = best_pdop(&pts, xy, s.range_max_m);
+            let mut near: Vec<Vec2> = pts.clone();
+            near.sort_by(|a, b| (a - xy).norm().total_cmp(&(b - xy).norm()));
+            near.truncate(4);
+            let p_near = crate::pdop::pdop(&near, xy);
+            if airborne {
+                max_pdop = max_pdop.max(p_true);
+                max_near = max_near.max(p_near);
+                if p_true > s.pdop_max {
+                    violations += 1;
+                }
+            }
+            trajectory.push([now, pos[0], pos[1]]);
+            pdop_rows.push([now, cap(p_true), cap(p_near)]);
+            while progress + 1 < path_pts.len() && (path_pts[progress + 1] - xy).norm() < 1.0 {
+                progress += 1;
+            }
+        }
+        if tty && Instant::now() >= next_status {
+            next_status = Instant::now() + Duration::from_millis(500);
+            let st = state.map_or("-".to_string(), |c| state_name(c).to_string());
+            let w = world.lock().expect("world");
+            eprint!(
+                "\r  t {:7.1} s  state {:<10} PDoP(true) {:5.2}  anchors {:2}  progress {:3.0} %  ",
+                now,
+                st,
+                pdop_rows.last().map_or(0.0, |r| r[1]),
+                w.vehicle.released().len(),
+                100.0 * progress as f64 / (path_pts.len().max(2) - 1) as f64
+            );
+        }
+        let done = flew && landed && !armed && matches!(state, Some(c) if c >= 5.0);
+        if done {
+            end_t = now;
+            break;
+        }
+        if now > t_max {
+            reason = Some(format!(
+                "mission not finished after {t_max:.0} s of simulated time"
+            ));
+            end_t = now;
+            break;
+        }
+        if daemon.is_finished() && pending_restart.is_none() {
+            reason = Some("the daemon stopped".into());
+            end_t = now;
+            break;
+        }
+    }
+    if tty {
+        eprintln!();
+    }
+    let _ = stop.send(());
+    let last = match tokio::time::timeout(Duration::from_secs(10), daemon).await {
+        Ok(Ok(Ok(s))) => s,
+        Ok(Ok(Err(e))) => return Err(format!("daemon: {e}")),
+        _ => None,
+    };
+    let snapshot = last.or_else(|| match state::load(&state::state_path(&cfg.state.dir)) {
+        Ok(Loaded::State(s)) => Some(*s),
+        _ => None,
+    });
+    let w = world.lock().expect("world");
+    let v = &w.vehicle;
+    let completed = reason.is_none() && v.companion_state == Some(5.0);
+    if reason.is_none() && !completed {
+        reason = Some(format!(
+            "the daemon ended in state {}",
+            v.companion_state.map_or("-", state_name)
+        ));
+    }
+    // The daemon's belief about every anchor, from its state file.
+    let dropped: Vec<crate::daemon::state::DroppedRecord> = snapshot
+        .as_ref()
+        .map(|s| s.dropped.clone())
+        .unwrap_or_default();
+    let mut anchors = Vec::new();
+    let (mut drop_e2, mut map_e2, mut corrected) = (0.0, 0.0, 0usize);
+    for (id, a) in &w.truth {
+        let rec = dropped.iter().find(|r| parse_id(&r.id) == Some(*id));
+        if let Some(r) = rec {
+            let corr = matches!(r.offset, crate::anchors::OffsetStatus::Corrected { .. });
+            corrected += usize::from(corr);
+            drop_e2 += (r.estimate[0] - a[0]).powi(2) + (r.estimate[1] - a[1]).powi(2);
+            map_e2 += (r.position[0] - a[0]).powi(2) + (r.position[1] - a[1]).powi(2);
+            anchors.push(AnchorReport {
+                id: fmt_id(*id),
+                x: a[0],
+                y: a[1],
+                x_est: Some(r.estimate[0]),
+                y_est: Some(r.estimate[1]),
+                x_corr: corr.then_some(r.position[0]),
+                y_corr: corr.then_some(r.position[1]),
+                deployed: true,
+                t: Some(r.t),
+            });
+        } else {
+            anchors.push(AnchorReport {
+                id: fmt_id(*id),
+                x: a[0],
+                y: a[1],
+                x_est: None,
+                y_est: None,
+                x_corr: None,
+                y_corr: None,
+                deployed: v.released().iter().any(|r| r.id == *id),
+                t: v.released().iter().find(|r| r.id == *id).map(|r| r.t),
+            });
+        }
+    }
+    let no_anchor_forgotten = v
+        .released()
+        .iter()
+        .all(|r| dropped.iter().any(|d| parse_id(&d.id) == Some(r.id)));
+    let n_drop = dropped.len();
+    let rms = |s2: f64, n: usize| if n == 0 { 0.0 } else { (s2 / n as f64).sqrt() };
+    let log_text = std::fs::read_to_string(&flight_log).unwrap_or_default();
+    let records: Vec<serde_json::Value> = log_text
+        .lines()
+        .filter_map(|l| serde_json::from_str(l).ok())
+        .collect();
+    let lat: Vec<f64> = records
+        .iter()
+        .filter(|r| r["kind"] == "plan_latency")
+        .filter_map(|r| r["latency_ms"].as_f64())
+        .map(|ms| ms / clock.speedup)
+        .collect();
+    let fix_failures = records.iter().filter(|r| r["kind"] == "no_fix").count();
+    let events: Vec<serde_json::Value> = records
+        .iter()
+        .filter(|r| r["kind"] == "mission")
+        .map(|r| r["event"].clone())
+        .collect();
+    // Setpoint gaps while the daemon ran and the link was up: the faults' windows excluded.
+    let excluded: Vec<(f64, f64)> = o
+        .faults
+        .iter()
+        .filter_map(|f| match f.kind {
+            FaultKind::LinkLoss { duration_s } => Some((f.at_s, f.at_s + duration_s + 1.0)),
+            FaultKind::Restart { down_s } => Some((f.at_s, f.at_s + down_s + 5.0)),
+            _ => None,
+        })
+        .collect();
+    // From the first arrival at flight height (ArduPilot climbs on NAV_TAKEOFF without
+    // setpoints, on purpose) to the landing command (the stream stops, on purpose).
+    let sp = &v.setpoint_times;
+    let mut max_gap: f64 = 0.0;
+    for w2 in sp.windows(2) {
+        let (a, b) = (w2[0], w2[1]);
+        if airborne_at.is_none_or(|t| a < t) || landing_at.is_some_and(|t| b > t) {
+            continue;
+        }
+        if excluded.iter().any(|(x, y)| a < *y && b > *x) {
+            continue;
+        }
+        // Landing: the daemon stops streaming on purpose.
+        max_gap = max_gap.max(b - a);
+    }
+    let sp_rate = if sp.len() > 1 {
+        (sp.len() - 1) as f64 / (sp[sp.len() - 1] - sp[0]).max(1e-9)
+    } else {
+        0.0
+    };
+    let verr: Vec<f64> = v.vision_errors.iter().map(|(_, e)| *e).collect();
+    let vrms = rms(verr.iter().map(|e| e * e).sum(), verr.len());
+    let sim = SimReport {
+        scenario: s.name.clone(),
+        planner: "ganp".into(),
+        seed: o.seed,
+        pdop_max: s.pdop_max,
+        anchors,
+        trajectory,
+        pdop: pdop_rows,
+        path: path_pts.iter().map(|p| [p.x, p.y]).collect(),
+        metrics: Metrics {
+            anchors_deployed: v.released().len(),
+            distance_m: distance,
+            max_pdop: cap(max_pdop),
+            violations,
+            planning_ms_total: lat.iter().sum(),
+            planning_ms_max: lat.iter().copied().fold(0.0, f64::max),
+            completed,
+            mission_time_s: end_t,
+            planning_calls: lat.len(),
+            position_error_rms_m: vrms,
+            anchor_error_rms_m: rms(map_e2, n_drop),
+            drop_error_rms_m: rms(drop_e2, n_drop),
+            offsets_corrected: corrected,
+            fix_failures,
+        },
+        reason,
+        events: Vec::new(),
+    };
+    Ok(SitlReport {
+        sim,
+        daemon: DaemonFigures {
+            setpoint_max_gap_s: max_gap,
+            setpoint_rate_hz: sp_rate,
+            vision_error_rms_m: vrms,
+            vision_messages: verr.len(),
+            max_pdop_nearest4: cap(max_near),
+            starts,
+            pilot_handbacks: handbacks,
+            no_anchor_forgotten,
+            statustext: v.statustext.iter().map(|(_, t)| t.clone()).collect(),
+            flight_log: flight_log.display().to_string(),
+            wall_s: wall0.elapsed().as_secs_f64(),
+            events,
+        },
+    })
+}
+
+fn stop_is_open(s: &tokio::sync::oneshot::Sender<()>) -> bool {
+    !s.is_closed()
+}
+
+fn cap(v: f64) -> f64 {
+    if v.is_finite() { v.min(99.0) } else { 99.0 }
+}
+
+fn state_name(c: f64) -> &'static str {
+    match c as i64 {
+        0 => "mission",
+        1 => "planning",
+        2 => "deployment",
+        3 => "placed",
+        4 => "returning",
+        5 => "finished",
+        6 => "failed",
+        _ => "?",
+    }
+}
+
+/// A summary of a SITL run.
+pub fn summary(r: &SitlReport) -> String {
+    let m = &r.sim.metrics;
+    let d = &r.daemon;
+    format!(
+        "sitl {} ({}): {}\n  anchors dropped {}   distance {:.1} m   mission time {:.1} s (wall {:.1} s)\n  max PDoP (true, best 4) {:.3} (limit {:.2})   rows above the limit {}   nearest-4 max {:.2}\n  planning: {} calls, worst {:.1} ms\n  vision error RMS {:.3} m over {} messages; drop error RMS {:.3} m, map error {:.3} m ({} corrected)\n  setpoints {:.1} Hz, longest gap {:.3} s; daemon starts {}; every dropped anchor in the state file: {}\n  flight log {}\n",
+        r.sim.scenario,
+        r.sim.planner,
+        if m.completed {
+            "completed".to_string()
+        } else {
+            format!("not completed: {}", r.sim.reason.as_deref().unwrap_or("?"))
+        },
+        m.anchors_deployed,
+        m.distance_m,
+        m.mission_time_s,
+        d.wall_s,
+        m.max_pdop,
+        r.sim.pdop_max,
+        m.violations,
+        d.max_pdop_nearest4,
+        m.planning_calls,
+        m.planning_ms_max,
+        d.vision_error_rms_m,
+        d.vision_messages,
+        m.drop_error_rms_m,
+        m.anchor_error_rms_m,
+        m.offsets_corrected,
+        d.setpoint_rate_hz,
+        d.setpoint_max_gap_s,
+        d.starts,
+        d.no_anchor_forgotten,
+        d.flight_log
+    )
+}

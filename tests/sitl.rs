@@ -1,0 +1,152 @@
+//! `ganpd sitl` flies every shipped scenario and every shipped fault file with the real daemon
+//! (core and drivers) against the simulated PX4/ArduPilot and DWM1001, 25 times faster than
+//! real time. Judged on the simulator's truth: the mission completes, the true PDoP (best 4
+//! of the anchors on the ground) stays within p^m along the flown trajectory, every released
+//! anchor is in the daemon's state file (across a restart too), and the setpoint stream never
+//! gaps beyond PX4's 1 s offboard-loss timeout outside a link-loss or restart window.
+
+use ganpd::config::Autopilot;
+use ganpd::scenario::Scenario;
+use ganpd::sitl::faults::{self, FaultKind};
+use ganpd::sitl::run::{SitlOptions, SitlReport, run_sitl};
+use std::path::{Path, PathBuf};
+
+const SPEEDUP: f64 = 25.0;
+
+fn root() -> PathBuf {
+    PathBuf::from(env!("CARGO_MANIFEST_DIR"))
+}
+
+fn fly(scenario: &Path, autopilot: Autopilot, fault_file: Option<&Path>, tag: &str) -> SitlReport {
+    let s = Scenario::load(scenario).unwrap();
+    let faults = fault_file
+        .map(|f| faults::load(f).unwrap())
+        .unwrap_or_default();
+    let log_dir = std::env::temp_dir().join(format!("ganpd-sitl-{}-{tag}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&log_dir);
+    let r = run_sitl(&SitlOptions {
+        scenario: s,
+        scenario_path: Some(scenario.to_path_buf()),
+        autopilot,
+        speedup: SPEEDUP,
+        seed: 1,
+        log_dir: log_dir.clone(),
+        faults,
+        status_line: false,
+    })
+    .unwrap();
+    eprintln!(
+        "{tag}: completed {} anchors {} max PDoP {:.3} gap {:.3} s wall {:.1} s starts {} handbacks {} vision RMS {:.3} m",
+        r.sim.metrics.completed,
+        r.sim.metrics.anchors_deployed,
+        r.sim.metrics.max_pdop,
+        r.daemon.setpoint_max_gap_s,
+        r.daemon.wall_s,
+        r.daemon.starts,
+        r.daemon.pilot_handbacks,
+        r.daemon.vision_error_rms_m
+    );
+    let _ = std::fs::remove_dir_all(&log_dir);
+    r
+}
+
+fn judge(r: &SitlReport, tag: &str) {
+    let m = &r.sim.metrics;
+    assert!(m.completed, "{tag}: {:?}", r.sim.reason);
+    assert!(
+        m.max_pdop <= r.sim.pdop_max && m.violations == 0,
+        "{tag}: true PDoP {:.3} > {} ({} rows)",
+        m.max_pdop,
+        r.sim.pdop_max,
+        m.violations
+    );
+    assert!(
+        r.daemon.no_anchor_forgotten,
+        "{tag}: a released anchor is missing from the state"
+    );
+    assert!(
+        r.daemon.setpoint_max_gap_s < 1.0,
+        "{tag}: setpoint gap {:.3} s",
+        r.daemon.setpoint_max_gap_s
+    );
+    assert!(
+        (18.0..=22.0).contains(&r.daemon.setpoint_rate_hz),
+        "{tag}: {:.1} Hz",
+        r.daemon.setpoint_rate_hz
+    );
+}
+
+#[test]
+fn every_shipped_scenario_flies_with_px4() {
+    let mut dir: Vec<PathBuf> = std::fs::read_dir(root().join("sitl/scenarios"))
+        .unwrap()
+        .map(|e| e.unwrap().path())
+        .filter(|p| p.extension().is_some_and(|x| x == "toml"))
+        .collect();
+    dir.sort();
+    assert!(dir.len() >= 6);
+    for p in &dir {
+        let tag = p.file_stem().unwrap().to_string_lossy().to_string();
+        let r = fly(p, Autopilot::Px4, None, &tag);
+        judge(&r, &tag);
+    }
+}
+
+#[test]
+fn ardupilot_flies_the_corridor_and_the_l_corridor() {
+    for name in ["corridor-60m", "l-corridor"] {
+        let p = root().join(format!("sitl/scenarios/{name}.toml"));
+        let tag = format!("ardupilot-{name}");
+        let r = fly(&p, Autopilot::Ardupilot, None, &tag);
+        judge(&r, &tag);
+    }
+}
+
+#[test]
+fn every_shipped_fault_file() {
+    let mut files: Vec<PathBuf> = std::fs::read_dir(root().join("sitl/faults"))
+        .unwrap()
+        .map(|e| e.unwrap().path())
+        .filter(|p| p.extension().is_some_and(|x| x == "toml"))
+        .collect();
+    files.sort();
+    assert!(files.len() >= 9);
+    let corridor = root().join("sitl/scenarios/corridor-60m.toml");
+    for f in &files {
+        let tag = f.file_stem().unwrap().to_string_lossy().to_string();
+        let r = fly(&corridor, Autopilot::Px4, Some(f), &tag);
+        judge(&r, &tag);
+        let kinds: Vec<FaultKind> = faults::load(f)
+            .unwrap()
+            .into_iter()
+            .map(|x| x.kind)
+            .collect();
+        for k in kinds {
+            match k {
+                FaultKind::Restart { .. } => {
+                    assert_eq!(r.daemon.starts, 2, "{tag}");
+                    assert!(r.daemon.pilot_handbacks >= 1, "{tag}: never handed back");
+                }
+                FaultKind::LinkLoss { .. } => {
+                    assert!(r.daemon.pilot_handbacks >= 1, "{tag}: never handed back");
+                }
+                FaultKind::ReleaseFails { .. } => {
+                    let lost = r
+                        .daemon
+                        .events
+                        .iter()
+                        .filter(|e| e["event"] == "drop_lost")
+                        .count();
+                    assert_eq!(lost, 1, "{tag}: one anchor lost");
+                }
+                FaultKind::UwbDropout { .. } => {
+                    assert!(
+                        r.daemon.statustext.iter().any(|t| t.contains("UwbLost")),
+                        "{tag}: no failsafe reported"
+                    );
+                }
+                _ => {}
+            }
+        }
+    }
+}
