@@ -228,6 +228,9 @@ pub struct DropSection {
 pub struct FailsafeSection {
     /// No fresh fix for this long: hold, seconds.
     pub uwb_timeout_s: f64,
+    /// The map's PDoP at the estimate must stay above p^m this long to start the PDoP
+    /// failsafe, and below it this long to clear it, seconds.
+    pub pdop_hold_s: f64,
     /// Then this action after `action_after_s`.
     pub action: FailsafeAction,
     pub action_after_s: f64,
@@ -396,6 +399,7 @@ pub fn validate(c: &DaemonConfig) -> Result<(), ConfigError> {
         ));
     }
     range("mission.climb_rate_m_s", c.mission.climb_rate_m_s, 0.1, 5.0)?;
+    range("failsafe.pdop_hold_s", c.failsafe.pdop_hold_s, 0.0, 30.0)?;
     if let Some(t) = &c.serial.tag_id {
         if crate::anchors::parse_id(t).is_none() {
             return Err(ConfigError(format!(

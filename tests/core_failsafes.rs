@@ -375,7 +375,10 @@ fn pdop_above_the_limit_holds_at_the_last_good_point() {
     // A gust carries the vehicle far down the corridor, beyond what the anchors cover.
     r.pos[0] = 45.0;
     r.target = None;
+    // Not at once: the map's PDoP must stay above p^m for failsafe.pdop_hold_s (1 s).
     r.run(0.5);
+    assert!(!r.failsafes().iter().any(|f| f.starts_with("PdopHigh")));
+    r.run(1.0);
     assert!(
         r.failsafes().iter().any(|f| f.starts_with("PdopHigh")),
         "{:?}",

@@ -27,6 +27,7 @@ use crate::mav::autopilot::{
 use crate::mav::codec::{self, Decoded, Decoder};
 use crate::mav::frame::NedFromMap;
 use crate::mission::{self, EndAction, Mission, MissionConfig, Output as MOut, State};
+use crate::pdop::selected_pdop;
 use crate::planner::{PlanOutcome, PlanRequest};
 use crate::scenario::Scenario;
 use crate::sim;
@@ -170,6 +171,9 @@ pub struct Core {
     flown: Vec<Vec2>,
     returning: Option<Vec<Vec2>>,
     ended: bool,
+    pdop_bad_since: Option<f64>,
+    pdop_good_since: Option<f64>,
+    last_cleared: Option<(FailsafeKind, f64, f64)>,
     battery_low: bool,
     became_anchor: bool,
     status_id: u16,
@@ -259,12 +263,7 @@ impl Core {
             }
             None => Mission::new(mcfg, map),
         };
-        let ned = NedFromMap {
-            map_x_heading_deg: cfg.frame.map_x_heading_deg,
-            origin_north_m: cfg.frame.origin_north_m,
-            origin_east_m: cfg.frame.origin_east_m,
-            plane_down_m: cfg.frame.plane_down_m,
-        };
+        let ned = NedFromMap::from(&cfg.frame);
         let m = &cfg.mavlink;
         let link = Autopilot::new(
             LinkSettings {
@@ -324,6 +323,9 @@ impl Core {
             flown: Vec::new(),
             returning: None,
             ended: false,
+            pdop_bad_since: None,
+            pdop_good_since: None,
+            last_cleared: None,
             battery_low: false,
             became_anchor: false,
             status_id: 0,
@@ -601,15 +603,42 @@ impl Core {
                     rejected: fx.rejected.len(),
                 });
                 self.send_vision(now, p, &fx.fix.covariance);
-                if fx.pdop <= self.cfg_pdop_max() {
+                // The PDoP the anchor map gives at the estimate, for the subset the tag uses:
+                // what the planner controls. A dropout that leaves 3 ranges for one epoch is
+                // not a geometry problem (and a missing fix is the UWB timeout's business).
+                let lim = self.mission.limits();
+                let map_pdop = selected_pdop(
+                    &self.mission.map().positions(),
+                    p,
+                    lim.range_max_m,
+                    lim.selection,
+                );
+                let hold = self.cfg.failsafe.pdop_hold_s;
+                let good = map_pdop <= self.cfg_pdop_max();
+                if good {
+                    self.pdop_bad_since = None;
+                    self.pdop_good_since.get_or_insert(now);
+                } else {
+                    self.pdop_good_since = None;
+                    self.pdop_bad_since.get_or_insert(now);
+                }
+                let good_long = self.pdop_good_since.is_some_and(|t| now - t >= hold);
+                let bad_long = self.pdop_bad_since.is_some_and(|t| now - t >= hold);
+                if good {
                     self.last_good = Some(p);
                     if self.link.flying() && self.flown.last().is_none_or(|q| (q - p).norm() >= 1.0)
                     {
                         self.flown.push(p);
                     }
                     if let Some(fs) = &self.failsafe {
-                        if !fs.acted && fs.kind != FailsafeKind::NoPlacement {
+                        let clears = match fs.kind {
+                            FailsafeKind::UwbLost => true,
+                            FailsafeKind::PdopHigh => good_long,
+                            FailsafeKind::NoPlacement => false,
+                        };
+                        if !fs.acted && clears {
                             let what = format!("{:?} cleared", fs.kind);
+                            self.last_cleared = Some((fs.kind, fs.since, now));
                             self.failsafe = None;
                             self.record(Record::Failsafe {
                                 t: now,
@@ -621,7 +650,7 @@ impl Core {
                             );
                         }
                     }
-                } else if self.link.flying() {
+                } else if self.link.flying() && bad_long {
                     self.begin_failsafe(now, FailsafeKind::PdopHigh);
                 }
                 self.step_return(now, p);
@@ -891,9 +920,15 @@ impl Core {
             .last_good
             .or_else(|| self.mission.fix().map(|f| f.fix.position))
             .unwrap_or_else(|| self.mission.path()[0]);
+        // Back in the same failsafe within 10 s of clearing it: the clock keeps running, so a
+        // hold that keeps flapping still reaches its configured action.
+        let since = match self.last_cleared {
+            Some((k, since, cleared)) if k == kind && now - cleared < 10.0 => since,
+            _ => now,
+        };
         self.failsafe = Some(Failsafe {
             kind,
-            since: now,
+            since,
             hold,
             acted: false,
         });

@@ -21,6 +21,17 @@ pub struct NedFromMap {
     pub plane_down_m: f64,
 }
 
+impl From<&crate::config::FrameSection> for NedFromMap {
+    fn from(f: &crate::config::FrameSection) -> Self {
+        Self {
+            map_x_heading_deg: f.map_x_heading_deg,
+            origin_north_m: f.origin_north_m,
+            origin_east_m: f.origin_east_m,
+            plane_down_m: f.plane_down_m,
+        }
+    }
+}
+
 impl NedFromMap {
     /// The horizontal part as a matrix R with ned_ne = origin + R * map_xy.
     fn rotation(&self) -> Matrix2<f64> {

@@ -225,12 +225,7 @@ async fn fly(o: &SitlOptions, scen_path: &Path) -> Result<SitlReport, String> {
         .map_err(|e| e.to_string())?;
     let port = sock.local_addr().map_err(|e| e.to_string())?.port();
     let cfg = daemon_config(o, scen_path, port);
-    let ned = NedFromMap {
-        map_x_heading_deg: cfg.frame.map_x_heading_deg,
-        origin_north_m: cfg.frame.origin_north_m,
-        origin_east_m: cfg.frame.origin_east_m,
-        plane_down_m: cfg.frame.plane_down_m,
-    };
+    let ned = NedFromMap::from(&cfg.frame);
     let s = &o.scenario;
     let payload: Vec<u16> = s.spare_ids.iter().filter_map(|i| parse_id(i)).collect();
     let world = Arc::new(Mutex::new(World {

@@ -91,6 +91,7 @@ pub struct SimVehicle {
     /// Refuse this many releases from now on (fault injection).
     pub fail_releases: u32,
     fail_streak: u32,
+    hold_at: Option<[f64; 3]>,
     /// Refuse the next OFFBOARD/GUIDED request (fault injection).
     pub reject_next_mode: bool,
     out: VecDeque<MavMessage>,
@@ -137,6 +138,7 @@ impl SimVehicle {
             statustext: Vec::new(),
             fail_releases: 0,
             fail_streak: 0,
+            hold_at: None,
             reject_next_mode: false,
             out: VecDeque::new(),
             next_hb: 0.0,
@@ -417,20 +419,28 @@ impl SimVehicle {
             here[1] + self.nav_error.y,
             here[2],
         ];
+        // Hold, land and take off where the estimate was when they began, not where it drifts.
+        let steering = self.armed && !self.landing && self.takeoff_to.is_none() && self.offboard();
+        if steering || !self.armed {
+            self.hold_at = None;
+        } else if self.hold_at.is_none() {
+            self.integ = [0.0; 2];
+            self.hold_at = Some(here_est);
+        }
+        let h = self.hold_at.unwrap_or(here_est);
         let target = if !self.armed {
             None
         } else if self.landing {
-            Some([here_est[0], here_est[1], 0.0])
-        } else if let Some(h) = self.takeoff_to {
-            if here[2] >= h - 0.1 {
+            Some([h[0], h[1], 0.0])
+        } else if let Some(alt) = self.takeoff_to {
+            if here[2] >= alt - 0.1 {
                 self.takeoff_to = None;
             }
-            Some([here_est[0], here_est[1], h])
-        } else if self.offboard() {
+            Some([h[0], h[1], alt])
+        } else if steering {
             self.setpoint
         } else {
-            // Position hold (where the estimate is).
-            Some(here_est)
+            Some(h)
         };
         let mut acc = [0.0; 3];
         if let Some(tg) = target {
