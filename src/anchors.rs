@@ -24,6 +24,9 @@ pub fn parse_id(s: &str) -> Option<u16> {
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct OffsetSettings {
+    /// Estimate and apply offsets at all (section IV-B). The daemon turns it off by default:
+    /// see `ranging.offset_correction` in the README.
+    pub enabled: bool,
     /// Ranges averaged into one observation (the paper uses 10).
     pub ranges_per_position: u32,
     /// Observations (later positions) per estimate, at least 3.
@@ -49,6 +52,7 @@ pub struct OffsetSettings {
 impl Default for OffsetSettings {
     fn default() -> Self {
         Self {
+            enabled: true,
             ranges_per_position: 10,
             positions: 3,
             min_spacing_m: 2.0,

@@ -153,6 +153,8 @@ pub struct RangingSection {
     /// Which 4 anchors the planner assumes the tag ranges to: `nearest` (what the DWM1001
     /// firmware does) or `best` (the paper's best-PDoP subset).
     pub selection: crate::pdop::Selection,
+    /// Estimate and apply the offset of dropped anchors (paper section IV-B).
+    pub offset_correction: bool,
     /// Chi-square gate of the residual test.
     pub residual_gate: f64,
 }

@@ -406,6 +406,9 @@ impl Mission {
     /// Offset observations: for each uncorrected dropped anchor heard, a fix without it and
     /// the horizontal range to it.
     fn observe_offsets(&mut self, ranges: &[RangeSample], altitude_m: f64, prior: Vec2) {
+        if !self.cfg.offset.enabled {
+            return;
+        }
         let candidates: Vec<(usize, f64)> = ranges
             .iter()
             .filter_map(|r| {

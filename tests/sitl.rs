@@ -74,6 +74,12 @@ fn judge(r: &SitlReport, tag: &str) {
         "{tag}: {:.1} Hz",
         r.daemon.setpoint_rate_hz
     );
+    // A guard, not a target: with offset correction on, chains of drops reached 1 to 2 m.
+    assert!(
+        r.daemon.vision_error_rms_m < 1.0,
+        "{tag}: vision error RMS {:.2} m",
+        r.daemon.vision_error_rms_m
+    );
 }
 
 #[test]

@@ -215,6 +215,7 @@ pub fn mission_config(
     );
     m.acceptance_radius_m = cfg.mission.acceptance_radius_m;
     m.limits.selection = cfg.ranging.selection;
+    m.offset.enabled = cfg.ranging.offset_correction;
     m.fusion = FusionSettings {
         calibration: cfg.ranging.calibration,
         height_tolerance_m: cfg.ranging.height_tolerance_m,
