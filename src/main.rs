@@ -109,6 +109,31 @@ enum Command {
         #[arg(long)]
         json: Option<PathBuf>,
     },
+    /// The simulated vehicle and DWM1001 alone, in real time, for a `ganpd run` started
+    /// separately with your own config: prints the pty serial device and the UDP port to use.
+    SimVehicle {
+        /// Scenario TOML (its anchors, start and payload); the built-in corridor when omitted.
+        #[arg(long)]
+        scenario: Option<PathBuf>,
+        /// Autopilot to behave like.
+        #[arg(long, value_enum, default_value_t = AutopilotChoice::Px4)]
+        autopilot: AutopilotChoice,
+        /// UDP port on 127.0.0.1 the vehicle listens on.
+        #[arg(long, default_value_t = 14540)]
+        port: u16,
+        /// Timed faults (see sitl/faults/; restart and serial_vanish do not apply).
+        #[arg(long)]
+        faults: Option<PathBuf>,
+        /// Report and scenario copy go here.
+        #[arg(long, default_value = "sitl-logs")]
+        log_dir: PathBuf,
+        /// Seed of the simulated ranging noise.
+        #[arg(long, default_value_t = 1)]
+        seed: u64,
+        /// Write the report as JSON at the end.
+        #[arg(long)]
+        json: Option<PathBuf>,
+    },
     /// The onboard service: DWM1001 serial in, MAVLink to the autopilot, GANP in between.
     Run {
         /// Configuration file (default /etc/ganpd/ganpd.toml when present).
@@ -218,7 +243,27 @@ fn dispatch(cli: Cli) -> Result<()> {
             log_dir,
             seed,
             json,
-        } => run_sitl(scenario, autopilot, speedup, faults, log_dir, seed, json),
+        } => run_sitl(
+            None, scenario, autopilot, speedup, faults, log_dir, seed, json,
+        ),
+        Command::SimVehicle {
+            scenario,
+            autopilot,
+            port,
+            faults,
+            log_dir,
+            seed,
+            json,
+        } => run_sitl(
+            Some(port),
+            scenario,
+            autopilot,
+            1.0,
+            faults,
+            log_dir,
+            seed,
+            json,
+        ),
     }
 }
 
@@ -301,7 +346,9 @@ fn run_simulate(m: MissionArgs, end: EndChoice, json: Option<PathBuf>) -> Result
     Ok(())
 }
 
+#[allow(clippy::too_many_arguments)]
 fn run_sitl(
+    external_port: Option<u16>,
     scenario: Option<PathBuf>,
     autopilot: AutopilotChoice,
     speedup: f64,
@@ -332,6 +379,7 @@ fn run_sitl(
         log_dir,
         faults,
         status_line: true,
+        external_port,
     };
     let report = ganpd::sitl::run::run_sitl(&opts).map_err(anyhow::Error::msg)?;
     print!("{}", ganpd::sitl::run::summary(&report));

@@ -33,6 +33,7 @@ fn fly(scenario: &Path, autopilot: Autopilot, fault_file: Option<&Path>, tag: &s
         log_dir: log_dir.clone(),
         faults,
         status_line: false,
+        external_port: None,
     })
     .unwrap();
     eprintln!(

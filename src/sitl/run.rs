@@ -23,7 +23,7 @@ use std::io::IsTerminal;
 use std::path::{Path, PathBuf};
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
-use tokio::io::{AsyncReadExt, AsyncWriteExt, DuplexStream};
+use tokio::io::{AsyncReadExt, AsyncWriteExt};
 use tokio::sync::mpsc;
 
 /// What to fly.
@@ -46,6 +46,10 @@ pub struct SitlOptions {
     pub faults: Vec<Fault>,
     /// Print a live status line on a terminal.
     pub status_line: bool,
+    /// Serve the endpoints for a daemon run elsewhere (`ganpd sim-vehicle`) instead of
+    /// running one in process: the vehicle listens on this UDP port of 127.0.0.1 and the
+    /// DWM1001 is the master side of a pty whose slave path is printed.
+    pub external_port: Option<u16>,
 }
 
 /// The daemon's own figures, beside the truth.
@@ -95,6 +99,12 @@ struct World {
     port_gone_until: f64,
     link_down_until: f64,
 }
+
+/// The emulator's side of the serial line: where it writes, and what the daemon wrote.
+type Device = (
+    tokio::io::WriteHalf<Box<dyn SerialIo>>,
+    mpsc::UnboundedReceiver<Vec<u8>>,
+);
 
 /// A running daemon: its task (returning the last snapshot written) and its stop switch.
 type Daemon = (
@@ -220,9 +230,9 @@ async fn fly(o: &SitlOptions, scen_path: &Path) -> Result<SitlReport, String> {
         epoch: Instant::now(),
         speedup: o.speedup.max(0.1),
     };
-    let sock = tokio::net::UdpSocket::bind("127.0.0.1:0")
+    let sock = tokio::net::UdpSocket::bind(("127.0.0.1", o.external_port.unwrap_or(0)))
         .await
-        .map_err(|e| e.to_string())?;
+        .map_err(|e| format!("127.0.0.1:{}: {e}", o.external_port.unwrap_or(0)))?;
     let port = sock.local_addr().map_err(|e| e.to_string())?.port();
     let cfg = daemon_config(o, scen_path, port);
     let ned = NedFromMap::from(&cfg.frame);
@@ -262,27 +272,28 @@ async fn fly(o: &SitlOptions, scen_path: &Path) -> Result<SitlReport, String> {
         link_down_until: f64::NEG_INFINITY,
     }));
     // The serial "device": each open makes a new byte stream; the emulator gets the other end.
-    let (port_tx, mut port_rx) = mpsc::unbounded_channel::<DuplexStream>();
-    let make_opener =
-        |world: Arc<Mutex<World>>, port_tx: mpsc::UnboundedSender<DuplexStream>| -> SerialOpener {
-            Box::new(move || {
-                let gone = {
-                    let w = world.lock().expect("world");
-                    clock.now() < w.port_gone_until
-                };
-                let res = if gone {
-                    Err(std::io::Error::new(
-                        std::io::ErrorKind::NotFound,
-                        "sitl: no such device (unplugged)",
-                    ))
-                } else {
-                    let (daemon_end, device_end) = tokio::io::duplex(1 << 16);
-                    let _ = port_tx.send(device_end);
-                    Ok(Box::new(daemon_end) as Box<dyn SerialIo>)
-                };
-                Box::pin(async move { res })
-            })
-        };
+    let (port_tx, mut port_rx) = mpsc::unbounded_channel::<Box<dyn SerialIo>>();
+    let make_opener = |world: Arc<Mutex<World>>,
+                       port_tx: mpsc::UnboundedSender<Box<dyn SerialIo>>|
+     -> SerialOpener {
+        Box::new(move || {
+            let gone = {
+                let w = world.lock().expect("world");
+                clock.now() < w.port_gone_until
+            };
+            let res = if gone {
+                Err(std::io::Error::new(
+                    std::io::ErrorKind::NotFound,
+                    "sitl: no such device (unplugged)",
+                ))
+            } else {
+                let (daemon_end, device_end) = tokio::io::duplex(1 << 16);
+                let _ = port_tx.send(Box::new(device_end));
+                Ok(Box::new(daemon_end) as Box<dyn SerialIo>)
+            };
+            Box::pin(async move { res })
+        })
+    };
     let unix = std::time::SystemTime::now()
         .duration_since(std::time::UNIX_EPOCH)
         .map(|d| d.as_secs())
@@ -315,14 +326,51 @@ async fn fly(o: &SitlOptions, scen_path: &Path) -> Result<SitlReport, String> {
         ));
         Ok((h, stop_tx))
     };
-    let (mut daemon, mut stop) = start_daemon(None)?;
-    let mut starts = 1usize;
+    // In process: start the daemon. External: a pty for its serial port, and wait for it.
+    let mut _pty_slave = None;
+    let (mut daemon, mut stop) = match o.external_port {
+        None => {
+            let (d, st) = start_daemon(None)?;
+            (Some(d), Some(st))
+        }
+        Some(p) => {
+            let (master, slave) =
+                tokio_serial::SerialStream::pair().map_err(|e| format!("pty: {e}"))?;
+            use tokio_serial::SerialPort;
+            let name = slave.name().unwrap_or_else(|| "?".into());
+            println!("serial device: {name}");
+            println!(
+                "mavlink: the vehicle listens on udp 127.0.0.1:{p} (mavlink.address = \"udpout:127.0.0.1:{p}\", system id {})",
+                cfg.mavlink.system_id
+            );
+            println!(
+                "autopilot: {:?}; Ctrl-C ends the run and prints the summary",
+                o.autopilot
+            );
+            let _ = port_tx.send(Box::new(master));
+            _pty_slave = Some(slave);
+            (None, None)
+        }
+    };
+    let mut starts = usize::from(daemon.is_some());
+    let interrupted = Arc::new(std::sync::atomic::AtomicBool::new(false));
+    if o.external_port.is_some() {
+        let flag = interrupted.clone();
+        tokio::spawn(async move {
+            let _ = tokio::signal::ctrl_c().await;
+            flag.store(true, std::sync::atomic::Ordering::SeqCst);
+        });
+    }
 
     let path = Polyline::new(s.waypoints.clone())
         .map_err(|e| e.to_string())?
         .densify(s.path_spacing_m);
     let path_pts: Vec<Vec2> = path.points().to_vec();
-    let t_max = 120.0 + 8.0 * path.length() / s.speed_m_s.max(0.5);
+    let t_max = if o.external_port.is_some() {
+        f64::INFINITY
+    } else {
+        120.0 + 8.0 * path.length() / s.speed_m_s.max(0.5)
+    };
     let mut faults = o.faults.clone();
     faults.sort_by(|a, b| a.at_s.total_cmp(&b.at_s));
     let mut fault_k = 0;
@@ -331,10 +379,7 @@ async fn fly(o: &SitlOptions, scen_path: &Path) -> Result<SitlReport, String> {
     let mut peer: Option<std::net::SocketAddr> = None;
     let mut seq = 0u8;
     let mut buf = vec![0u8; 65536];
-    let mut device: Option<(
-        tokio::io::WriteHalf<DuplexStream>,
-        mpsc::UnboundedReceiver<Vec<u8>>,
-    )> = None;
+    let mut device: Option<Device> = None;
     let mut trajectory = Vec::new();
     let mut pdop_rows = Vec::new();
     let (mut distance, mut max_pdop, mut violations, mut max_near) = (0.0, 0.0f64, 0usize, 0.0f64);
@@ -408,10 +453,12 @@ async fn fly(o: &SitlOptions, scen_path: &Path) -> Result<SitlReport, String> {
             }
         }
         if let Some(at) = pending_restart {
-            if !daemon.is_finished() && stop_is_open(&stop) {
-                // Killed: the task is dropped without a graceful stop.
-                daemon.abort();
-                device = None;
+            if let Some(d) = daemon.as_ref() {
+                if !d.is_finished() && stop.as_ref().is_some_and(stop_is_open) {
+                    // Killed: the task is dropped without a graceful stop.
+                    d.abort();
+                    device = None;
+                }
             }
             if now >= at {
                 pending_restart = None;
@@ -423,10 +470,12 @@ async fn fly(o: &SitlOptions, scen_path: &Path) -> Result<SitlReport, String> {
                     }
                     Err(e) => return Err(e.to_string()),
                 };
-                let (d, st) = start_daemon(restored)?;
-                daemon = d;
-                stop = st;
-                starts += 1;
+                if o.external_port.is_none() {
+                    let (d, st) = start_daemon(restored)?;
+                    daemon = Some(d);
+                    stop = Some(st);
+                    starts += 1;
+                }
             }
         }
         // MAVLink in.
@@ -567,8 +616,13 @@ async fn fly(o: &SitlOptions, scen_path: &Path) -> Result<SitlReport, String> {
             end_t = now;
             break;
         }
-        if daemon.is_finished() && pending_restart.is_none() {
+        if daemon.as_ref().is_some_and(|d| d.is_finished()) && pending_restart.is_none() {
             reason = Some("the daemon stopped".into());
+            end_t = now;
+            break;
+        }
+        if interrupted.load(std::sync::atomic::Ordering::SeqCst) {
+            reason = Some("interrupted".into());
             end_t = now;
             break;
         }
@@ -576,11 +630,16 @@ async fn fly(o: &SitlOptions, scen_path: &Path) -> Result<SitlReport, String> {
     if tty {
         eprintln!();
     }
-    let _ = stop.send(());
-    let last = match tokio::time::timeout(Duration::from_secs(10), daemon).await {
-        Ok(Ok(Ok(s))) => s,
-        Ok(Ok(Err(e))) => return Err(format!("daemon: {e}")),
-        _ => None,
+    if let Some(st) = stop {
+        let _ = st.send(());
+    }
+    let last = match daemon {
+        Some(d) => match tokio::time::timeout(Duration::from_secs(10), d).await {
+            Ok(Ok(Ok(s))) => s,
+            Ok(Ok(Err(e))) => return Err(format!("daemon: {e}")),
+            _ => None,
+        },
+        None => None,
     };
     let snapshot = last.or_else(|| match state::load(&state::state_path(&cfg.state.dir)) {
         Ok(Loaded::State(s)) => Some(*s),
