@@ -96,6 +96,9 @@ enum Command {
         /// Simulated seconds per wall-clock second.
         #[arg(long, default_value_t = 10.0)]
         speedup: f64,
+        /// The PANS interface the daemon uses: shell (lec stream) or tlv (dwm_loc_get).
+        #[arg(long, value_enum, default_value_t = InterfaceChoice::Shell)]
+        interface: InterfaceChoice,
         /// Timed faults (see sitl/faults/).
         #[arg(long)]
         faults: Option<PathBuf>,
@@ -169,6 +172,14 @@ struct MissionArgs {
 }
 
 #[derive(Clone, Copy, clap::ValueEnum)]
+enum InterfaceChoice {
+    /// Shell mode, `lec` stream.
+    Shell,
+    /// Generic TLV mode, `dwm_loc_get` polling.
+    Tlv,
+}
+
+#[derive(Clone, Copy, clap::ValueEnum)]
 enum AutopilotChoice {
     /// PX4 (OFFBOARD).
     Px4,
@@ -239,13 +250,25 @@ fn dispatch(cli: Cli) -> Result<()> {
             scenario,
             autopilot,
             speedup,
+            interface,
             faults,
             log_dir,
             seed,
             json,
-        } => run_sitl(
-            None, scenario, autopilot, speedup, faults, log_dir, seed, json,
-        ),
+        } => run_sitl(SitlArgs {
+            external_port: None,
+            scenario,
+            autopilot,
+            speedup,
+            interface: match interface {
+                InterfaceChoice::Shell => ganpd::dwm::Interface::Shell,
+                InterfaceChoice::Tlv => ganpd::dwm::Interface::Tlv,
+            },
+            faults,
+            log_dir,
+            seed,
+            json,
+        }),
         Command::SimVehicle {
             scenario,
             autopilot,
@@ -254,16 +277,17 @@ fn dispatch(cli: Cli) -> Result<()> {
             log_dir,
             seed,
             json,
-        } => run_sitl(
-            Some(port),
+        } => run_sitl(SitlArgs {
+            external_port: Some(port),
             scenario,
             autopilot,
-            1.0,
+            speedup: 1.0,
+            interface: ganpd::dwm::Interface::Shell,
             faults,
             log_dir,
             seed,
             json,
-        ),
+        }),
     }
 }
 
@@ -346,17 +370,31 @@ fn run_simulate(m: MissionArgs, end: EndChoice, json: Option<PathBuf>) -> Result
     Ok(())
 }
 
-#[allow(clippy::too_many_arguments)]
-fn run_sitl(
+/// `sitl` and `sim-vehicle`, validated by clap.
+struct SitlArgs {
     external_port: Option<u16>,
     scenario: Option<PathBuf>,
     autopilot: AutopilotChoice,
     speedup: f64,
+    interface: ganpd::dwm::Interface,
     faults: Option<PathBuf>,
     log_dir: PathBuf,
     seed: u64,
     json: Option<PathBuf>,
-) -> Result<()> {
+}
+
+fn run_sitl(a: SitlArgs) -> Result<()> {
+    let SitlArgs {
+        external_port,
+        scenario,
+        autopilot,
+        speedup,
+        interface,
+        faults,
+        log_dir,
+        seed,
+        json,
+    } = a;
     if !(speedup.is_finite() && (0.1..=100.0).contains(&speedup)) {
         anyhow::bail!("--speedup {speedup}: must be within 0.1..=100");
     }
@@ -379,6 +417,7 @@ fn run_sitl(
         log_dir,
         faults,
         status_line: true,
+        interface,
         external_port,
     };
     let report = ganpd::sitl::run::run_sitl(&opts).map_err(anyhow::Error::msg)?;

@@ -6,6 +6,7 @@
 //! gaps beyond PX4's 1 s offboard-loss timeout outside a link-loss or restart window.
 
 use ganpd::config::Autopilot;
+use ganpd::dwm::Interface;
 use ganpd::scenario::Scenario;
 use ganpd::sitl::faults::{self, FaultKind};
 use ganpd::sitl::run::{SitlOptions, SitlReport, run_sitl};
@@ -18,6 +19,16 @@ fn root() -> PathBuf {
 }
 
 fn fly(scenario: &Path, autopilot: Autopilot, fault_file: Option<&Path>, tag: &str) -> SitlReport {
+    fly_with(scenario, autopilot, Interface::Shell, fault_file, tag)
+}
+
+fn fly_with(
+    scenario: &Path,
+    autopilot: Autopilot,
+    interface: Interface,
+    fault_file: Option<&Path>,
+    tag: &str,
+) -> SitlReport {
     let s = Scenario::load(scenario).unwrap();
     let faults = fault_file
         .map(|f| faults::load(f).unwrap())
@@ -33,6 +44,7 @@ fn fly(scenario: &Path, autopilot: Autopilot, fault_file: Option<&Path>, tag: &s
         log_dir: log_dir.clone(),
         faults,
         status_line: false,
+        interface,
         external_port: None,
     })
     .unwrap();
@@ -107,6 +119,11 @@ fn ardupilot_flies_the_corridor_and_the_l_corridor() {
         let r = fly(&p, Autopilot::Ardupilot, None, &tag);
         judge(&r, &tag);
     }
+    // The generic TLV interface (dwm_loc_get polling) instead of the shell's lec stream.
+    let p = root().join("sitl/scenarios/corridor-60m.toml");
+    let tag = "ardupilot-tlv-corridor-60m";
+    let r = fly_with(&p, Autopilot::Ardupilot, Interface::Tlv, None, tag);
+    judge(&r, tag);
 }
 
 #[test]

@@ -46,6 +46,8 @@ pub struct SitlOptions {
     pub faults: Vec<Fault>,
     /// Print a live status line on a terminal.
     pub status_line: bool,
+    /// The PANS interface the daemon uses (the emulator answers both).
+    pub interface: crate::dwm::Interface,
     /// Serve the endpoints for a daemon run elsewhere (`ganpd sim-vehicle`) instead of
     /// running one in process: the vehicle listens on this UDP port of 127.0.0.1 and the
     /// DWM1001 is the master side of a pty whose slave path is printed.
@@ -134,6 +136,7 @@ fn daemon_config(o: &SitlOptions, scenario_path: &Path, vehicle_port: u16) -> Da
     c.mavlink.start = StartMode::Auto;
     c.ranging.calibration = o.scenario.ranging;
     c.serial.port = "sitl".into();
+    c.serial.interface = o.interface;
     c.serial.tag_id = Some("0C2A".into());
     c.state.dir = o.log_dir.join("state");
     c.log.dir = o.log_dir.clone();
