@@ -119,7 +119,7 @@ impl Rig {
                     let out = planner::plan(&request);
                     self.core.handle_plan(self.t, id, out);
                 }
-                Output::Persist(_) => {}
+                Output::Persist(_) | Output::Received(_) => {}
                 Output::Record(r) => self.records.push(r),
             }
         }

@@ -65,6 +65,7 @@ async fn unplug_replug_reconnects_with_backoff_and_reports_the_gap() {
     let sinks = Sinks {
         state_file: dir.join("state.json"),
         flight_log: Some(log.clone()),
+        tlog: None,
         notify_systemd: false,
     };
     let (stop_tx, stop_rx) = tokio::sync::oneshot::channel::<()>();

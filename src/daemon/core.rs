@@ -99,6 +99,8 @@ pub enum Output {
     Serial(Vec<u8>),
     /// An encoded MAVLink frame for the autopilot link.
     Mavlink(Vec<u8>),
+    /// A MAVLink frame received (raw bytes), for the .tlog.
+    Received(Vec<u8>),
     /// Run this planning request (off the I/O path) and hand the result to
     /// [`Core::handle_plan`] with the same id.
     Plan { id: u64, request: Box<PlanRequest> },
@@ -730,6 +732,7 @@ impl Core {
         while let Some(d) = self.mav_in.next(true) {
             match d {
                 Decoded::Frame(f) => {
+                    self.out.push_back(Output::Received(f.raw.clone()));
                     if let Some((s, _)) = self.signing.as_mut() {
                         if let Err(why) = s.check(&f.raw, f.signed) {
                             let what = format!(

@@ -58,6 +58,10 @@ pub struct Sinks {
     pub state_file: PathBuf,
     /// The flight log (JSON lines), if any.
     pub flight_log: Option<PathBuf>,
+    /// The MAVLink telemetry log of all traffic both ways, if any: records of an 8-byte
+    /// big-endian Unix time in microseconds, then the raw frame (QGroundControl, MAVProxy,
+    /// Mission Planner and pymavlink read it).
+    pub tlog: Option<PathBuf>,
     /// Send READY/WATCHDOG to systemd.
     pub notify_systemd: bool,
 }
@@ -295,6 +299,31 @@ pub async fn run(
         }
         None => None,
     };
+    let mut tlog = match &sinks.tlog {
+        Some(p) => {
+            if let Some(d) = p.parent() {
+                std::fs::create_dir_all(d)?;
+            }
+            Some(std::io::BufWriter::new(
+                std::fs::OpenOptions::new()
+                    .create(true)
+                    .append(true)
+                    .open(p)?,
+            ))
+        }
+        None => None,
+    };
+    let tlog_record = |w: &mut Option<std::io::BufWriter<std::fs::File>>, frame: &[u8]| {
+        use std::io::Write;
+        if let Some(w) = w.as_mut() {
+            let us = std::time::SystemTime::now()
+                .duration_since(std::time::UNIX_EPOCH)
+                .map(|d| d.as_micros() as u64)
+                .unwrap_or(0);
+            let _ = w.write_all(&us.to_be_bytes());
+            let _ = w.write_all(frame);
+        }
+    };
     if sinks.notify_systemd {
         let _ = sd_notify::notify(&[sd_notify::NotifyState::Ready]);
     }
@@ -316,17 +345,21 @@ pub async fn run(
                         let _ = tx.send(b);
                     }
                 }
-                Output::Mavlink(b) => match &mut mav {
-                    Mav::Udp { sock, peer, .. } => {
-                        if let Some(p) = peer {
-                            // A full socket buffer drops the frame rather than blocking the loop.
-                            let _ = sock.try_send_to(&b, *p);
+                Output::Received(b) => tlog_record(&mut tlog, &b),
+                Output::Mavlink(b) => {
+                    tlog_record(&mut tlog, &b);
+                    match &mut mav {
+                        Mav::Udp { sock, peer, .. } => {
+                            if let Some(p) = peer {
+                                // A full socket buffer drops the frame rather than blocking the loop.
+                                let _ = sock.try_send_to(&b, *p);
+                            }
+                        }
+                        Mav::Stream { tx, .. } => {
+                            let _ = tx.send(b);
                         }
                     }
-                    Mav::Stream { tx, .. } => {
-                        let _ = tx.send(b);
-                    }
-                },
+                }
                 Output::Plan { id, request } => {
                     let (tx, rx) = oneshot::channel();
                     rayon::spawn(move || {
@@ -353,7 +386,12 @@ pub async fn run(
                 }
             }
         }
+        // Flushed every turn of the loop: a SIGKILL loses at most what one turn produced.
         if let Some(w) = flight_log.as_mut() {
+            use std::io::Write;
+            let _ = w.flush();
+        }
+        if let Some(w) = tlog.as_mut() {
             use std::io::Write;
             let _ = w.flush();
         }

@@ -172,6 +172,7 @@ pub fn main(config_file: Option<PathBuf>, fresh: bool) -> Result<(), Stop> {
     let sinks = Sinks {
         state_file,
         flight_log: Some(cfg.log.dir.join(format!("flight-{unix}.jsonl"))),
+        tlog: Some(cfg.log.dir.join(format!("flight-{unix}.tlog"))),
         notify_systemd: std::env::var_os("NOTIFY_SOCKET").is_some(),
     };
     let drivers = DriverSettings {

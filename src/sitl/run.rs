@@ -305,6 +305,7 @@ async fn fly(o: &SitlOptions, scen_path: &Path) -> Result<SitlReport, String> {
     let sinks = Sinks {
         state_file: state::state_path(&cfg.state.dir),
         flight_log: Some(flight_log.clone()),
+        tlog: Some(flight_log.with_extension("tlog")),
         notify_systemd: false,
     };
     let drivers = DriverSettings {

@@ -1,0 +1,112 @@
+//! Every flight writes a MAVLink .tlog of the traffic both ways. A SITL flight's .tlog is read
+//! back two ways: record by record (8-byte big-endian Unix microseconds, then exactly one
+//! frame), and by rust-mavlink's own reader (an implementation independent of ours, which
+//! skips the timestamps as QGroundControl and MAVProxy do). A copy cut in the middle of a
+//! record (a SIGKILL mid-write) still yields every complete record.
+
+use ganpd::config::Autopilot;
+use ganpd::dwm::Interface;
+use ganpd::scenario::Scenario;
+use ganpd::sitl::run::{SitlOptions, run_sitl};
+use mavlink::dialects::common::MavMessage;
+use mavlink::{MavlinkReader, Message};
+
+/// (timestamp, frame) records, and the byte count left over (a cut record).
+fn records(bytes: &[u8]) -> (Vec<(u64, Vec<u8>)>, usize) {
+    let mut out = Vec::new();
+    let mut k = 0;
+    while k + 8 + 2 <= bytes.len() {
+        let ts = u64::from_be_bytes(bytes[k..k + 8].try_into().unwrap());
+        let f = &bytes[k + 8..];
+        let len = match f[0] {
+            0xFD => 12 + f[1] as usize + if f[2] & 1 != 0 { 13 } else { 0 },
+            0xFE => 8 + f[1] as usize,
+            b => panic!("byte {:#x} at offset {} does not start a frame", b, k + 8),
+        };
+        if f.len() < len {
+            break;
+        }
+        out.push((ts, f[..len].to_vec()));
+        k += 8 + len;
+    }
+    (out, bytes.len() - k)
+}
+
+#[test]
+fn a_sitl_flight_leaves_a_tlog_that_independent_readers_parse() {
+    let path = std::path::PathBuf::from(concat!(
+        env!("CARGO_MANIFEST_DIR"),
+        "/sitl/scenarios/corridor-60m.toml"
+    ));
+    let s = Scenario::load(&path).unwrap();
+    let log_dir = std::env::temp_dir().join(format!("ganpd-tlog-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&log_dir);
+    let r = run_sitl(&SitlOptions {
+        scenario: s,
+        scenario_path: Some(path.clone()),
+        autopilot: Autopilot::Px4,
+        speedup: 20.0,
+        seed: 3,
+        log_dir: log_dir.clone(),
+        faults: Vec::new(),
+        status_line: false,
+        interface: Interface::Shell,
+        external_port: None,
+    })
+    .unwrap();
+    assert!(r.sim.metrics.completed, "{:?}", r.sim.reason);
+    let tlog = std::path::PathBuf::from(&r.daemon.flight_log).with_extension("tlog");
+    let bytes = std::fs::read(&tlog).unwrap();
+
+    // Record by record.
+    let (recs, rest) = records(&bytes);
+    assert_eq!(rest, 0, "a partial record at the end of a closed log");
+    assert!(
+        recs.windows(2).all(|w| w[0].0 <= w[1].0),
+        "timestamps go back"
+    );
+    let now_us = std::time::SystemTime::now()
+        .duration_since(std::time::UNIX_EPOCH)
+        .unwrap()
+        .as_micros() as u64;
+    assert!(recs[0].0 > now_us - 3_600_000_000 && recs.last().unwrap().0 <= now_us);
+    let span_s = (recs.last().unwrap().0 - recs[0].0) as f64 / 1e6;
+
+    // rust-mavlink's reader over the whole file.
+    let mut rd = MavlinkReader::new(std::io::Cursor::new(bytes.clone()));
+    let (mut ours, mut theirs, mut setpoints, mut vision, mut n) = (0, 0, 0, 0, 0);
+    while let Ok((h, m)) = rd.read_any_message::<MavMessage>() {
+        n += 1;
+        match (&m, h.component_id) {
+            (MavMessage::HEARTBEAT(_), 191) => ours += 1,
+            (MavMessage::HEARTBEAT(_), 1) => theirs += 1,
+            (MavMessage::SET_POSITION_TARGET_LOCAL_NED(_), 191) => setpoints += 1,
+            (MavMessage::VISION_POSITION_ESTIMATE(_), 191) => vision += 1,
+            _ => {}
+        }
+        let _ = m.message_id();
+    }
+    assert_eq!(n, recs.len(), "rust-mavlink and the record walk disagree");
+    // The log spans the mission in wall time; the daemon's clock runs 20 times faster.
+    let sim_s = span_s * 20.0;
+    assert!(
+        ours as f64 >= 0.8 * sim_s && theirs as f64 >= 0.8 * sim_s,
+        "{ours} / {theirs} heartbeats over {sim_s:.0} s"
+    );
+    assert!(
+        setpoints as f64 >= 0.8 * 20.0 * (sim_s - 10.0),
+        "{setpoints} setpoints"
+    );
+    assert!(vision > 100, "{vision} vision messages");
+
+    // Cut mid-record: every complete record is still there.
+    let cut = &bytes[..bytes.len() - 7];
+    let (recs2, rest2) = records(cut);
+    assert_eq!(recs2.len(), recs.len() - 1);
+    assert!(rest2 > 0);
+    eprintln!(
+        "tlog: {} records over {span_s:.1} s wall ({sim_s:.0} s simulated): {ours} + {theirs} heartbeats, {setpoints} setpoints, {vision} vision",
+        recs.len()
+    );
+    let _ = std::fs::remove_dir_all(&log_dir);
+}
