@@ -285,34 +285,8 @@ pub async fn run(
         }
         last
     });
-    let mut flight_log = match &sinks.flight_log {
-        Some(p) => {
-            if let Some(d) = p.parent() {
-                std::fs::create_dir_all(d)?;
-            }
-            Some(std::io::BufWriter::new(
-                std::fs::OpenOptions::new()
-                    .create(true)
-                    .append(true)
-                    .open(p)?,
-            ))
-        }
-        None => None,
-    };
-    let mut tlog = match &sinks.tlog {
-        Some(p) => {
-            if let Some(d) = p.parent() {
-                std::fs::create_dir_all(d)?;
-            }
-            Some(std::io::BufWriter::new(
-                std::fs::OpenOptions::new()
-                    .create(true)
-                    .append(true)
-                    .open(p)?,
-            ))
-        }
-        None => None,
-    };
+    let mut flight_log = sinks.flight_log.as_deref().map(open_append).transpose()?;
+    let mut tlog = sinks.tlog.as_deref().map(open_append).transpose()?;
     let tlog_record = |w: &mut Option<std::io::BufWriter<std::fs::File>>, frame: &[u8]| {
         use std::io::Write;
         if let Some(w) = w.as_mut() {
@@ -448,6 +422,19 @@ pub async fn run(
     drop(state_tx);
     let last = writer.await.unwrap_or(None);
     Ok(last)
+}
+
+/// A log file opened for appending (its directory created), buffered.
+fn open_append(p: &std::path::Path) -> io::Result<std::io::BufWriter<std::fs::File>> {
+    if let Some(d) = p.parent() {
+        std::fs::create_dir_all(d)?;
+    }
+    let f = std::fs::OpenOptions::new()
+        .create(true)
+        .append(true)
+        .open(p)
+        .map_err(|e| io::Error::new(e.kind(), format!("{}: {e}", p.display())))?;
+    Ok(std::io::BufWriter::new(f))
 }
 
 async fn recv_mav(mav: &mut Mav, buf: &mut [u8]) -> io::Result<Option<usize>> {
