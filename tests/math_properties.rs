@@ -87,7 +87,8 @@ proptest! {
         prop_assert!((f.position - s).norm() < 1e-8, "error {}", (f.position - s).norm());
         prop_assert!(f.covariance[(0, 0)] > 0.0 && f.covariance[(1, 1)] > 0.0);
         let r = refine(&obs, f.position, RefineOptions::default()).unwrap();
-        prop_assert!((r.fix.position - s).norm() < 1e-8);
+        // The refinement on the raw ranges is exact to the 1e-9 m.
+        prop_assert!((r.fix.position - s).norm() < 1e-9, "refined error {}", (r.fix.position - s).norm());
     }
 
     #[test]
