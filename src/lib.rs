@@ -45,6 +45,7 @@ pub mod pdop;
 pub mod planner;
 pub mod plot;
 pub mod ranging;
+pub mod review;
 pub mod scenario;
 pub mod sim;
 pub mod sitl;

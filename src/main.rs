@@ -137,6 +137,22 @@ enum Command {
         #[arg(long)]
         json: Option<PathBuf>,
     },
+    /// A flight record's time series as CSV (fixes, events, plans).
+    Export {
+        /// The flight record.
+        log: PathBuf,
+        /// Output directory.
+        #[arg(long)]
+        csv: PathBuf,
+    },
+    /// Review a flight record (flight-*.jsonl): report.html and summary.json.
+    Review {
+        /// The flight record.
+        log: PathBuf,
+        /// Output directory.
+        #[arg(long, default_value = "review")]
+        out: PathBuf,
+    },
     /// The onboard service: DWM1001 serial in, MAVLink to the autopilot, GANP in between.
     Run {
         /// Configuration file (default /etc/ganpd/ganpd.toml when present).
@@ -246,6 +262,37 @@ fn dispatch(cli: Cli) -> Result<()> {
         } => run_tune(scenario, seeds, json),
         Command::Heatmap { mission, out } => run_heatmap(mission, out),
         Command::Run { .. } => unreachable!("handled in main"),
+        Command::Export { log, csv } => {
+            let n = ganpd::review::export_csv(&log, &csv).map_err(anyhow::Error::msg)?;
+            println!(
+                "{} fixes, {} events, {} plans written to {}",
+                n[0],
+                n[1],
+                n[2],
+                csv.display()
+            );
+            Ok(())
+        }
+        Command::Review { log, out } => {
+            let r = ganpd::review::review(&log).map_err(anyhow::Error::msg)?;
+            ganpd::review::write(&r, &out).map_err(anyhow::Error::msg)?;
+            let s = &r.summary;
+            println!(
+                "{}: {} anchors dropped, {:.0} s, max PDoP {:.3}, {} failsafe event(s){}",
+                s.scenario,
+                s.anchors_dropped,
+                s.duration_s,
+                s.max_pdop,
+                s.failsafes.len(),
+                if s.bad_lines > 0 {
+                    format!(", {} unreadable line(s)", s.bad_lines)
+                } else {
+                    String::new()
+                }
+            );
+            println!("report: {}", out.join("report.html").display());
+            Ok(())
+        }
         Command::Sitl {
             scenario,
             autopilot,

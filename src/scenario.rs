@@ -164,6 +164,74 @@ struct RawScenario {
     ranging: Option<RangeCalibration>,
 }
 
+/// A scenario written back as TOML (the daemon reads missions by path; flight logs carry it).
+#[derive(Serialize)]
+struct ScenarioToml {
+    name: String,
+    pdop_max: f64,
+    range_max_m: f64,
+    altitude_m: f64,
+    spare_anchors: usize,
+    spare_ids: Vec<String>,
+    path_spacing_m: f64,
+    speed_m_s: f64,
+    ganp: GanpSettings,
+    ranging: crate::ranging::RangeCalibration,
+    anchor: Vec<AnchorToml>,
+    path: PathToml,
+}
+
+#[derive(Serialize)]
+struct AnchorToml {
+    id: String,
+    x: f64,
+    y: f64,
+    z: f64,
+}
+
+#[derive(Serialize)]
+struct PathToml {
+    waypoints: Vec<[f64; 2]>,
+}
+
+impl From<&Scenario> for ScenarioToml {
+    fn from(s: &Scenario) -> Self {
+        Self {
+            name: s.name.clone(),
+            pdop_max: s.pdop_max,
+            range_max_m: s.range_max_m,
+            altitude_m: s.altitude_m,
+            spare_anchors: s.spare_ids.len(),
+            spare_ids: s.spare_ids.clone(),
+            path_spacing_m: s.path_spacing_m,
+            speed_m_s: s.speed_m_s,
+            ganp: s.ganp,
+            ranging: s.ranging,
+            anchor: s
+                .anchors
+                .iter()
+                .map(|a| AnchorToml {
+                    id: a.id.clone(),
+                    x: a.position.x,
+                    y: a.position.y,
+                    z: a.z,
+                })
+                .collect(),
+            path: PathToml {
+                waypoints: s.waypoints.iter().map(|p| [p.x, p.y]).collect(),
+            },
+        }
+    }
+}
+
+impl Scenario {
+    /// The scenario as TOML that [`Scenario::parse`] reads back to an equal scenario (the path
+    /// as its vertices, RRT paths included).
+    pub fn to_toml(&self) -> String {
+        toml::to_string(&ScenarioToml::from(self)).expect("plain data serialises")
+    }
+}
+
 /// A short address: exactly 4 hex digits; returned upper case.
 pub fn parse_short_id(s: &str) -> Option<String> {
     (s.len() == 4 && s.chars().all(|c| c.is_ascii_hexdigit())).then(|| s.to_ascii_uppercase())

@@ -47,6 +47,15 @@ const SIGNING_PERSIST_MARGIN: u64 = 20 * 100_000;
 #[derive(Debug, Clone, PartialEq, Serialize)]
 #[serde(tag = "kind", rename_all = "snake_case")]
 pub enum Record {
+    /// The flight's set-up, first in every log: the mission (as scenario TOML), the path points
+    /// in use, the effective configuration and the seed.
+    Start {
+        scenario_toml: String,
+        path: Vec<[f64; 2]>,
+        config: serde_json::Value,
+        seed: u64,
+        resumed: bool,
+    },
     /// A mission event.
     Mission { event: mission::Event },
     /// A fused fix (map frame).
@@ -340,6 +349,14 @@ impl Core {
             height_default_warned: false,
             cfg,
         };
+        let start = Record::Start {
+            scenario_toml: scenario.to_toml(),
+            path: core.mission.path().iter().map(|p| [p.x, p.y]).collect(),
+            config: serde_json::to_value(&core.cfg).unwrap_or(serde_json::Value::Null),
+            seed: core.cfg.mission.seed,
+            resumed: restored.is_some(),
+        };
+        core.record(start);
         if restored.is_some() {
             // The restored mission re-emits its hold target; nothing else is pending.
             core.drain_mission(0.0);

@@ -238,6 +238,9 @@ fn log_record(r: &Record) {
         } => tracing::info!(connected, gap_s = ?gap_s, "serial"),
         Record::Link { what, .. } => tracing::info!(link = %what),
         Record::BecameAnchor { id, x, y, .. } => tracing::info!(?id, x, y, "became an anchor"),
+        Record::Start { seed, resumed, .. } => {
+            tracing::info!(seed, resumed, "flight record started")
+        }
     }
 }
 

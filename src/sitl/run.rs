@@ -151,8 +151,7 @@ pub fn run_sitl(o: &SitlOptions) -> Result<SitlReport, String> {
         Some(p) => p.clone(),
         None => {
             let p = o.log_dir.join("scenario.toml");
-            let text =
-                toml::to_string(&ScenarioToml::from(&o.scenario)).map_err(|e| e.to_string())?;
+            let text = o.scenario.to_toml();
             std::fs::write(&p, text).map_err(|e| format!("{}: {e}", p.display()))?;
             p
         }
@@ -165,66 +164,6 @@ pub fn run_sitl(o: &SitlOptions) -> Result<SitlReport, String> {
         .build()
         .map_err(|e| e.to_string())?;
     rt.block_on(fly(o, &scen_path))
-}
-
-/// The scenario as TOML, for the daemon to read by path.
-#[derive(Serialize)]
-struct ScenarioToml {
-    name: String,
-    pdop_max: f64,
-    range_max_m: f64,
-    altitude_m: f64,
-    spare_anchors: usize,
-    spare_ids: Vec<String>,
-    path_spacing_m: f64,
-    speed_m_s: f64,
-    ganp: crate::scenario::GanpSettings,
-    ranging: crate::ranging::RangeCalibration,
-    anchor: Vec<AnchorToml>,
-    path: PathToml,
-}
-
-#[derive(Serialize)]
-struct AnchorToml {
-    id: String,
-    x: f64,
-    y: f64,
-    z: f64,
-}
-
-#[derive(Serialize)]
-struct PathToml {
-    waypoints: Vec<[f64; 2]>,
-}
-
-impl From<&Scenario> for ScenarioToml {
-    fn from(s: &Scenario) -> Self {
-        Self {
-            name: s.name.clone(),
-            pdop_max: s.pdop_max,
-            range_max_m: s.range_max_m,
-            altitude_m: s.altitude_m,
-            spare_anchors: s.spare_ids.len(),
-            spare_ids: s.spare_ids.clone(),
-            path_spacing_m: s.path_spacing_m,
-            speed_m_s: s.speed_m_s,
-            ganp: s.ganp,
-            ranging: s.ranging,
-            anchor: s
-                .anchors
-                .iter()
-                .map(|a| AnchorToml {
-                    id: a.id.clone(),
-                    x: a.position.x,
-                    y: a.position.y,
-                    z: a.z,
-                })
-                .collect(),
-            path: PathToml {
-                waypoints: s.waypoints.iter().map(|p| [p.x, p.y]).collect(),
-            },
-        }
-    }
 }
 
 async fn fly(o: &SitlOptions, scen_path: &Path) -> Result<SitlReport, String> {
