@@ -244,7 +244,9 @@ pub fn review(path: &Path) -> Result<Review, String> {
         reason: None,
         events: Vec::new(),
     };
-    let map = map_figure(&scen, &sim, 900.0);
+    // The map figure is shared with the simulator, whose trajectory is the truth; here it is
+    // the daemon's estimate.
+    let map = map_figure(&scen, &sim, 900.0).replace("flown (true)", "flown (estimate)");
     // PDoP over time, with the mission states as bands.
     let colors = [
         ("mission", "#e8f0fe"),
