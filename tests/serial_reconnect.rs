@@ -66,6 +66,7 @@ async fn unplug_replug_reconnects_with_backoff_and_reports_the_gap() {
         state_file: dir.join("state.json"),
         flight_log: Some(log.clone()),
         tlog: None,
+        mcap: None,
         notify_systemd: false,
     };
     let (stop_tx, stop_rx) = tokio::sync::oneshot::channel::<()>();

@@ -108,5 +108,50 @@ fn a_sitl_flight_leaves_a_tlog_that_independent_readers_parse() {
         "tlog: {} records over {span_s:.1} s wall ({sim_s:.0} s simulated): {ours} + {theirs} heartbeats, {setpoints} setpoints, {vision} vision",
         recs.len()
     );
+    // The flight record as MCAP, read by the Python `mcap` package (the reference reader,
+    // installed under target/ when missing): one message per JSON line, per kind.
+    let mcap = std::path::PathBuf::from(&r.daemon.flight_log).with_extension("mcap");
+    let counts = python_mcap_counts(&mcap);
+    let jsonl = std::fs::read_to_string(&r.daemon.flight_log).unwrap();
+    let mut want = std::collections::BTreeMap::new();
+    for l in jsonl.lines() {
+        let v: serde_json::Value = serde_json::from_str(l).unwrap();
+        *want
+            .entry(format!("/ganpd/{}", v["kind"].as_str().unwrap()))
+            .or_insert(0u64) += 1;
+    }
+    assert_eq!(counts, want, "MCAP and JSON-lines records differ");
     let _ = std::fs::remove_dir_all(&log_dir);
+}
+
+fn python_mcap_counts(path: &std::path::Path) -> std::collections::BTreeMap<String, u64> {
+    let deps = std::path::PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("target/pydeps");
+    let probe = std::process::Command::new("python3")
+        .args(["-c", "import mcap"])
+        .env("PYTHONPATH", &deps)
+        .stderr(std::process::Stdio::null())
+        .status()
+        .unwrap();
+    if !probe.success() {
+        let ok = std::process::Command::new("python3")
+            .args(["-m", "pip", "install", "--quiet", "--target"])
+            .arg(&deps)
+            .arg("mcap==1.3.0")
+            .status()
+            .unwrap();
+        assert!(ok.success(), "pip install mcap failed");
+    }
+    let script = "import sys, json, collections\nfrom mcap.reader import make_reader\nc = collections.Counter()\nwith open(sys.argv[1], 'rb') as f:\n    for _s, ch, m in make_reader(f).iter_messages():\n        json.loads(m.data)\n        c[ch.topic] += 1\nprint(json.dumps(c))\n";
+    let out = std::process::Command::new("python3")
+        .args(["-c", script])
+        .arg(path)
+        .env("PYTHONPATH", &deps)
+        .output()
+        .unwrap();
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    serde_json::from_slice(&out.stdout).unwrap()
 }

@@ -8,6 +8,7 @@
 
 pub mod core;
 pub mod link;
+pub mod mcap;
 pub mod run;
 pub mod service;
 pub mod state;

@@ -62,6 +62,8 @@ pub struct Sinks {
     /// big-endian Unix time in microseconds, then the raw frame (QGroundControl, MAVProxy,
     /// Mission Planner and pymavlink read it).
     pub tlog: Option<PathBuf>,
+    /// The flight record again as MCAP (one channel per record kind, JSON messages), if any.
+    pub mcap: Option<PathBuf>,
     /// Send READY/WATCHDOG to systemd.
     pub notify_systemd: bool,
 }
@@ -290,6 +292,10 @@ pub async fn run(
     });
     let mut flight_log = sinks.flight_log.as_deref().map(open_append).transpose()?;
     let mut tlog = sinks.tlog.as_deref().map(open_append).transpose()?;
+    let mut mcap = match &sinks.mcap {
+        Some(p) => Some(super::mcap::McapWriter::new(open_append(&fresh_path(p))?)?),
+        None => None,
+    };
     let tlog_record = |w: &mut Option<std::io::BufWriter<std::fs::File>>, frame: &[u8]| {
         use std::io::Write;
         if let Some(w) = w.as_mut() {
@@ -354,10 +360,19 @@ pub async fn run(
                 }
                 Output::Record(r) => {
                     log_record(&r);
-                    if let Some(w) = flight_log.as_mut() {
-                        use std::io::Write;
-                        if let Ok(line) = serde_json::to_string(&r) {
+                    if let Ok(v) = serde_json::to_value(&r) {
+                        let line = v.to_string();
+                        if let Some(w) = flight_log.as_mut() {
+                            use std::io::Write;
                             let _ = writeln!(w, "{line}");
+                        }
+                        if let Some(m) = mcap.as_mut() {
+                            let ns = std::time::SystemTime::now()
+                                .duration_since(std::time::UNIX_EPOCH)
+                                .map(|d| d.as_nanos() as u64)
+                                .unwrap_or(0);
+                            let kind = v["kind"].as_str().unwrap_or("record");
+                            let _ = m.message(kind, ns, line.as_bytes());
                         }
                     }
                 }
@@ -371,6 +386,9 @@ pub async fn run(
         if let Some(w) = tlog.as_mut() {
             use std::io::Write;
             let _ = w.flush();
+        }
+        if let Some(m) = mcap.as_mut() {
+            let _ = m.flush();
         }
         if let Some(period) = watchdog {
             if Instant::now() >= next_watchdog {
@@ -421,10 +439,33 @@ pub async fn run(
             _ = tokio::time::sleep_until(deadline) => core.handle_timeout(secs(Instant::now())),
         }
     }
+    if let Some(m) = mcap {
+        m.finish()?;
+    }
     serial_handle.abort();
     drop(state_tx);
     let last = writer.await.unwrap_or(None);
     Ok(last)
+}
+
+/// `p`, or `p` with `-2`, `-3`, ... before the extension if it exists already: an MCAP file
+/// cannot be appended to after an unclean stop (a restart writes its own).
+fn fresh_path(p: &std::path::Path) -> PathBuf {
+    if !p.exists() {
+        return p.to_path_buf();
+    }
+    let stem = p
+        .file_stem()
+        .map(|s| s.to_string_lossy().to_string())
+        .unwrap_or_default();
+    let ext = p
+        .extension()
+        .map(|s| s.to_string_lossy().to_string())
+        .unwrap_or_default();
+    (2..)
+        .map(|k| p.with_file_name(format!("{stem}-{k}.{ext}")))
+        .find(|c| !c.exists())
+        .expect("some suffix is free")
 }
 
 /// A log file opened for appending (its directory created), buffered.

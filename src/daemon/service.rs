@@ -173,6 +173,7 @@ pub fn main(config_file: Option<PathBuf>, fresh: bool) -> Result<(), Stop> {
         state_file,
         flight_log: Some(cfg.log.dir.join(format!("flight-{unix}.jsonl"))),
         tlog: Some(cfg.log.dir.join(format!("flight-{unix}.tlog"))),
+        mcap: Some(cfg.log.dir.join(format!("flight-{unix}.mcap"))),
         notify_systemd: std::env::var_os("NOTIFY_SOCKET").is_some(),
     };
     let drivers = DriverSettings {

@@ -245,6 +245,7 @@ async fn fly(o: &SitlOptions, scen_path: &Path) -> Result<SitlReport, String> {
         state_file: state::state_path(&cfg.state.dir),
         flight_log: Some(flight_log.clone()),
         tlog: Some(flight_log.with_extension("tlog")),
+        mcap: Some(flight_log.with_extension("mcap")),
         notify_systemd: false,
     };
     let drivers = DriverSettings {

@@ -1,0 +1,157 @@
+//! A minimal MCAP writer for the flight record: one channel per record kind
+//! (`/ganpd/<kind>`), JSON-encoded messages with a JSON schema, log times in Unix nanoseconds.
+//! Foxglove, PlotJuggler and Rerun open it.
+//!
+//! Unchunked and unindexed on purpose: every record is appended and flushed as it happens, so a
+//! SIGKILL leaves a readable prefix (MCAP readers recover unindexed files by scanning); a clean
+//! stop writes the data-end record, the footer and the closing magic.
+
+use std::collections::HashMap;
+use std::io::{self, Write};
+
+const MAGIC: &[u8; 8] = b"\x89MCAP0\r\n";
+const OP_HEADER: u8 = 0x01;
+const OP_FOOTER: u8 = 0x02;
+const OP_SCHEMA: u8 = 0x03;
+const OP_CHANNEL: u8 = 0x04;
+const OP_MESSAGE: u8 = 0x05;
+const OP_DATA_END: u8 = 0x0F;
+
+fn put_str(b: &mut Vec<u8>, s: &str) {
+    b.extend_from_slice(&(s.len() as u32).to_le_bytes());
+    b.extend_from_slice(s.as_bytes());
+}
+
+/// The writer.
+pub struct McapWriter<W: Write> {
+    w: W,
+    channels: HashMap<String, u16>,
+    seq: u32,
+}
+
+impl<W: Write> McapWriter<W> {
+    /// Start a file: magic and header.
+    pub fn new(mut w: W) -> io::Result<Self> {
+        w.write_all(MAGIC)?;
+        let mut body = Vec::new();
+        put_str(&mut body, "");
+        put_str(&mut body, concat!("ganpd ", env!("CARGO_PKG_VERSION")));
+        Self::record(&mut w, OP_HEADER, &body)?;
+        Ok(Self {
+            w,
+            channels: HashMap::new(),
+            seq: 0,
+        })
+    }
+
+    fn record(w: &mut W, op: u8, body: &[u8]) -> io::Result<()> {
+        w.write_all(&[op])?;
+        w.write_all(&(body.len() as u64).to_le_bytes())?;
+        w.write_all(body)
+    }
+
+    fn channel(&mut self, kind: &str) -> io::Result<u16> {
+        if let Some(&id) = self.channels.get(kind) {
+            return Ok(id);
+        }
+        let id = self.channels.len() as u16 + 1;
+        let schema = format!(
+            "{{\"$schema\":\"https://json-schema.org/draft/2020-12/schema\",\"title\":\"ganpd.{kind}\",\"type\":\"object\",\"properties\":{{\"kind\":{{\"const\":\"{kind}\"}}}}}}"
+        );
+        let mut s = Vec::new();
+        s.extend_from_slice(&id.to_le_bytes());
+        put_str(&mut s, &format!("ganpd.{kind}"));
+        put_str(&mut s, "jsonschema");
+        s.extend_from_slice(&(schema.len() as u32).to_le_bytes());
+        s.extend_from_slice(schema.as_bytes());
+        Self::record(&mut self.w, OP_SCHEMA, &s)?;
+        let mut c = Vec::new();
+        c.extend_from_slice(&id.to_le_bytes());
+        c.extend_from_slice(&id.to_le_bytes());
+        put_str(&mut c, &format!("/ganpd/{kind}"));
+        put_str(&mut c, "json");
+        c.extend_from_slice(&0u32.to_le_bytes()); // empty metadata map
+        Self::record(&mut self.w, OP_CHANNEL, &c)?;
+        self.channels.insert(kind.to_string(), id);
+        Ok(id)
+    }
+
+    /// Append one JSON message of record kind `kind` at Unix time `log_time_ns`.
+    pub fn message(&mut self, kind: &str, log_time_ns: u64, json: &[u8]) -> io::Result<()> {
+        let ch = self.channel(kind)?;
+        let mut m = Vec::with_capacity(22 + json.len());
+        m.extend_from_slice(&ch.to_le_bytes());
+        m.extend_from_slice(&self.seq.to_le_bytes());
+        m.extend_from_slice(&log_time_ns.to_le_bytes());
+        m.extend_from_slice(&log_time_ns.to_le_bytes());
+        m.extend_from_slice(json);
+        self.seq = self.seq.wrapping_add(1);
+        Self::record(&mut self.w, OP_MESSAGE, &m)
+    }
+
+    /// Flush what was written.
+    pub fn flush(&mut self) -> io::Result<()> {
+        self.w.flush()
+    }
+
+    /// End the file cleanly: data end, footer (no summary section), magic.
+    pub fn finish(mut self) -> io::Result<W> {
+        Self::record(&mut self.w, OP_DATA_END, &0u32.to_le_bytes())?;
+        let mut f = Vec::new();
+        f.extend_from_slice(&0u64.to_le_bytes());
+        f.extend_from_slice(&0u64.to_le_bytes());
+        f.extend_from_slice(&0u32.to_le_bytes());
+        Self::record(&mut self.w, OP_FOOTER, &f)?;
+        self.w.write_all(MAGIC)?;
+        self.w.flush()?;
+        Ok(self.w)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// Walk the records: (opcode, body) until the closing magic.
+    fn walk(b: &[u8]) -> Vec<(u8, Vec<u8>)> {
+        assert_eq!(&b[..8], MAGIC);
+        let mut k = 8;
+        let mut out = Vec::new();
+        while k + 9 <= b.len() {
+            let op = b[k];
+            let len = u64::from_le_bytes(b[k + 1..k + 9].try_into().unwrap()) as usize;
+            out.push((op, b[k + 9..k + 9 + len].to_vec()));
+            k += 9 + len;
+            if op == OP_FOOTER {
+                break;
+            }
+        }
+        assert_eq!(&b[k..], MAGIC);
+        out
+    }
+
+    #[test]
+    fn records_are_framed_and_channels_registered_once() {
+        let mut w = McapWriter::new(Vec::new()).unwrap();
+        w.message("fix", 10, b"{\"kind\":\"fix\"}").unwrap();
+        w.message("fix", 20, b"{\"kind\":\"fix\"}").unwrap();
+        w.message("mission", 30, b"{\"kind\":\"mission\"}").unwrap();
+        let b = w.finish().unwrap();
+        let ops: Vec<u8> = walk(&b).iter().map(|r| r.0).collect();
+        assert_eq!(
+            ops,
+            vec![
+                OP_HEADER,
+                OP_SCHEMA,
+                OP_CHANNEL,
+                OP_MESSAGE,
+                OP_MESSAGE,
+                OP_SCHEMA,
+                OP_CHANNEL,
+                OP_MESSAGE,
+                OP_DATA_END,
+                OP_FOOTER
+            ]
+        );
+    }
+}
