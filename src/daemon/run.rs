@@ -290,23 +290,9 @@ pub async fn run(
         }
         last
     });
-    let mut flight_log = sinks.flight_log.as_deref().map(open_append).transpose()?;
-    let mut tlog = sinks.tlog.as_deref().map(open_append).transpose()?;
-    let mut mcap = match &sinks.mcap {
-        Some(p) => Some(super::mcap::McapWriter::new(open_append(&fresh_path(p))?)?),
-        None => None,
-    };
-    let tlog_record = |w: &mut Option<std::io::BufWriter<std::fs::File>>, frame: &[u8]| {
-        use std::io::Write;
-        if let Some(w) = w.as_mut() {
-            let us = std::time::SystemTime::now()
-                .duration_since(std::time::UNIX_EPOCH)
-                .map(|d| d.as_micros() as u64)
-                .unwrap_or(0);
-            let _ = w.write_all(&us.to_be_bytes());
-            let _ = w.write_all(frame);
-        }
-    };
+    // The logs are written on their own thread: a disk busy with the state file's fsync must
+    // never hold up the setpoint stream.
+    let logs = LogWriter::start(&sinks)?;
     if sinks.notify_systemd {
         let _ = sd_notify::notify(&[sd_notify::NotifyState::Ready]);
     }
@@ -328,9 +314,9 @@ pub async fn run(
                         let _ = tx.send(b);
                     }
                 }
-                Output::Received(b) => tlog_record(&mut tlog, &b),
+                Output::Received(b) => logs.tlog(b.clone()),
                 Output::Mavlink(b) => {
-                    tlog_record(&mut tlog, &b);
+                    logs.tlog(b.clone());
                     match &mut mav {
                         Mav::Udp { sock, peer, .. } => {
                             if let Some(p) = peer {
@@ -360,36 +346,12 @@ pub async fn run(
                 }
                 Output::Record(r) => {
                     log_record(&r);
-                    if let Ok(v) = serde_json::to_value(&r) {
-                        let line = v.to_string();
-                        if let Some(w) = flight_log.as_mut() {
-                            use std::io::Write;
-                            let _ = writeln!(w, "{line}");
-                        }
-                        if let Some(m) = mcap.as_mut() {
-                            let ns = std::time::SystemTime::now()
-                                .duration_since(std::time::UNIX_EPOCH)
-                                .map(|d| d.as_nanos() as u64)
-                                .unwrap_or(0);
-                            let kind = v["kind"].as_str().unwrap_or("record");
-                            let _ = m.message(kind, ns, line.as_bytes());
-                        }
-                    }
+                    logs.record(&r);
                 }
             }
         }
         // Flushed every turn of the loop: a SIGKILL loses at most what one turn produced.
-        if let Some(w) = flight_log.as_mut() {
-            use std::io::Write;
-            let _ = w.flush();
-        }
-        if let Some(w) = tlog.as_mut() {
-            use std::io::Write;
-            let _ = w.flush();
-        }
-        if let Some(m) = mcap.as_mut() {
-            let _ = m.flush();
-        }
+        logs.flush();
         if let Some(period) = watchdog {
             if Instant::now() >= next_watchdog {
                 let _ = sd_notify::notify(&[sd_notify::NotifyState::Watchdog]);
@@ -439,13 +401,121 @@ pub async fn run(
             _ = tokio::time::sleep_until(deadline) => core.handle_timeout(secs(Instant::now())),
         }
     }
-    if let Some(m) = mcap {
-        m.finish()?;
-    }
+    logs.finish()?;
     serial_handle.abort();
     drop(state_tx);
     let last = writer.await.unwrap_or(None);
     Ok(last)
+}
+
+enum LogItem {
+    Record(String, String, u64),
+    Tlog(Vec<u8>, u64),
+    Flush,
+}
+
+/// The flight record (JSON lines and MCAP) and the .tlog, written by a thread of their own.
+struct LogWriter {
+    tx: Option<std::sync::mpsc::Sender<LogItem>>,
+    thread: Option<std::thread::JoinHandle<io::Result<()>>>,
+}
+
+impl LogWriter {
+    fn start(sinks: &Sinks) -> io::Result<Self> {
+        let mut jsonl = sinks.flight_log.as_deref().map(open_append).transpose()?;
+        let mut tlog = sinks.tlog.as_deref().map(open_append).transpose()?;
+        let mut mcap = match &sinks.mcap {
+            Some(p) => Some(super::mcap::McapWriter::new(open_append(&fresh_path(p))?)?),
+            None => None,
+        };
+        let (tx, rx) = std::sync::mpsc::channel::<LogItem>();
+        let thread = std::thread::Builder::new()
+            .name("ganpd-logs".into())
+            .spawn(move || -> io::Result<()> {
+                use std::io::Write;
+                for item in rx {
+                    match item {
+                        LogItem::Record(kind, line, ns) => {
+                            if let Some(w) = jsonl.as_mut() {
+                                writeln!(w, "{line}")?;
+                            }
+                            if let Some(m) = mcap.as_mut() {
+                                m.message(&kind, ns, line.as_bytes())?;
+                            }
+                        }
+                        LogItem::Tlog(frame, us) => {
+                            if let Some(w) = tlog.as_mut() {
+                                w.write_all(&us.to_be_bytes())?;
+                                w.write_all(&frame)?;
+                            }
+                        }
+                        LogItem::Flush => {
+                            if let Some(w) = jsonl.as_mut() {
+                                w.flush()?;
+                            }
+                            if let Some(w) = tlog.as_mut() {
+                                w.flush()?;
+                            }
+                            if let Some(m) = mcap.as_mut() {
+                                m.flush()?;
+                            }
+                        }
+                    }
+                }
+                if let Some(w) = jsonl.as_mut() {
+                    w.flush()?;
+                }
+                if let Some(w) = tlog.as_mut() {
+                    w.flush()?;
+                }
+                if let Some(m) = mcap {
+                    m.finish()?;
+                }
+                Ok(())
+            })?;
+        Ok(Self {
+            tx: Some(tx),
+            thread: Some(thread),
+        })
+    }
+
+    fn now_ns() -> u64 {
+        std::time::SystemTime::now()
+            .duration_since(std::time::UNIX_EPOCH)
+            .map(|d| d.as_nanos() as u64)
+            .unwrap_or(0)
+    }
+
+    fn send(&self, item: LogItem) {
+        if let Some(tx) = &self.tx {
+            let _ = tx.send(item);
+        }
+    }
+
+    fn record(&self, r: &Record) {
+        if let Ok(v) = serde_json::to_value(r) {
+            let kind = v["kind"].as_str().unwrap_or("record").to_string();
+            self.send(LogItem::Record(kind, v.to_string(), Self::now_ns()));
+        }
+    }
+
+    fn tlog(&self, frame: Vec<u8>) {
+        self.send(LogItem::Tlog(frame, Self::now_ns() / 1000));
+    }
+
+    fn flush(&self) {
+        self.send(LogItem::Flush);
+    }
+
+    /// Close the channel, let the thread write the MCAP footer, and report its first error.
+    fn finish(mut self) -> io::Result<()> {
+        self.tx.take();
+        match self.thread.take().map(|t| t.join()) {
+            Some(Ok(r)) => r,
+            Some(Err(_)) => Err(io::Error::other("log writer thread panicked")),
+            None => Ok(()),
+        }
+    }
 }
 
 /// `p`, or `p` with `-2`, `-3`, ... before the extension if it exists already: an MCAP file
