@@ -45,7 +45,7 @@ fn a_sitl_flight_leaves_a_tlog_that_independent_readers_parse() {
         scenario: s,
         scenario_path: Some(path.clone()),
         autopilot: Autopilot::Px4,
-        speedup: 20.0,
+        speedup: 5.0,
         seed: 3,
         log_dir: log_dir.clone(),
         faults: Vec::new(),
@@ -87,8 +87,8 @@ fn a_sitl_flight_leaves_a_tlog_that_independent_readers_parse() {
         let _ = m.message_id();
     }
     assert_eq!(n, recs.len(), "rust-mavlink and the record walk disagree");
-    // The log spans the mission in wall time; the daemon's clock runs 20 times faster.
-    let sim_s = span_s * 20.0;
+    // The log spans the mission in wall time; the daemon's clock runs 5 times faster.
+    let sim_s = span_s * 5.0;
     assert!(
         ours as f64 >= 0.8 * sim_s && theirs as f64 >= 0.8 * sim_s,
         "{ours} / {theirs} heartbeats over {sim_s:.0} s"
