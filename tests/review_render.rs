@@ -2,6 +2,8 @@
 //! missing and running as root) without console errors, and the screenshot is not blank: it
 //! holds the report's white page, its blue trajectory and PDoP line, and its red p^m line.
 
+mod common;
+
 use std::path::{Path, PathBuf};
 use std::process::Command;
 
@@ -18,16 +20,7 @@ fn ensure_chromium() -> PathBuf {
     if let Some(c) = chromium() {
         return c;
     }
-    let root = Command::new("id")
-        .arg("-u")
-        .output()
-        .is_ok_and(|o| String::from_utf8_lossy(&o.stdout).trim() == "0");
-    if root {
-        let _ = Command::new("apt-get")
-            .args(["install", "-y", "--no-install-recommends", "chromium"])
-            .env("DEBIAN_FRONTEND", "noninteractive")
-            .status();
-    }
+    common::debian::install_if_root("chromium");
     chromium().expect("chromium is missing: apt-get install chromium")
 }
 

@@ -2,6 +2,8 @@
 //! `systemd-analyze security` exposure stays at or below 2.0 ("OK"). systemd's tools are
 //! installed from Debian when missing and the test runs as root; otherwise the test says how.
 
+mod common;
+
 use std::process::Command;
 
 fn analyze_available() -> bool {
@@ -15,16 +17,7 @@ fn ensure_systemd_analyze() {
     if analyze_available() {
         return;
     }
-    let root = Command::new("id")
-        .arg("-u")
-        .output()
-        .is_ok_and(|o| String::from_utf8_lossy(&o.stdout).trim() == "0");
-    if root {
-        let _ = Command::new("apt-get")
-            .args(["install", "-y", "--no-install-recommends", "systemd"])
-            .env("DEBIAN_FRONTEND", "noninteractive")
-            .status();
-    }
+    common::debian::install_if_root("systemd");
     assert!(
         analyze_available(),
         "systemd-analyze is missing: apt-get install systemd"

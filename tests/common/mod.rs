@@ -1,1 +1,2 @@
+pub mod debian;
 pub mod peer;
