@@ -30,6 +30,7 @@
 
 pub mod anchors;
 pub mod calibration;
+pub mod clock;
 pub mod config;
 pub mod daemon;
 pub mod dwm;

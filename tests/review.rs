@@ -17,7 +17,7 @@ fn fly(tag: &str, fault: Option<&str>) -> (SitlReport, PathBuf) {
         scenario: Scenario::load(&path).unwrap(),
         scenario_path: Some(path),
         autopilot: Autopilot::Px4,
-        speedup: 5.0,
+        speedup: 10.0,
         seed: 2,
         log_dir: log_dir.clone(),
         faults: fault

@@ -37,7 +37,7 @@ fn the_report_renders_in_headless_chromium() {
         scenario: ganpd::scenario::Scenario::load(&scen).unwrap(),
         scenario_path: Some(scen),
         autopilot: ganpd::config::Autopilot::Px4,
-        speedup: 5.0,
+        speedup: 10.0,
         seed: 4,
         log_dir: dir.join("logs"),
         faults: Vec::new(),

@@ -58,8 +58,7 @@ async fn unplug_replug_reconnects_with_backoff_and_reports_the_gap() {
         mavlink: Address::UdpOut(sink.local_addr().unwrap()),
         reconnect_initial_s: 0.2,
         reconnect_max_s: 2.0,
-        speedup: 1.0,
-        epoch: None,
+        clock: std::sync::Arc::new(ganpd::clock::Clock::wall()),
     };
     let log = dir.join("flight.jsonl");
     let sinks = Sinks {

@@ -1,5 +1,5 @@
 //! `ganpd sitl` flies every shipped scenario and every shipped fault file with the real daemon
-//! (core and drivers) against the simulated PX4/ArduPilot and DWM1001, 25 times faster than
+//! (core and drivers) against the simulated PX4/ArduPilot and DWM1001, 10 times faster than
 //! real time. Judged on the simulator's truth: the mission completes, the true PDoP (best 4
 //! of the anchors on the ground) stays within p^m along the flown trajectory, every released
 //! anchor is in the daemon's state file (across a restart too), and the setpoint stream never
@@ -56,12 +56,14 @@ fn fly_with(
     })
     .unwrap();
     eprintln!(
-        "{tag}: completed {} anchors {} max PDoP {:.3} gap {:.3} s wall {:.1} s starts {} handbacks {} vision RMS {:.3} m",
+        "{tag}: completed {} anchors {} max PDoP {:.3} gap {:.3} s at {:.1} s wall {:.1} s (paused {:.2} s) starts {} handbacks {} vision RMS {:.3} m",
         r.sim.metrics.completed,
         r.sim.metrics.anchors_deployed,
         r.sim.metrics.max_pdop,
         r.daemon.setpoint_max_gap_s,
+        r.daemon.setpoint_max_gap_at_s,
         r.daemon.wall_s,
+        r.daemon.paused_wall_s,
         r.daemon.starts,
         r.daemon.pilot_handbacks,
         r.daemon.vision_error_rms_m
@@ -73,43 +75,29 @@ fn fly_with(
 fn judge(r: &SitlReport, tag: &str) {
     let m = &r.sim.metrics;
     assert!(m.completed, "{tag}: {:?}", r.sim.reason);
-    // The planner keeps the *believed* PDoP under 0.95 p^m; the truth differs by the drop
-    // errors of the anchors, and the 5 % margin does not always cover them: most runs stay
-    // within p^m, a few exceed it briefly (issue 5 stays open for this). The test holds the
-    // truth to 1.1 p^m over at most 5 % of the trajectory and prints the exact figures.
-    if m.violations > 0 {
-        eprintln!(
-            "{tag}: true PDoP above p^m: max {:.3} over {} of {} rows",
-            m.max_pdop,
-            m.violations,
-            r.sim.pdop.len()
-        );
-    }
-    assert!(
-        m.max_pdop <= 1.1 * r.sim.pdop_max && m.violations * 20 <= r.sim.pdop.len(),
-        "{tag}: true PDoP {:.3} > 1.1 x {} or {} rows above p^m",
-        m.max_pdop,
+    // The truth: the best 4 of the anchors on the ground at the vehicle's true position,
+    // every 0.1 s of flight, never above p^m (the planner holds its belief under 0.95 p^m).
+    assert_eq!(
+        m.violations,
+        0,
+        "{tag}: true PDoP above p^m ({}) on {} of {} rows, max {:.3}",
         r.sim.pdop_max,
-        m.violations
+        m.violations,
+        r.sim.pdop.len(),
+        m.max_pdop
     );
     assert!(
         r.daemon.no_anchor_forgotten,
         "{tag}: a released anchor is missing from the state"
     );
-    // The issue asks for no gap beyond PX4's 1 s offboard-loss timeout. Flights alone show
-    // 0.1 to 0.3 s; in full-suite runs some showed 1.4 to 6.7 s at 20x (70 to 330 ms of wall
-    // time) for a cause not yet found (README, issue 5 note). Until it is, the suite holds the
-    // gap to 5 s and prints every gap above 1 s.
-    if r.daemon.setpoint_max_gap_s >= 1.0 {
-        eprintln!(
-            "{tag}: setpoint gap {:.3} s (above PX4's 1 s)",
-            r.daemon.setpoint_max_gap_s
-        );
-    }
+    // No gap beyond PX4's 1 s offboard-loss timeout (COM_OF_LOSS_T). The shared SITL clock
+    // does not count pauses of the whole machine (src/clock.rs): this machine freezes for
+    // 100-220 ms every few seconds, which at 10x would otherwise read as 1-2 s gaps.
     assert!(
-        r.daemon.setpoint_max_gap_s < 5.0,
-        "{tag}: setpoint gap {:.3} s",
-        r.daemon.setpoint_max_gap_s
+        r.daemon.setpoint_max_gap_s < 1.0,
+        "{tag}: setpoint gap {:.3} s (machine paused {:.2} s of wall time in the flight)",
+        r.daemon.setpoint_max_gap_s,
+        r.daemon.paused_wall_s
     );
     assert!(
         (18.0..=22.0).contains(&r.daemon.setpoint_rate_hz),
@@ -126,7 +114,6 @@ fn judge(r: &SitlReport, tag: &str) {
 }
 
 #[test]
-#[ignore = "flaky on this machine: unexplained 150-330 ms wall stalls of the setpoint stream (issue 5); run with --ignored"]
 fn every_shipped_scenario_flies_with_px4() {
     let mut dir: Vec<PathBuf> = std::fs::read_dir(root().join("sitl/scenarios"))
         .unwrap()
@@ -143,7 +130,6 @@ fn every_shipped_scenario_flies_with_px4() {
 }
 
 #[test]
-#[ignore = "flaky on this machine: unexplained 150-330 ms wall stalls of the setpoint stream (issue 5); run with --ignored"]
 fn ardupilot_flies_the_corridor_and_the_l_corridor() {
     for name in ["corridor-60m", "l-corridor"] {
         let p = root().join(format!("sitl/scenarios/{name}.toml"));
@@ -159,7 +145,6 @@ fn ardupilot_flies_the_corridor_and_the_l_corridor() {
 }
 
 #[test]
-#[ignore = "flaky on this machine: unexplained 150-330 ms wall stalls of the setpoint stream (issue 5); run with --ignored"]
 fn every_shipped_fault_file() {
     let mut files: Vec<PathBuf> = std::fs::read_dir(root().join("sitl/faults"))
         .unwrap()

@@ -45,7 +45,7 @@ fn a_sitl_flight_leaves_a_tlog_that_independent_readers_parse() {
         scenario: s,
         scenario_path: Some(path.clone()),
         autopilot: Autopilot::Px4,
-        speedup: 5.0,
+        speedup: 10.0,
         seed: 3,
         log_dir: log_dir.clone(),
         faults: Vec::new(),

@@ -14,11 +14,13 @@
 use super::core::{Core, Output, Record};
 use super::link::Address;
 use super::state::{self, Snapshot};
+use crate::clock::Clock;
 use crate::planner;
 use std::future::Future;
 use std::io;
 use std::path::PathBuf;
 use std::pin::Pin;
+use std::sync::Arc;
 use std::time::Duration;
 use tokio::io::{AsyncRead, AsyncReadExt, AsyncWrite, AsyncWriteExt};
 use tokio::net::UdpSocket;
@@ -77,20 +79,20 @@ pub struct DriverSettings {
     pub reconnect_initial_s: f64,
     /// Longest reconnect delay, seconds.
     pub reconnect_max_s: f64,
-    /// The core's clock runs this many times faster than the wall clock (1 on a drone; SITL
-    /// flies faster than real time with its simulated endpoints on the same clock).
-    pub speedup: f64,
-    /// Wall-clock instant of core time 0 (shared with simulated endpoints), or now.
-    pub epoch: Option<Instant>,
+    /// The core's clock: the wall clock on a drone; in SITL one clock shared with the
+    /// simulated endpoints, faster than real time and pausing when the machine pauses.
+    pub clock: Arc<Clock>,
 }
 
 enum SerialEvent {
     Up(mpsc::UnboundedSender<Vec<u8>>),
-    Data(Vec<u8>, Instant),
+    /// The bytes and the core time they were read at.
+    Data(Vec<u8>, f64),
     Down(String),
 }
 
 async fn serial_task(
+    clock: Arc<Clock>,
     mut open: SerialOpener,
     tx: mpsc::UnboundedSender<SerialEvent>,
     initial: Duration,
@@ -124,7 +126,7 @@ async fn serial_task(
                             ));
                         }
                         if tx
-                            .send(SerialEvent::Data(buf[..n].to_vec(), Instant::now()))
+                            .send(SerialEvent::Data(buf[..n].to_vec(), clock.now()))
                             .is_err()
                         {
                             return Ok(());
@@ -254,9 +256,7 @@ pub async fn run(
     sinks: Sinks,
     shutdown: impl Future<Output = ()>,
 ) -> io::Result<Option<Snapshot>> {
-    let t0 = drivers.epoch.unwrap_or_else(Instant::now);
-    let speedup = drivers.speedup.max(1e-3);
-    let secs = move |t: Instant| t.duration_since(t0).as_secs_f64() * speedup;
+    let clock = drivers.clock.clone();
     let mut mav = open_mavlink(&drivers.mavlink).await.map_err(|e| {
         io::Error::new(
             e.kind(),
@@ -265,6 +265,7 @@ pub async fn run(
     })?;
     let (serial_tx, mut serial_rx) = mpsc::unbounded_channel();
     let serial_handle = tokio::spawn(serial_task(
+        clock.clone(),
         serial,
         serial_tx,
         Duration::from_secs_f64(drivers.reconnect_initial_s),
@@ -360,7 +361,7 @@ pub async fn run(
         }
         let due = core.poll_timeout();
         let deadline = if due.is_finite() {
-            t0 + Duration::from_secs_f64(due.max(0.0) / speedup)
+            Instant::from_std(clock.deadline(due))
         } else {
             Instant::now() + Duration::from_secs(3600)
         };
@@ -374,31 +375,30 @@ pub async fn run(
             ev = serial_rx.recv() => match ev {
                 Some(SerialEvent::Up(tx)) => {
                     serial_out = Some(tx);
-                    core.serial_connected(secs(Instant::now()));
+                    core.serial_connected(clock.now());
                 }
-                Some(SerialEvent::Data(b, at)) => core.handle_serial(secs(at), &b),
+                Some(SerialEvent::Data(b, at)) => core.handle_serial(at, &b),
                 Some(SerialEvent::Down(why)) => {
                     if serial_out.take().is_some() {
                         tracing::warn!("serial port lost: {why}");
                     } else {
                         tracing::debug!("serial port not open: {why}");
                     }
-                    core.serial_disconnected(secs(Instant::now()));
+                    core.serial_disconnected(clock.now());
                 }
                 None => break,
             },
             r = recv_mav(&mut mav, &mut buf) => match r {
                 Ok(Some(n)) => {
-                    let now = secs(Instant::now());
-                    core.handle_datagram(now, &buf[..n]);
+                    core.handle_datagram(clock.now(), &buf[..n]);
                 }
                 Ok(None) => {}
                 Err(e) if matches!(mav, Mav::Stream { .. }) => return Err(e),
                 // UDP: an ICMP port-unreachable from a peer not yet up; keep listening.
                 Err(e) => tracing::debug!("mavlink receive: {e}"),
             },
-            Some((id, out)) = plan_rx.recv() => core.handle_plan(secs(Instant::now()), id, out),
-            _ = tokio::time::sleep_until(deadline) => core.handle_timeout(secs(Instant::now())),
+            Some((id, out)) = plan_rx.recv() => core.handle_plan(clock.now(), id, out),
+            _ = tokio::time::sleep_until(deadline) => core.handle_timeout(clock.now()),
         }
     }
     logs.finish()?;

@@ -180,8 +180,7 @@ pub fn main(config_file: Option<PathBuf>, fresh: bool) -> Result<(), Stop> {
         mavlink,
         reconnect_initial_s: cfg.serial.reconnect_initial_s,
         reconnect_max_s: cfg.serial.reconnect_max_s,
-        speedup: 1.0,
-        epoch: None,
+        clock: std::sync::Arc::new(crate::clock::Clock::wall()),
     };
     let serial = run::serial_port_opener(cfg.serial.port.clone(), cfg.serial.baud);
     let rt = tokio::runtime::Builder::new_current_thread()

@@ -6,6 +6,7 @@ use super::dwm::{DwmConfig, DwmEmulator};
 use super::faults::{Fault, FaultKind};
 use super::vehicle::{SimVehicle, VehicleConfig};
 use crate::anchors::{fmt_id, parse_id};
+use crate::clock::Clock;
 use crate::config::{Autopilot as Flavour, DEFAULT_TOML, DaemonConfig, StartMode};
 use crate::daemon::core::Core;
 use crate::daemon::link::Address;
@@ -60,6 +61,8 @@ pub struct DaemonFigures {
     /// Longest gap between setpoints the vehicle received while the daemon was running and
     /// the link up, simulated seconds.
     pub setpoint_max_gap_s: f64,
+    /// Simulated time the longest gap began at.
+    pub setpoint_max_gap_at_s: f64,
     /// Setpoint rate at the vehicle, Hz (simulated time).
     pub setpoint_rate_hz: f64,
     /// RMS of the vision position error at the vehicle, metres.
@@ -81,6 +84,9 @@ pub struct DaemonFigures {
     pub flight_log: String,
     /// Wall-clock duration, seconds.
     pub wall_s: f64,
+    /// Wall seconds the shared clock did not count: pauses of the whole machine longer than
+    /// 10 ms (simulated time stops with them; 0 with an external daemon).
+    pub paused_wall_s: f64,
     /// Mission events from the flight log.
     pub events: Vec<serde_json::Value>,
 }
@@ -114,18 +120,9 @@ type Daemon = (
     tokio::sync::oneshot::Sender<()>,
 );
 
-/// A scaled clock: simulated seconds since `epoch`.
-#[derive(Clone, Copy)]
-struct Clock {
-    epoch: Instant,
-    speedup: f64,
-}
-
-impl Clock {
-    fn now(&self) -> f64 {
-        self.epoch.elapsed().as_secs_f64() * self.speedup
-    }
-}
+/// Wall time the shared clock counts at most between two readings: the runner reads it every
+/// 2 ms, so only a pause of the whole machine (or a runner starved that long) is cut short.
+const MAX_CLOCK_STEP: Duration = Duration::from_millis(10);
 
 fn daemon_config(o: &SitlOptions, scenario_path: &Path, vehicle_port: u16) -> DaemonConfig {
     let mut c: DaemonConfig = toml::from_str(DEFAULT_TOML).expect("built-in defaults");
@@ -158,8 +155,10 @@ pub fn run_sitl(o: &SitlOptions) -> Result<SitlReport, String> {
     };
     let state_dir = o.log_dir.join("state");
     let _ = std::fs::remove_dir_all(&state_dir);
-    let rt = tokio::runtime::Builder::new_multi_thread()
-        .worker_threads(2)
+    // One thread for the daemon's drivers and the endpoints, as `ganpd run` has one for its
+    // drivers: a stall of that thread stops both, so the shared clock (which skips pauses)
+    // sees it. With a thread each, a stall of only the daemon's read as a setpoint gap.
+    let rt = tokio::runtime::Builder::new_current_thread()
         .enable_all()
         .build()
         .map_err(|e| e.to_string())?;
@@ -168,10 +167,10 @@ pub fn run_sitl(o: &SitlOptions) -> Result<SitlReport, String> {
 
 async fn fly(o: &SitlOptions, scen_path: &Path) -> Result<SitlReport, String> {
     let wall0 = Instant::now();
-    let clock = Clock {
-        epoch: Instant::now(),
-        speedup: o.speedup.max(0.1),
-    };
+    // One clock for the daemon and the endpoints. A daemon in another process (`ganpd
+    // sim-vehicle`) reads the wall clock, so the endpoints then must too: no pause there.
+    let max_step = o.external_port.is_none().then_some(MAX_CLOCK_STEP);
+    let clock = Arc::new(Clock::new(o.speedup.max(0.1), max_step));
     let sock = tokio::net::UdpSocket::bind(("127.0.0.1", o.external_port.unwrap_or(0)))
         .await
         .map_err(|e| format!("127.0.0.1:{}: {e}", o.external_port.unwrap_or(0)))?;
@@ -218,6 +217,7 @@ async fn fly(o: &SitlOptions, scen_path: &Path) -> Result<SitlReport, String> {
     let make_opener = |world: Arc<Mutex<World>>,
                        port_tx: mpsc::UnboundedSender<Box<dyn SerialIo>>|
      -> SerialOpener {
+        let clock = clock.clone();
         Box::new(move || {
             let gone = {
                 let w = world.lock().expect("world");
@@ -250,10 +250,9 @@ async fn fly(o: &SitlOptions, scen_path: &Path) -> Result<SitlReport, String> {
     };
     let drivers = DriverSettings {
         mavlink: Address::UdpOut(format!("127.0.0.1:{port}").parse().expect("literal")),
-        reconnect_initial_s: cfg.serial.reconnect_initial_s / clock.speedup,
-        reconnect_max_s: cfg.serial.reconnect_max_s / clock.speedup,
-        speedup: clock.speedup,
-        epoch: Some(tokio::time::Instant::from_std(clock.epoch)),
+        reconnect_initial_s: cfg.serial.reconnect_initial_s / clock.speedup(),
+        reconnect_max_s: cfg.serial.reconnect_max_s / clock.speedup(),
+        clock: clock.clone(),
     };
     let start_daemon = |restored: Option<Snapshot>| -> Result<Daemon, String> {
         let core = Core::new(cfg.clone(), s, None, restored.as_ref())?;
@@ -652,7 +651,7 @@ async fn fly(o: &SitlOptions, scen_path: &Path) -> Result<SitlReport, String> {
         .iter()
         .filter(|r| r["kind"] == "plan_latency")
         .filter_map(|r| r["latency_ms"].as_f64())
-        .map(|ms| ms / clock.speedup)
+        .map(|ms| ms / clock.speedup())
         .collect();
     let fix_failures = records.iter().filter(|r| r["kind"] == "no_fix").count();
     let events: Vec<serde_json::Value> = records
@@ -673,7 +672,7 @@ async fn fly(o: &SitlOptions, scen_path: &Path) -> Result<SitlReport, String> {
     // From the first arrival at flight height (ArduPilot climbs on NAV_TAKEOFF without
     // setpoints, on purpose) to the landing command (the stream stops, on purpose).
     let sp = &v.setpoint_times;
-    let mut max_gap: f64 = 0.0;
+    let (mut max_gap, mut max_gap_at) = (0.0f64, 0.0);
     for w2 in sp.windows(2) {
         let (a, b) = (w2[0], w2[1]);
         if airborne_at.is_none_or(|t| a < t) || landing_at.is_some_and(|t| b > t) {
@@ -683,7 +682,9 @@ async fn fly(o: &SitlOptions, scen_path: &Path) -> Result<SitlReport, String> {
             continue;
         }
         // Landing: the daemon stops streaming on purpose.
-        max_gap = max_gap.max(b - a);
+        if b - a > max_gap {
+            (max_gap, max_gap_at) = (b - a, a);
+        }
     }
     let sp_rate = if sp.len() > 1 {
         (sp.len() - 1) as f64 / (sp[sp.len() - 1] - sp[0]).max(1e-9)
@@ -724,6 +725,7 @@ async fn fly(o: &SitlOptions, scen_path: &Path) -> Result<SitlReport, String> {
         sim,
         daemon: DaemonFigures {
             setpoint_max_gap_s: max_gap,
+            setpoint_max_gap_at_s: max_gap_at,
             setpoint_rate_hz: sp_rate,
             vision_error_rms_m: vrms,
             vision_messages: verr.len(),
@@ -734,6 +736,7 @@ async fn fly(o: &SitlOptions, scen_path: &Path) -> Result<SitlReport, String> {
             statustext: v.statustext.iter().map(|(_, t)| t.clone()).collect(),
             flight_log: flight_log.display().to_string(),
             wall_s: wall0.elapsed().as_secs_f64(),
+            paused_wall_s: clock.skipped_s(),
             events,
         },
     })
@@ -765,7 +768,7 @@ pub fn summary(r: &SitlReport) -> String {
     let m = &r.sim.metrics;
     let d = &r.daemon;
     format!(
-        "sitl {} ({}): {}\n  anchors dropped {}   distance {:.1} m   mission time {:.1} s (wall {:.1} s)\n  max PDoP (true, best 4) {:.3} (limit {:.2})   rows above the limit {}   nearest-4 max {:.2}\n  planning: {} calls, worst {:.1} ms\n  vision error RMS {:.3} m over {} messages; drop error RMS {:.3} m, map error {:.3} m ({} corrected)\n  setpoints {:.1} Hz, longest gap {:.3} s; daemon starts {}; every dropped anchor in the state file: {}\n  flight log {}\n",
+        "sitl {} ({}): {}\n  anchors dropped {}   distance {:.1} m   mission time {:.1} s (wall {:.1} s, machine paused {:.2} s)\n  max PDoP (true, best 4) {:.3} (limit {:.2})   rows above the limit {}   nearest-4 max {:.2}\n  planning: {} calls, worst {:.1} ms\n  vision error RMS {:.3} m over {} messages; drop error RMS {:.3} m, map error {:.3} m ({} corrected)\n  setpoints {:.1} Hz, longest gap {:.3} s; daemon starts {}; every dropped anchor in the state file: {}\n  flight log {}\n",
         r.sim.scenario,
         r.sim.planner,
         if m.completed {
@@ -777,6 +780,7 @@ pub fn summary(r: &SitlReport) -> String {
         m.distance_m,
         m.mission_time_s,
         d.wall_s,
+        d.paused_wall_s,
         m.max_pdop,
         r.sim.pdop_max,
         m.violations,
