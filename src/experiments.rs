@@ -300,13 +300,31 @@ fn nice_length(x: f64) -> f64 {
 /// The PDoP map of a flown mission: level bands and iso-lines of the final true anchor set,
 /// the planned path, the flown trajectory, surveyed and dropped anchors.
 pub fn map_figure(s: &Scenario, r: &SimReport, width: f64) -> String {
+    map_figure_with(s, r, width, &MapExtras::default())
+}
+
+/// What a flight review adds to the map: the estimated trajectory is `r.trajectory` and
+/// labelled so, the true one (SITL) is drawn beside it, and each dropped anchor's drop estimate
+/// is joined to the position in use (corrected) and to its true position.
+#[derive(Debug, Clone, Default)]
+pub struct MapExtras {
+    /// Label of `r.trajectory` ("flown (true)" when empty).
+    pub trajectory_label: Option<String>,
+    /// The true trajectory, rows of (t, x, y).
+    pub truth_trajectory: Option<Vec<[f64; 3]>>,
+    /// True anchor positions by id.
+    pub truth_anchors: Vec<(String, f64, f64)>,
+}
+
+/// [`map_figure`] with a review's additions.
+pub fn map_figure_with(s: &Scenario, r: &SimReport, width: f64, extra: &MapExtras) -> String {
     let (x0, x1, y0, y1) = map_bounds(s, r, 6.0);
     let plot_w = width - 40.0;
     let scale = plot_w / (x1 - x0);
     let plot_h = ((y1 - y0) * scale).clamp(120.0, 1400.0);
     let scale = scale.min(plot_h / (y1 - y0));
     let (pw, ph) = ((x1 - x0) * scale, (y1 - y0) * scale);
-    let height = ph + 110.0;
+    let height = ph + 130.0;
     let mut svg = Svg::new(width, height);
     let f = Frame {
         x0,
@@ -383,8 +401,22 @@ pub fn map_figure(s: &Scenario, r: &SimReport, width: f64) -> String {
         .map(|t| f.px(t[1], t[2]))
         .collect();
     svg.polyline(&traj, palette::BLUE, 1.4, None);
+    if let Some(t) = &extra.truth_trajectory {
+        let pts: Vec<(f64, f64)> = t.iter().step_by(2).map(|t| f.px(t[1], t[2])).collect();
+        svg.polyline(&pts, palette::BLACK, 1.0, Some("2 2"));
+    }
     for a in &r.anchors {
         let (px, py) = f.px(a.x, a.y);
+        if let Some((_, tx, ty)) = extra.truth_anchors.iter().find(|t| t.0 == a.id) {
+            let (qx, qy) = f.px(*tx, *ty);
+            svg.line((px, py), (qx, qy), palette::BLACK, 0.8, None);
+            svg.rect(qx - 2.0, qy - 2.0, 4.0, 4.0, palette::BLACK, None);
+        }
+        if let (Some(ex), Some(ey), true) = (a.x_est, a.y_est, a.x_corr.is_some()) {
+            let (qx, qy) = f.px(ex, ey);
+            svg.line((px, py), (qx, qy), palette::GREEN, 1.0, None);
+            svg.circle(qx, qy, 3.0, "none", palette::GREEN);
+        }
         if a.deployed {
             svg.circle(px, py, 4.5, palette::ORANGE, palette::BLACK);
             svg.text(px + 6.0, py - 6.0, 10.0, "start", &a.id);
@@ -432,20 +464,51 @@ pub fn map_figure(s: &Scenario, r: &SimReport, width: f64) -> String {
     }
     let ly2 = ly + 22.0;
     let mut lx = bx;
-    for (color, dash, name) in [
-        (palette::GREY, Some("6 4"), "planned path"),
-        (palette::BLUE, None, "flown (true)"),
-        (palette::RED, None, "PDoP = p^m"),
-    ] {
+    let flown = extra
+        .trajectory_label
+        .clone()
+        .unwrap_or_else(|| "flown (true)".into());
+    let mut lines = vec![
+        (palette::GREY, Some("6 4"), "planned path".to_string()),
+        (palette::BLUE, None, flown),
+    ];
+    if extra.truth_trajectory.is_some() {
+        lines.push((palette::BLACK, Some("2 2"), "flown (true)".to_string()));
+    }
+    lines.push((palette::RED, None, "PDoP = p^m".to_string()));
+    for (color, dash, name) in lines {
         svg.line((lx, ly2 - 4.0), (lx + 18.0, ly2 - 4.0), color, 2.0, dash);
-        svg.text(lx + 22.0, ly2, 11.0, "start", name);
-        lx += 110.0;
+        svg.text(lx + 22.0, ly2, 11.0, "start", &name);
+        lx += 40.0 + 6.5 * name.len() as f64;
     }
     svg.rect(lx, ly2 - 9.0, 9.0, 9.0, palette::BLACK, None);
     svg.text(lx + 14.0, ly2, 11.0, "start", "surveyed");
     lx += 80.0;
     svg.circle(lx + 4.0, ly2 - 4.0, 4.5, palette::ORANGE, palette::BLACK);
     svg.text(lx + 14.0, ly2, 11.0, "start", "dropped");
+    let ly3 = ly2 + 20.0;
+    let mut lx = bx;
+    if r.anchors.iter().any(|a| a.x_corr.is_some()) {
+        svg.circle(lx + 4.0, ly3 - 4.0, 3.0, "none", palette::GREEN);
+        svg.text(
+            lx + 14.0,
+            ly3,
+            11.0,
+            "start",
+            "drop estimate, joined to the corrected position",
+        );
+        lx += 320.0;
+    }
+    if !extra.truth_anchors.is_empty() {
+        svg.rect(lx + 2.0, ly3 - 6.0, 4.0, 4.0, palette::BLACK, None);
+        svg.text(
+            lx + 14.0,
+            ly3,
+            11.0,
+            "start",
+            "true anchor position (SITL), joined to the one in use",
+        );
+    }
     svg.finish()
 }
 

@@ -265,10 +265,12 @@ fn dispatch(cli: Cli) -> Result<()> {
         Command::Export { log, csv } => {
             let n = ganpd::review::export_csv(&log, &csv).map_err(anyhow::Error::msg)?;
             println!(
-                "{} fixes, {} events, {} plans written to {}",
+                "{} fixes, {} events, {} plans, {} setpoints, {} ranges written to {}",
                 n[0],
                 n[1],
                 n[2],
+                n[3],
+                n[4],
                 csv.display()
             );
             Ok(())

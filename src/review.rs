@@ -5,7 +5,7 @@
 //! SIGKILL mid-write) is counted and skipped, never fatal. The first record must be `start`
 //! (the mission, the path points, the effective config and the seed).
 
-use crate::experiments::map_figure;
+use crate::experiments::{MapExtras, map_figure_with};
 use crate::geometry::Vec2;
 use crate::plot::{Band, LineChart, Series};
 use crate::scenario::Scenario;
@@ -26,10 +26,21 @@ pub struct Summary {
     pub anchors_dropped: usize,
     pub anchors_lost: usize,
     pub offsets_corrected: usize,
+    /// Largest PDoP of the anchor map at the estimate (the subset the tag uses; what the
+    /// planner and the PDoP failsafe judge), or of the fix for records without it.
     pub max_pdop: f64,
-    /// Time with the fix's PDoP above p^m, seconds (the daemon's belief; SITL's truth is in
-    /// its own report).
+    /// Largest PDoP of a fix's own ranges (3-range epochs included).
+    pub max_fix_pdop: f64,
+    /// Time above p^m, seconds: from the simulator's truth when the log has it, else from
+    /// the map PDoP. `time_above_limit_source` says which.
     pub time_above_limit_s: f64,
+    pub time_above_limit_source: String,
+    /// Time with the map PDoP above p^m over the record's fixes, seconds (the daemon's belief).
+    pub map_time_above_limit_s: f64,
+    /// The SITL truth, when `<log>.truth.jsonl` is beside the log.
+    pub truth: Option<TruthSummary>,
+    pub setpoints: usize,
+    pub setpoint_max_gap_s: f64,
     pub planning_calls: usize,
     pub planning_ms_max: f64,
     pub planning_ms_median: f64,
@@ -42,6 +53,58 @@ pub struct Summary {
     /// Lines that did not parse (a log cut short).
     pub bad_lines: usize,
     pub restarts: usize,
+}
+
+/// What the simulator's truth says about a SITL flight.
+#[derive(Debug, Clone, Serialize)]
+pub struct TruthSummary {
+    /// Largest true PDoP (best 4 of the anchors on the ground) in flight.
+    pub max_pdop: f64,
+    /// Airborne time with the true PDoP above p^m, seconds.
+    pub time_above_limit_s: f64,
+    /// True distance flown, metres.
+    pub distance_m: f64,
+    /// RMS distance between the dropped anchors' positions in use and their true positions.
+    pub anchor_error_rms_m: f64,
+    /// RMS distance between the estimated and the true trajectory (nearest row in time).
+    pub position_error_rms_m: f64,
+}
+
+/// The simulator's truth sidecar (`flight-<unix>.truth.jsonl`, written by `ganpd sitl`).
+struct Truth {
+    /// (t, x, y, z, pdop best 4).
+    rows: Vec<[f64; 5]>,
+    anchors: Vec<(String, f64, f64)>,
+}
+
+fn load_truth(log: &Path) -> Option<Truth> {
+    let p = log.with_extension("truth.jsonl");
+    let text = std::fs::read_to_string(p).ok()?;
+    let mut t = Truth {
+        rows: Vec::new(),
+        anchors: Vec::new(),
+    };
+    for v in text
+        .lines()
+        .filter_map(|l| serde_json::from_str::<Value>(l).ok())
+    {
+        match v["kind"].as_str() {
+            Some("truth") => t.rows.push([
+                f(&v, "t"),
+                f(&v, "x"),
+                f(&v, "y"),
+                f(&v, "z"),
+                f(&v, "pdop"),
+            ]),
+            Some("truth_anchor") => t.anchors.push((
+                v["id"].as_str().unwrap_or("?").to_string(),
+                f(&v, "x"),
+                f(&v, "y"),
+            )),
+            _ => {}
+        }
+    }
+    Some(t)
 }
 
 /// A reviewed flight.
@@ -57,6 +120,7 @@ fn f(v: &Value, k: &str) -> f64 {
 
 /// Review the flight record at `path`.
 pub fn review(path: &Path) -> Result<Review, String> {
+    let log_path = path;
     let name = path.display().to_string();
     let text = std::fs::read_to_string(path).map_err(|e| format!("{name}: {e}"))?;
     let mut bad_lines = 0usize;
@@ -99,25 +163,40 @@ pub fn review(path: &Path) -> Result<Review, String> {
     let fixes: Vec<&Value> = recs.iter().filter(|r| r["kind"] == "fix").collect();
     let mut trajectory = Vec::with_capacity(fixes.len());
     let mut pdop_rows = Vec::with_capacity(fixes.len());
-    let (mut distance, mut max_pdop, mut above_s, mut max_gap) = (0.0, 0.0f64, 0.0, 0.0f64);
+    let (mut distance, mut max_pdop, mut max_fix_pdop) = (0.0, 0.0f64, 0.0f64);
+    let (mut above_s, mut max_gap) = (0.0, 0.0f64);
     let mut last: Option<(f64, Vec2)> = None;
     for x in &fixes {
         let (t, p, pd) = (f(x, "t"), Vec2::new(f(x, "x"), f(x, "y")), f(x, "pdop"));
+        // Records before the map PDoP was logged: the fix's own.
+        let mp = x["map_pdop"].as_f64().unwrap_or(pd);
         if let Some((t0, p0)) = last {
             // A restart begins its clock at 0 again: only forward steps count.
             if t > t0 {
                 distance += (p - p0).norm();
                 max_gap = max_gap.max(t - t0);
-                if pd > scen.pdop_max {
+                if mp > scen.pdop_max {
                     above_s += t - t0;
                 }
             }
         }
         last = Some((t, p));
-        max_pdop = max_pdop.max(pd);
+        max_pdop = max_pdop.max(mp.min(1e6));
+        max_fix_pdop = max_fix_pdop.max(pd.min(1e6));
         trajectory.push([t, p.x, p.y]);
-        pdop_rows.push([t, pd, pd]);
+        pdop_rows.push([t, mp, pd]);
     }
+    let setpoint_t: Vec<f64> = recs
+        .iter()
+        .filter(|r| r["kind"] == "setpoint")
+        .map(|r| f(r, "t"))
+        .collect();
+    let setpoint_max_gap = setpoint_t
+        .windows(2)
+        .map(|w| w[1] - w[0])
+        .filter(|d| *d > 0.0)
+        .fold(0.0f64, f64::max);
+    let truth = load_truth(log_path);
     let duration =
         fixes.last().map_or(0.0, |x| f(x, "t")) - fixes.first().map_or(0.0, |x| f(x, "t"));
     let events: Vec<&Value> = recs
@@ -175,7 +254,7 @@ pub fn review(path: &Path) -> Result<Review, String> {
     let lost = of("drop_lost").count();
     let mut lat: Vec<f64> = recs
         .iter()
-        .filter(|r| r["kind"] == "plan_latency")
+        .filter(|r| r["kind"] == "plan_result")
         .filter_map(|r| r["latency_ms"].as_f64())
         .collect();
     lat.sort_by(f64::total_cmp);
@@ -189,6 +268,50 @@ pub fn review(path: &Path) -> Result<Review, String> {
         .filter(|r| r["kind"] == "link" && r["what"] == "HeartbeatLost")
         .count();
     let finished = of("finished").next().is_some();
+    // The truth: airborne rows (above 0.3 m, as the SITL runner judges) against p^m, the
+    // anchors in use against their true positions, the estimate against the true trajectory.
+    let truth_summary = truth.as_ref().map(|tr| {
+        let (mut above, mut dist, mut max_p) = (0.0, 0.0, 0.0f64);
+        for w in tr.rows.windows(2) {
+            let (a, b) = (w[0], w[1]);
+            if b[0] > a[0] {
+                dist += ((b[1] - a[1]).powi(2) + (b[2] - a[2]).powi(2)).sqrt();
+                if b[3] > 0.3 && b[4] > scen.pdop_max {
+                    above += b[0] - a[0];
+                }
+            }
+            if b[3] > 0.3 {
+                max_p = max_p.max(b[4]);
+            }
+        }
+        let (mut e2, mut n) = (0.0, 0usize);
+        for a in anchors.iter().filter(|a| a.deployed) {
+            if let Some((_, x, y)) = tr.anchors.iter().find(|t| t.0 == a.id) {
+                e2 += (a.x - x).powi(2) + (a.y - y).powi(2);
+                n += 1;
+            }
+        }
+        let (mut p2, mut m) = (0.0, 0usize);
+        let mut k = 0;
+        for q in &trajectory {
+            while k + 1 < tr.rows.len() && tr.rows[k + 1][0] <= q[0] {
+                k += 1;
+            }
+            if let Some(r) = tr.rows.get(k) {
+                if (r[0] - q[0]).abs() <= 0.1 {
+                    p2 += (r[1] - q[1]).powi(2) + (r[2] - q[2]).powi(2);
+                    m += 1;
+                }
+            }
+        }
+        TruthSummary {
+            max_pdop: max_p,
+            time_above_limit_s: above,
+            distance_m: dist,
+            anchor_error_rms_m: if n > 0 { (e2 / n as f64).sqrt() } else { 0.0 },
+            position_error_rms_m: if m > 0 { (p2 / m as f64).sqrt() } else { 0.0 },
+        }
+    });
     let summary = Summary {
         scenario: scen.name.clone(),
         seed,
@@ -199,7 +322,19 @@ pub fn review(path: &Path) -> Result<Review, String> {
         anchors_lost: lost,
         offsets_corrected: corrected,
         max_pdop,
-        time_above_limit_s: above_s,
+        max_fix_pdop,
+        time_above_limit_s: truth_summary
+            .as_ref()
+            .map_or(above_s, |t| t.time_above_limit_s),
+        time_above_limit_source: if truth_summary.is_some() {
+            "truth".into()
+        } else {
+            "map".into()
+        },
+        map_time_above_limit_s: above_s,
+        truth: truth_summary,
+        setpoints: setpoint_t.len(),
+        setpoint_max_gap_s: setpoint_max_gap,
         planning_calls: lat.len(),
         planning_ms_max: lat.last().copied().unwrap_or(0.0),
         planning_ms_median: lat.get(lat.len() / 2).copied().unwrap_or(0.0),
@@ -244,9 +379,23 @@ pub fn review(path: &Path) -> Result<Review, String> {
         reason: None,
         events: Vec::new(),
     };
-    // The map figure is shared with the simulator, whose trajectory is the truth; here it is
-    // the daemon's estimate.
-    let map = map_figure(&scen, &sim, 900.0).replace("flown (true)", "flown (estimate)");
+    // The map figure is shared with the simulator; here its trajectory is the daemon's
+    // estimate, with the truth beside it when the log is from SITL.
+    let map = map_figure_with(
+        &scen,
+        &sim,
+        900.0,
+        &MapExtras {
+            trajectory_label: Some("flown (estimate)".into()),
+            truth_trajectory: truth
+                .as_ref()
+                .map(|t| t.rows.iter().map(|r| [r[0], r[1], r[2]]).collect()),
+            truth_anchors: truth
+                .as_ref()
+                .map(|t| t.anchors.clone())
+                .unwrap_or_default(),
+        },
+    );
     // PDoP over time, with the mission states as bands.
     let colors = [
         ("mission", "#e8f0fe"),
@@ -273,15 +422,35 @@ pub fn review(path: &Path) -> Result<Review, String> {
             }
         }
     }
-    let chart = LineChart {
-        title: "PDoP of the fix over time".into(),
-        x_label: "mission time [s]".into(),
-        y_label: "PDoP".into(),
-        series: vec![Series {
-            name: "fix PDoP".into(),
+    let mut series = vec![
+        Series {
+            name: "fix's own ranges".into(),
+            color: "#aecbfa".into(),
+            points: pdop_rows.iter().map(|r| (r[0], r[2].min(5.0))).collect(),
+        },
+        Series {
+            name: "anchor map at the estimate".into(),
             color: "#1a73e8".into(),
             points: pdop_rows.iter().map(|r| (r[0], r[1].min(5.0))).collect(),
-        }],
+        },
+    ];
+    if let Some(tr) = &truth {
+        series.push(Series {
+            name: "truth (best 4, SITL)".into(),
+            color: "#111111".into(),
+            points: tr
+                .rows
+                .iter()
+                .filter(|r| r[3] > 0.3)
+                .map(|r| (r[0], r[4].min(5.0)))
+                .collect(),
+        });
+    }
+    let chart = LineChart {
+        title: "PDoP over time".into(),
+        x_label: "mission time [s]".into(),
+        y_label: "PDoP".into(),
+        series,
         hlines: vec![(
             scen.pdop_max,
             format!("p^m = {}", scen.pdop_max),
@@ -291,7 +460,41 @@ pub fn review(path: &Path) -> Result<Review, String> {
         y_range: None,
     }
     .render(900.0, 320.0);
-    let html = render_html(&summary, &sim, &map, &chart, &lat);
+    let rates = rates_chart(&fixes, &setpoint_t, duration, &recs);
+    let plans: Vec<&Value> = recs.iter().filter(|r| r["kind"] == "plan_result").collect();
+    let links: Vec<(f64, String)> = recs
+        .iter()
+        .filter(|r| r["kind"] == "link" || r["kind"] == "serial")
+        .map(|r| {
+            let what = match r["what"].as_str() {
+                Some(w) => w.to_string(),
+                None => format!(
+                    "serial {}{}",
+                    if r["connected"] == true {
+                        "connected"
+                    } else {
+                        "lost"
+                    },
+                    r["gap_s"]
+                        .as_f64()
+                        .map(|g| format!(" after {g:.1} s without it"))
+                        .unwrap_or_default()
+                ),
+            };
+            (f(r, "t"), what)
+        })
+        .collect();
+    let html = render_html(&Page {
+        s: &summary,
+        r: &sim,
+        map: &map,
+        chart: &chart,
+        rates: &rates,
+        lat: &lat,
+        plans: &plans,
+        links: &links,
+        truth_anchors: truth.as_ref().map(|t| t.anchors.as_slice()).unwrap_or(&[]),
+    });
     Ok(Review { summary, html })
 }
 
@@ -301,19 +504,101 @@ fn esc(s: &str) -> String {
         .replace('>', "&gt;")
 }
 
-fn render_html(s: &Summary, r: &SimReport, map: &str, chart: &str, lat: &[f64]) -> String {
+/// UWB fixes and setpoints per second of mission time, with heartbeat-loss intervals as
+/// bands: the link health at a glance.
+fn rates_chart(fixes: &[&Value], setpoints: &[f64], duration: f64, recs: &[Value]) -> String {
+    let t0 = fixes.first().map_or(0.0, |x| f(x, "t"));
+    let bins = (duration.max(1.0).ceil() as usize).min(100_000);
+    let per_second = |ts: &mut dyn Iterator<Item = f64>| {
+        let mut n = vec![0.0; bins + 1];
+        for t in ts {
+            let k = (t - t0).floor();
+            if k >= 0.0 && (k as usize) <= bins {
+                n[k as usize] += 1.0;
+            }
+        }
+        n.iter()
+            .enumerate()
+            .map(|(k, c)| (t0 + k as f64 + 0.5, *c))
+            .collect::<Vec<_>>()
+    };
+    let mut bands = Vec::new();
+    let mut lost_at: Option<f64> = None;
+    for r in recs.iter().filter(|r| r["kind"] == "link") {
+        match r["what"].as_str() {
+            Some("HeartbeatLost") => lost_at = Some(f(r, "t")),
+            Some("HeartbeatBack") => {
+                if let Some(a) = lost_at.take() {
+                    bands.push(Band {
+                        x0: a,
+                        x1: f(r, "t"),
+                        color: "#fcd0d0".into(),
+                        name: "heartbeat lost".into(),
+                    });
+                }
+            }
+            _ => {}
+        }
+    }
+    if let Some(a) = lost_at {
+        bands.push(Band {
+            x0: a,
+            x1: t0 + duration,
+            color: "#fcd0d0".into(),
+            name: "heartbeat lost".into(),
+        });
+    }
+    LineChart {
+        title: "UWB fixes and setpoints per second".into(),
+        x_label: "mission time [s]".into(),
+        y_label: "per second".into(),
+        series: vec![
+            Series {
+                name: "UWB fixes".into(),
+                color: "#1a73e8".into(),
+                points: per_second(&mut fixes.iter().map(|x| f(x, "t"))),
+            },
+            Series {
+                name: "setpoints sent".into(),
+                color: "#188038".into(),
+                points: per_second(&mut setpoints.iter().copied()),
+            },
+        ],
+        hlines: Vec::new(),
+        bands,
+        y_range: Some((0.0, 25.0)),
+    }
+    .render(900.0, 240.0)
+}
+
+/// Everything the report page shows.
+struct Page<'a> {
+    s: &'a Summary,
+    r: &'a SimReport,
+    map: &'a str,
+    chart: &'a str,
+    rates: &'a str,
+    lat: &'a [f64],
+    plans: &'a [&'a Value],
+    links: &'a [(f64, String)],
+    truth_anchors: &'a [(String, f64, f64)],
+}
+
+fn render_html(p: &Page) -> String {
+    let (s, r, lat) = (p.s, p.r, p.lat);
     let mut h = String::new();
     let _ = write!(
         h,
         "<!doctype html><html><head><meta charset=\"utf-8\"><title>ganpd flight review: {}</title>\
 <style>body{{font-family:system-ui,sans-serif;margin:24px;color:#202124;max-width:960px}}\
 table{{border-collapse:collapse;margin:8px 0 20px}}td,th{{border:1px solid #dadce0;padding:4px 10px;text-align:left}}\
-th{{background:#f1f3f4}}h1{{font-size:22px}}h2{{font-size:17px;margin-top:28px}}.warn{{color:#b3261e}}</style></head><body>",
+th{{background:#f1f3f4}}h1{{font-size:22px}}h2{{font-size:17px;margin-top:28px}}.warn{{color:#b3261e}}\
+td.n{{text-align:right;font-variant-numeric:tabular-nums}}</style></head><body>",
         esc(&s.scenario)
     );
     let _ = write!(
         h,
-        "<h1>Flight review: {}</h1><p>seed {} · {} · {} restart(s){}</p>",
+        "<h1>Flight review: {}</h1><p>seed {} · {} · {} restart(s){}{}</p>",
         esc(&s.scenario),
         s.seed,
         if s.finished {
@@ -322,6 +607,11 @@ th{{background:#f1f3f4}}h1{{font-size:22px}}h2{{font-size:17px;margin-top:28px}}
             "<span class=\"warn\">mission not finished</span>"
         },
         s.restarts,
+        if s.truth.is_some() {
+            " · SITL flight: the simulator's truth is shown beside the estimate"
+        } else {
+            ""
+        },
         if s.bad_lines > 0 {
             format!(
                 " · <span class=\"warn\">{} unreadable line(s): the log was cut short</span>",
@@ -331,7 +621,14 @@ th{{background:#f1f3f4}}h1{{font-size:22px}}h2{{font-size:17px;margin-top:28px}}
             String::new()
         }
     );
-    let rows = [
+    let above = |t: f64| {
+        if t > 0.0 {
+            format!("<span class=\"warn\">{t:.1} s</span>")
+        } else {
+            "0 s".to_string()
+        }
+    };
+    let mut rows = vec![
         (
             "Anchors dropped",
             format!(
@@ -345,13 +642,40 @@ th{{background:#f1f3f4}}h1{{font-size:22px}}h2{{font-size:17px;margin-top:28px}}
         ),
         ("Duration", format!("{:.1} s", s.duration_s)),
         (
-            "Max PDoP of the fix",
-            format!("{:.3} (p^m {})", s.max_pdop, s.pdop_max),
+            "Max PDoP (anchor map at the estimate)",
+            format!(
+                "{:.3} (p^m {}; fix's own ranges {:.3})",
+                s.max_pdop, s.pdop_max, s.max_fix_pdop
+            ),
         ),
         (
             "Time with PDoP above p^m",
-            format!("{:.1} s", s.time_above_limit_s),
+            format!(
+                "{} (from the {}){}",
+                above(s.time_above_limit_s),
+                if s.time_above_limit_source == "truth" {
+                    "simulator's truth"
+                } else {
+                    "anchor map"
+                },
+                if s.time_above_limit_source == "truth" {
+                    format!("; the daemon believed {:.1} s", s.map_time_above_limit_s)
+                } else {
+                    String::new()
+                }
+            ),
         ),
+    ];
+    if let Some(t) = &s.truth {
+        rows.push((
+            "Truth (SITL)",
+            format!(
+                "max PDoP {:.3}, {:.1} m flown, position error RMS {:.3} m, anchors in use vs true RMS {:.3} m",
+                t.max_pdop, t.distance_m, t.position_error_rms_m, t.anchor_error_rms_m
+            ),
+        ));
+    }
+    rows.extend([
         (
             "Planning",
             format!(
@@ -368,45 +692,127 @@ th{{background:#f1f3f4}}h1{{font-size:22px}}h2{{font-size:17px;margin-top:28px}}
         ),
         (
             "MAVLink link",
-            format!("{} heartbeat loss(es)", s.heartbeat_losses),
+            format!(
+                "{} setpoints, longest gap {:.2} s; {} heartbeat loss(es)",
+                s.setpoints, s.setpoint_max_gap_s, s.heartbeat_losses
+            ),
         ),
-    ];
+    ]);
     h.push_str("<h2>Summary</h2><table>");
     for (k, v) in rows {
         let _ = write!(h, "<tr><th>{k}</th><td>{v}</td></tr>");
     }
-    h.push_str("</table><h2>Map</h2><p>Planned path, estimated trajectory, surveyed and dropped anchors (drop estimate and corrected position), PDoP levels of the final anchor set.</p>");
-    h.push_str(map);
-    h.push_str("<h2>PDoP over time</h2>");
-    h.push_str(chart);
-    h.push_str("<h2>Dropped anchors</h2><table><tr><th>id</th><th>t [s]</th><th>drop estimate [m]</th><th>corrected [m]</th></tr>");
+    h.push_str("</table><h2>Map</h2><p>Planned path, estimated trajectory, surveyed and dropped anchors (drop estimate and corrected position), PDoP levels of the final anchor set as the daemon knows it.</p>");
+    h.push_str(p.map);
+    h.push_str("<h2>PDoP over time</h2><p>The anchor map's PDoP at the estimate (the subset the tag ranges to) is what the planner and the PDoP failsafe judge; the fix's own PDoP includes epochs with a range missing.</p>");
+    h.push_str(p.chart);
+    h.push_str("<h2>Dropped anchors and offset corrections</h2><table><tr><th>id</th><th>t [s]</th><th>drop estimate [m]</th><th>corrected [m]</th><th>correction [m]</th>");
+    if !p.truth_anchors.is_empty() {
+        h.push_str(
+            "<th>true position [m]</th><th>error of the estimate [m]</th><th>error in use [m]</th>",
+        );
+    }
+    h.push_str("</tr>");
     for a in r.anchors.iter().filter(|a| a.deployed) {
+        let (ex, ey) = (a.x_est.unwrap_or(a.x), a.y_est.unwrap_or(a.y));
         let _ = write!(
             h,
-            "<tr><td>{}</td><td>{:.1}</td><td>{:.2}, {:.2}</td><td>{}</td></tr>",
+            "<tr><td>{}</td><td class=\"n\">{:.1}</td><td class=\"n\">{ex:.2}, {ey:.2}</td><td class=\"n\">{}</td><td class=\"n\">{}</td>",
             esc(&a.id),
             a.t.unwrap_or(0.0),
-            a.x_est.unwrap_or(0.0),
-            a.y_est.unwrap_or(0.0),
             match (a.x_corr, a.y_corr) {
                 (Some(x), Some(y)) => format!("{x:.2}, {y:.2}"),
                 _ => "-".into(),
+            },
+            match (a.x_corr, a.y_corr) {
+                (Some(x), Some(y)) =>
+                    format!("{:.3}", ((x - ex).powi(2) + (y - ey).powi(2)).sqrt()),
+                _ => "-".into(),
             }
         );
+        if !p.truth_anchors.is_empty() {
+            match p.truth_anchors.iter().find(|t| t.0 == a.id) {
+                Some((_, tx, ty)) => {
+                    let _ = write!(
+                        h,
+                        "<td class=\"n\">{tx:.2}, {ty:.2}</td><td class=\"n\">{:.3}</td><td class=\"n\">{:.3}</td>",
+                        ((ex - tx).powi(2) + (ey - ty).powi(2)).sqrt(),
+                        ((a.x - tx).powi(2) + (a.y - ty).powi(2)).sqrt()
+                    );
+                }
+                None => h.push_str("<td>-</td><td>-</td><td>-</td>"),
+            }
+        }
+        h.push_str("</tr>");
     }
-    h.push_str("</table><h2>Planner latency</h2>");
+    h.push_str("</table><h2>Planner</h2>");
     if lat.is_empty() {
         h.push_str("<p>No planning call.</p>");
     } else {
         let _ = write!(
             h,
-            "<p>{} calls: min {:.1} ms, median {:.1} ms, 90 % {:.1} ms, max {:.1} ms.</p>",
+            "<p>{} calls: min {:.1} ms, median {:.1} ms, 90 % {:.1} ms, max {:.1} ms (core time: simulated milliseconds in SITL).</p>",
             lat.len(),
             lat[0],
             lat[lat.len() / 2],
             lat[(lat.len() * 9 / 10).min(lat.len() - 1)],
             lat[lat.len() - 1]
         );
+        h.push_str("<table><tr><th>t [s]</th><th>latency [ms]</th><th>outcome</th><th>manoeuvre</th><th>sites</th><th>predicted max PDoP</th><th>GA runs</th><th>generations</th><th>evaluations</th><th>fitness</th></tr>");
+        for q in p.plans {
+            let st = &q["stats"];
+            let sites: Vec<String> = q["sites"]
+                .as_array()
+                .map(|a| {
+                    a.iter()
+                        .map(|x| {
+                            format!(
+                                "({:.1}, {:.1})",
+                                x[0].as_f64().unwrap_or(0.0),
+                                x[1].as_f64().unwrap_or(0.0)
+                            )
+                        })
+                        .collect()
+                })
+                .unwrap_or_default();
+            let num = |v: &Value, d: usize| {
+                v.as_f64()
+                    .map(|x| format!("{x:.d$}"))
+                    .unwrap_or_else(|| "-".into())
+            };
+            let _ = write!(
+                h,
+                "<tr><td class=\"n\">{:.1}</td><td class=\"n\">{:.1}</td><td>{}</td><td>{}</td><td>{}</td><td class=\"n\">{}</td><td class=\"n\">{}</td><td class=\"n\">{}</td><td class=\"n\">{}</td><td class=\"n\">{}</td></tr>",
+                f(q, "t"),
+                f(q, "latency_ms"),
+                esc(q["outcome"].as_str().unwrap_or("")),
+                esc(q["manoeuvre"].as_str().unwrap_or("-")),
+                esc(&sites.join(" ")),
+                num(&q["predicted_max_pdop"], 3),
+                num(&st["ga_runs"], 0),
+                num(&st["generations"], 0),
+                num(&st["evaluations"], 0),
+                num(&st["fitness"], 3),
+            );
+        }
+        h.push_str("</table>");
+    }
+    h.push_str("<h2>Link health</h2>");
+    h.push_str(p.rates);
+    if !p.links.is_empty() {
+        h.push_str("<table><tr><th>t [s]</th><th>link and serial events</th></tr>");
+        let shown = 60;
+        for (t, w) in p.links.iter().take(shown) {
+            let _ = write!(h, "<tr><td class=\"n\">{t:.1}</td><td>{}</td></tr>", esc(w));
+        }
+        if p.links.len() > shown {
+            let _ = write!(
+                h,
+                "<tr><td></td><td>... {} more (ganpd export --csv)</td></tr>",
+                p.links.len() - shown
+            );
+        }
+        h.push_str("</table>");
     }
     h.push_str("<h2>Failsafes</h2>");
     if s.failsafes.is_empty() {
@@ -434,16 +840,20 @@ pub fn write(review: &Review, out: &Path) -> Result<(), String> {
 }
 
 /// `ganpd export LOG --csv DIR`: the record's time series as CSV (PlotJuggler, pandas):
-/// `fixes.csv` (t, x, y, sigma_x, sigma_y, pdop, anchors, rejected), `events.csv` (t, kind,
-/// what) and `plans.csv` (t, id, latency_ms, outcome). Returns the rows written per file.
-pub fn export_csv(log: &Path, dir: &Path) -> Result<[usize; 3], String> {
+/// `fixes.csv` (t, x, y, sigma_x, sigma_y, pdop, map_pdop, anchors, rejected), `events.csv`
+/// (t, kind, what), `plans.csv` (t, id, latency_ms, outcome, sites, predicted_max_pdop,
+/// evaluations), `setpoints.csv` (t, x, y, z) and `ranges.csv` (t, id, range_m, one row per
+/// range). Returns the rows written per file, in that order.
+pub fn export_csv(log: &Path, dir: &Path) -> Result<[usize; 5], String> {
     let name = log.display().to_string();
     let text = std::fs::read_to_string(log).map_err(|e| format!("{name}: {e}"))?;
     std::fs::create_dir_all(dir).map_err(|e| format!("{}: {e}", dir.display()))?;
-    let mut fixes = String::from("t,x,y,sigma_x,sigma_y,pdop,anchors,rejected\n");
+    let mut fixes = String::from("t,x,y,sigma_x,sigma_y,pdop,map_pdop,anchors,rejected\n");
     let mut events = String::from("t,kind,what\n");
-    let mut plans = String::from("t,id,latency_ms,outcome\n");
-    let mut n = [0usize; 3];
+    let mut plans = String::from("t,id,latency_ms,outcome,sites,predicted_max_pdop,evaluations\n");
+    let mut setpoints = String::from("t,x,y,z\n");
+    let mut ranges = String::from("t,id,range_m\n");
+    let mut n = [0usize; 5];
     let q = |s: &str| format!("\"{}\"", s.replace('"', "\"\""));
     for l in text.lines() {
         let Ok(r) = serde_json::from_str::<Value>(l) else {
@@ -454,29 +864,58 @@ pub fn export_csv(log: &Path, dir: &Path) -> Result<[usize; 3], String> {
                 n[0] += 1;
                 let _ = writeln!(
                     fixes,
-                    "{},{},{},{},{},{},{},{}",
+                    "{},{},{},{},{},{},{},{},{}",
                     f(&r, "t"),
                     f(&r, "x"),
                     f(&r, "y"),
                     f(&r, "sigma_x"),
                     f(&r, "sigma_y"),
                     f(&r, "pdop"),
+                    f(&r, "map_pdop"),
                     r["anchors"].as_u64().unwrap_or(0),
                     r["rejected"].as_u64().unwrap_or(0)
                 );
             }
-            "plan_latency" => {
+            "plan_result" => {
                 n[2] += 1;
+                let sites = r["sites"].to_string();
                 let _ = writeln!(
                     plans,
-                    "{},{},{},{}",
+                    "{},{},{},{},{},{},{}",
                     f(&r, "t"),
                     r["id"].as_u64().unwrap_or(0),
                     f(&r, "latency_ms"),
-                    q(r["outcome"].as_str().unwrap_or(""))
+                    q(r["outcome"].as_str().unwrap_or("")),
+                    q(&sites),
+                    f(&r, "predicted_max_pdop"),
+                    r["stats"]["evaluations"].as_u64().unwrap_or(0)
                 );
             }
-            "start" => {}
+            "setpoint" => {
+                n[3] += 1;
+                let _ = writeln!(
+                    setpoints,
+                    "{},{},{},{}",
+                    f(&r, "t"),
+                    f(&r, "x"),
+                    f(&r, "y"),
+                    f(&r, "z")
+                );
+            }
+            "ranges" => {
+                for x in r["ranges"].as_array().map(Vec::as_slice).unwrap_or(&[]) {
+                    n[4] += 1;
+                    let _ = writeln!(
+                        ranges,
+                        "{},{},{}",
+                        f(&r, "t"),
+                        x[0].as_str().unwrap_or("?"),
+                        x[1].as_f64().unwrap_or(f64::NAN)
+                    );
+                }
+            }
+            // Inputs of a plan and the anchor map: in the record (and MCAP), not a time series.
+            "start" | "plan_request" | "anchors" => {}
             kind => {
                 n[1] += 1;
                 let (t, what) = if kind == "mission" {
@@ -496,6 +935,8 @@ pub fn export_csv(log: &Path, dir: &Path) -> Result<[usize; 3], String> {
         ("fixes.csv", &fixes),
         ("events.csv", &events),
         ("plans.csv", &plans),
+        ("setpoints.csv", &setpoints),
+        ("ranges.csv", &ranges),
     ] {
         let p = dir.join(file);
         std::fs::write(&p, body).map_err(|e| format!("{}: {e}", p.display()))?;

@@ -46,9 +46,65 @@ fn reviews_a_whole_flight_a_cut_one_and_one_with_a_fault() {
         s.fixes,
         s.uwb_rate_hz
     );
-    assert_eq!(rev.html.matches("<svg").count(), 2, "map and PDoP chart");
+    assert_eq!(
+        rev.html.matches("<svg").count(),
+        3,
+        "map, PDoP chart, link-health chart"
+    );
+    // The SITL truth beside the log is in the review: time above p^m from the truth, which
+    // the SITL report judged independently.
+    let t = s.truth.as_ref().expect("the SITL truth sidecar was read");
+    assert_eq!(s.time_above_limit_source, "truth");
+    assert!(
+        (t.max_pdop - r.sim.metrics.max_pdop).abs() < 1e-6,
+        "{} vs {}",
+        t.max_pdop,
+        r.sim.metrics.max_pdop
+    );
+    assert_eq!(s.time_above_limit_s == 0.0, r.sim.metrics.violations == 0);
+    assert!(
+        t.position_error_rms_m > 0.0 && t.position_error_rms_m < 3.0,
+        "{}",
+        t.position_error_rms_m
+    );
+    assert!(rev.html.contains("flown (true)") && rev.html.contains("truth (best 4, SITL)"));
+    // Setpoints and the planner's results are in the record: one setpoint per 50 ms of
+    // flight, and as many drop sites planned as anchors dropped or more (a plan can be
+    // superseded).
+    assert!(
+        s.setpoints as f64 > 15.0 * (s.duration_s - 20.0),
+        "{} setpoints over {:.0} s",
+        s.setpoints,
+        s.duration_s
+    );
+    assert!(s.setpoint_max_gap_s < 1.0, "{}", s.setpoint_max_gap_s);
+    let text = std::fs::read_to_string(&log).unwrap();
+    let recs: Vec<serde_json::Value> = text
+        .lines()
+        .map(|l| serde_json::from_str(l).unwrap())
+        .collect();
+    let requests = recs.iter().filter(|r| r["kind"] == "plan_request").count();
+    let results: Vec<_> = recs.iter().filter(|r| r["kind"] == "plan_result").collect();
+    assert_eq!(requests, results.len());
+    let sites: usize = results
+        .iter()
+        .map(|r| r["sites"].as_array().unwrap().len())
+        .sum();
+    assert!(sites >= s.anchors_dropped, "{sites} sites planned");
+    assert!(
+        results
+            .iter()
+            .any(|r| r["stats"]["evaluations"].as_u64().unwrap_or(0) > 0)
+    );
+    let last_map = recs.iter().rfind(|r| r["kind"] == "anchors").unwrap();
+    assert_eq!(
+        last_map["anchors"].as_array().unwrap().len(),
+        4 + s.anchors_dropped + 1,
+        "the corridor's 4 surveyed anchors, every drop, and the drone's own tag (it became an anchor on landing)"
+    );
     let first = r.sim.anchors.iter().find(|a| a.deployed).unwrap();
     assert!(rev.html.contains(&format!("<td>{}</td>", first.id)));
+    assert!(rev.html.contains("<h2>Link health</h2>") && rev.html.contains("setpoints sent"));
     let out = dir.join("review");
     ganpd::review::write(&rev, &out).unwrap();
     let js: serde_json::Value =
@@ -63,7 +119,7 @@ fn reviews_a_whole_flight_a_cut_one_and_one_with_a_fault() {
     assert_eq!(n[0], s.fixes);
     let fixes = std::fs::read_to_string(dir.join("csv/fixes.csv")).unwrap();
     assert_eq!(fixes.lines().count(), s.fixes + 1);
-    assert!(fixes.starts_with("t,x,y,sigma_x,sigma_y,pdop,anchors,rejected\n"));
+    assert!(fixes.starts_with("t,x,y,sigma_x,sigma_y,pdop,map_pdop,anchors,rejected\n"));
     let plans = std::fs::read_to_string(dir.join("csv/plans.csv")).unwrap();
     assert_eq!(plans.lines().count(), s.planning_calls + 1);
 
@@ -76,6 +132,10 @@ fn reviews_a_whole_flight_a_cut_one_and_one_with_a_fault() {
     assert!(c.summary.fixes < s.fixes && c.summary.fixes > s.fixes / 2);
     assert!(!c.summary.finished);
     assert!(c.html.contains("mission not finished"));
+    // No truth beside the copy: time above p^m is the anchor map's, as for a real flight.
+    assert!(c.summary.truth.is_none());
+    assert_eq!(c.summary.time_above_limit_source, "map");
+    assert!(!c.html.contains("flown (true)"));
     // Not a flight record at all.
     let junk = dir.join("junk.jsonl");
     std::fs::write(&junk, b"{\"kind\":\"fix\"}\nnot json\n").unwrap();

@@ -32,6 +32,9 @@ fn records(bytes: &[u8]) -> (Vec<(u64, Vec<u8>)>, usize) {
     (out, bytes.len() - k)
 }
 
+/// Simulated seconds per wall second.
+const SPEEDUP: f64 = 10.0;
+
 #[test]
 fn a_sitl_flight_leaves_a_tlog_that_independent_readers_parse() {
     let path = std::path::PathBuf::from(concat!(
@@ -45,7 +48,7 @@ fn a_sitl_flight_leaves_a_tlog_that_independent_readers_parse() {
         scenario: s,
         scenario_path: Some(path.clone()),
         autopilot: Autopilot::Px4,
-        speedup: 10.0,
+        speedup: SPEEDUP,
         seed: 3,
         log_dir: log_dir.clone(),
         faults: Vec::new(),
@@ -87,8 +90,9 @@ fn a_sitl_flight_leaves_a_tlog_that_independent_readers_parse() {
         let _ = m.message_id();
     }
     assert_eq!(n, recs.len(), "rust-mavlink and the record walk disagree");
-    // The log spans the mission in wall time; the daemon's clock runs 5 times faster.
-    let sim_s = span_s * 5.0;
+    // The log spans the mission in wall time; the daemon's clock runs SPEEDUP times faster
+    // except while the machine paused (src/clock.rs).
+    let sim_s = (span_s - r.daemon.paused_wall_s) * SPEEDUP;
     assert!(
         ours as f64 >= 0.8 * sim_s && theirs as f64 >= 0.8 * sim_s,
         "{ours} / {theirs} heartbeats over {sim_s:.0} s"
@@ -109,22 +113,43 @@ fn a_sitl_flight_leaves_a_tlog_that_independent_readers_parse() {
         recs.len()
     );
     // The flight record as MCAP, read by the Python `mcap` package (the reference reader,
-    // installed under target/ when missing): one message per JSON line, per kind.
+    // installed under target/ when missing): one message per JSON line, per kind, and the
+    // Foxglove well-known messages derived from them, on their topics with their schemas.
     let mcap = std::path::PathBuf::from(&r.daemon.flight_log).with_extension("mcap");
     let counts = python_mcap_counts(&mcap);
     let jsonl = std::fs::read_to_string(&r.daemon.flight_log).unwrap();
     let mut want = std::collections::BTreeMap::new();
+    let mut add = |topic: String, schema: &str| {
+        let e = want.entry(topic).or_insert((0u64, schema.to_string()));
+        e.0 += 1;
+    };
     for l in jsonl.lines() {
         let v: serde_json::Value = serde_json::from_str(l).unwrap();
-        *want
-            .entry(format!("/ganpd/{}", v["kind"].as_str().unwrap()))
-            .or_insert(0u64) += 1;
+        let kind = v["kind"].as_str().unwrap();
+        add(format!("/ganpd/{kind}"), &format!("ganpd.{kind}"));
+        match kind {
+            "fix" => add("/pose".into(), "foxglove.PoseInFrame"),
+            "setpoint" => add("/setpoint".into(), "foxglove.PoseInFrame"),
+            "anchors" => add("/anchors".into(), "foxglove.SceneUpdate"),
+            "start" => {
+                add("/path".into(), "foxglove.PosesInFrame");
+                add("/log".into(), "foxglove.Log");
+            }
+            "mission" | "failsafe" | "link" => add("/log".into(), "foxglove.Log"),
+            _ => {}
+        }
     }
-    assert_eq!(counts, want, "MCAP and JSON-lines records differ");
+    assert_eq!(
+        counts, want,
+        "MCAP topics differ from the JSON-lines records"
+    );
+    assert!(want["/anchors"].0 >= 2 && want["/setpoint"].0 > 1000);
     let _ = std::fs::remove_dir_all(&log_dir);
 }
 
-fn python_mcap_counts(path: &std::path::Path) -> std::collections::BTreeMap<String, u64> {
+/// Per topic: messages and schema name, as the Python reader sees them. The reader also checks
+/// the fields Foxglove's panels read on its well-known messages.
+fn python_mcap_counts(path: &std::path::Path) -> std::collections::BTreeMap<String, (u64, String)> {
     let deps = std::path::PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("target/pydeps");
     let probe = std::process::Command::new("python3")
         .args(["-c", "import mcap"])
@@ -141,7 +166,36 @@ fn python_mcap_counts(path: &std::path::Path) -> std::collections::BTreeMap<Stri
             .unwrap();
         assert!(ok.success(), "pip install mcap failed");
     }
-    let script = "import sys, json, collections\nfrom mcap.reader import make_reader\nc = collections.Counter()\nwith open(sys.argv[1], 'rb') as f:\n    for _s, ch, m in make_reader(f).iter_messages():\n        json.loads(m.data)\n        c[ch.topic] += 1\nprint(json.dumps(c))\n";
+    let script = r#"
+import sys, json
+from mcap.reader import make_reader
+c = {}
+def stamp(m):
+    t = m["timestamp"]
+    assert isinstance(t["sec"], int) and 0 <= t["nsec"] < 10**9, t
+def pose(p):
+    for k in "xyz":
+        assert isinstance(p["position"][k], (int, float)), p
+    assert p["orientation"]["w"] == 1.0, p
+with open(sys.argv[1], 'rb') as f:
+    for s, ch, m in make_reader(f).iter_messages():
+        d = json.loads(m.data)
+        assert s.encoding == "jsonschema" and ch.message_encoding == "json"
+        json.loads(s.data)
+        if s.name == "foxglove.PoseInFrame":
+            stamp(d); assert d["frame_id"] == "map"; pose(d["pose"])
+        elif s.name == "foxglove.PosesInFrame":
+            stamp(d); [pose(p) for p in d["poses"]]; assert len(d["poses"]) > 10
+        elif s.name == "foxglove.SceneUpdate":
+            for e in d["entities"]:
+                stamp(e); assert e["id"].startswith("anchor-"); pose(e["spheres"][0]["pose"])
+                assert e["texts"][0]["text"]
+        elif s.name == "foxglove.Log":
+            stamp(d); assert d["level"] in (1, 2, 3, 4, 5) and d["message"]
+        n = c.setdefault(ch.topic, [0, s.name])
+        n[0] += 1
+print(json.dumps(c))
+"#;
     let out = std::process::Command::new("python3")
         .args(["-c", script])
         .arg(path)

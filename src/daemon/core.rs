@@ -14,7 +14,7 @@
 //! - only frames from the latched autopilot (and the configured GCS) are acted on;
 //! - every change of the anchor map or of the mission progress yields a snapshot to persist.
 
-use crate::anchors::{AnchorMap, fmt_id, parse_id};
+use crate::anchors::{AnchorMap, OffsetStatus, fmt_id, parse_id};
 use crate::config::{DaemonConfig, EndChoice, FailsafeAction, StartMode, VisionMessage};
 use crate::dwm::shell::{SessionTiming, ShellDecoder, ShellEvent, ShellSession};
 use crate::dwm::tlv::{TlvDecoder, TlvEvent};
@@ -58,7 +58,11 @@ pub enum Record {
     },
     /// A mission event.
     Mission { event: mission::Event },
-    /// A fused fix (map frame).
+    /// One epoch of DWM1001 ranges as fused: anchor short address and metres.
+    Ranges { t: f64, ranges: Vec<(String, f64)> },
+    /// A fused fix (map frame). `pdop` is the fix's own geometry (the anchors ranged this
+    /// epoch); `map_pdop` is the anchor map's at the estimate for the subset the tag uses:
+    /// what the planner and the PDoP failsafe judge.
     Fix {
         t: f64,
         x: f64,
@@ -66,9 +70,15 @@ pub enum Record {
         sigma_x: f64,
         sigma_y: f64,
         pdop: f64,
+        map_pdop: f64,
         anchors: usize,
         rejected: usize,
     },
+    /// A position setpoint sent to the autopilot, map frame and height above the anchors.
+    Setpoint { t: f64, x: f64, y: f64, z: f64 },
+    /// The anchor map after a change (first in the record, then after every drop, correction
+    /// or loss): what the estimators use.
+    Anchors { t: f64, anchors: Vec<AnchorRow> },
     /// A fix could not be made from an epoch of ranges.
     NoFix { t: f64, reason: String },
     /// Serial input that could not be used, with its stream offset.
@@ -85,12 +95,36 @@ pub enum Record {
     Link { t: f64, what: String },
     /// A failsafe began, escalated or ended.
     Failsafe { t: f64, what: String },
-    /// A planning request finished.
-    PlanLatency {
+    /// A planning request sent to the worker pool: its inputs.
+    PlanRequest {
+        t: f64,
+        id: u64,
+        planner: String,
+        /// Path index the drone is at, and the path's length in points.
+        index: usize,
+        path_points: usize,
+        budget: usize,
+        seed: u64,
+        pdop_max: f64,
+        margin: f64,
+        detour_factor: f64,
+        range_max_m: f64,
+        /// Believed anchor positions the plan starts from.
+        anchors: Vec<[f64; 2]>,
+    },
+    /// A planning request finished: outcome, chosen placements, search statistics, latency
+    /// (core time, so simulated milliseconds in SITL).
+    PlanResult {
         t: f64,
         id: u64,
         latency_ms: f64,
         outcome: String,
+        /// Drop sites in drop order (empty unless a plan).
+        sites: Vec<[f64; 2]>,
+        manoeuvre: Option<String>,
+        predicted_max_pdop: Option<f64>,
+        horizon_end: Option<usize>,
+        stats: Option<crate::planner::PlanStats>,
     },
     /// The onboard DWM1001 was switched to anchor mode after landing.
     BecameAnchor {
@@ -99,6 +133,16 @@ pub enum Record {
         x: f64,
         y: f64,
     },
+}
+
+/// One anchor of the map as logged.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct AnchorRow {
+    pub id: String,
+    pub x: f64,
+    pub y: f64,
+    /// "surveyed", "dropped" (drop estimate in use) or "corrected".
+    pub source: &'static str,
 }
 
 /// What the core wants done.
@@ -189,6 +233,7 @@ pub struct Core {
     became_anchor: bool,
     status_id: u16,
     now: f64,
+    last_anchor_rows: Vec<AnchorRow>,
     /// MAVLink 2 signing and the signing timestamp at core time 0.
     signing: Option<(Signing, u64)>,
     signing_persisted: Option<u64>,
@@ -347,6 +392,7 @@ impl Core {
             next_signing_persist: 0.0,
             vision_resets: 0,
             height_default_warned: false,
+            last_anchor_rows: Vec::new(),
             cfg,
         };
         let start = Record::Start {
@@ -584,6 +630,10 @@ impl Core {
                 range_m: r.dist_m,
             })
             .collect();
+        self.record(Record::Ranges {
+            t: now,
+            ranges: samples.iter().map(|r| (fmt_id(r.id), r.range_m)).collect(),
+        });
         let height = match self.link.height_m() {
             Some(h) => h,
             None => {
@@ -612,17 +662,6 @@ impl Core {
                 let fx = self.mission.fix().expect("just fused").clone();
                 self.last_fix_t = Some(now);
                 let p = fx.fix.position;
-                self.record(Record::Fix {
-                    t: now,
-                    x: p.x,
-                    y: p.y,
-                    sigma_x: fx.fix.covariance[(0, 0)].sqrt(),
-                    sigma_y: fx.fix.covariance[(1, 1)].sqrt(),
-                    pdop: fx.pdop,
-                    anchors: fx.used.len(),
-                    rejected: fx.rejected.len(),
-                });
-                self.send_vision(now, p, &fx.fix.covariance);
                 // The PDoP the anchor map gives at the estimate, for the subset the tag uses:
                 // what the planner controls. A dropout that leaves 3 ranges for one epoch is
                 // not a geometry problem (and a missing fix is the UWB timeout's business).
@@ -633,6 +672,18 @@ impl Core {
                     lim.range_max_m,
                     lim.selection,
                 );
+                self.record(Record::Fix {
+                    t: now,
+                    x: p.x,
+                    y: p.y,
+                    sigma_x: fx.fix.covariance[(0, 0)].sqrt(),
+                    sigma_y: fx.fix.covariance[(1, 1)].sqrt(),
+                    pdop: fx.pdop,
+                    map_pdop,
+                    anchors: fx.used.len(),
+                    rejected: fx.rejected.len(),
+                });
+                self.send_vision(now, p, &fx.fix.covariance);
                 let hold = self.cfg.failsafe.pdop_hold_s;
                 let good = map_pdop <= self.cfg_pdop_max();
                 if good {
@@ -860,11 +911,29 @@ impl Core {
             PlanOutcome::Plan(p) => format!("plan of {} anchors", p.manoeuvre.anchor_count()),
             PlanOutcome::Infeasible { reason, .. } => format!("infeasible: {reason}"),
         };
-        self.record(Record::PlanLatency {
+        let (sites, manoeuvre, predicted, horizon_end, stats) = match &outcome {
+            PlanOutcome::NotNeeded => (Vec::new(), None, None, None, None),
+            PlanOutcome::Plan(p) => (
+                p.manoeuvre.sites().map(|q| [q.x, q.y]).collect(),
+                Some(format!("{:?}", p.manoeuvre.kind)),
+                Some(p.predicted_max_pdop),
+                Some(p.horizon_end),
+                Some(p.stats.clone()),
+            ),
+            PlanOutcome::Infeasible { stats, .. } => {
+                (Vec::new(), None, None, None, Some(stats.clone()))
+            }
+        };
+        self.record(Record::PlanResult {
             t: now,
             id,
             latency_ms: (now - asked) * 1e3,
             outcome: label,
+            sites,
+            manoeuvre,
+            predicted_max_pdop: predicted,
+            horizon_end,
+            stats,
         });
         self.mission.handle_plan(now, outcome);
         self.drain_mission(now);
@@ -879,6 +948,25 @@ impl Core {
                     self.plan_ids += 1;
                     let id = self.plan_ids;
                     self.pending_plan = Some((id, now));
+                    self.record(Record::PlanRequest {
+                        t: now,
+                        id,
+                        planner: match &req.planner {
+                            crate::planner::PlannerKind::Ganp(_) => "ganp",
+                            crate::planner::PlannerKind::Trivial { .. } => "trivial",
+                            crate::planner::PlannerKind::Offline { .. } => "offline",
+                        }
+                        .into(),
+                        index: req.index,
+                        path_points: req.path.len(),
+                        budget: req.budget,
+                        seed: req.seed,
+                        pdop_max: req.limits.pdop_max,
+                        margin: req.limits.margin,
+                        detour_factor: req.limits.detour_factor,
+                        range_max_m: req.limits.range_max_m,
+                        anchors: req.anchors.iter().map(|a| [a.x, a.y]).collect(),
+                    });
                     self.out.push_back(Output::Plan { id, request: req });
                 }
                 MOut::Drop { id, .. } => self.link.drop_anchor(now, id),
@@ -1269,6 +1357,12 @@ impl Core {
             let ms = (now * 1e3) as u32;
             let m = self.link.setpoint(ms, ned, None);
             self.send(&m);
+            self.record(Record::Setpoint {
+                t: now,
+                x: p.x,
+                y: p.y,
+                z: h,
+            });
         }
     }
 
@@ -1315,6 +1409,29 @@ impl Core {
             &self.added,
         );
         snap.signing_timestamp = self.signing_persisted;
+        let rows: Vec<AnchorRow> = self
+            .mission
+            .map()
+            .anchors()
+            .iter()
+            .map(|a| AnchorRow {
+                id: fmt_id(a.id),
+                x: a.position.x,
+                y: a.position.y,
+                source: match &a.dropped {
+                    None => "surveyed",
+                    Some(d) if matches!(d.status, OffsetStatus::Corrected { .. }) => "corrected",
+                    Some(_) => "dropped",
+                },
+            })
+            .collect();
+        if rows != self.last_anchor_rows {
+            self.last_anchor_rows = rows.clone();
+            self.record(Record::Anchors {
+                t: self.now,
+                anchors: rows,
+            });
+        }
         if self.last_snapshot.as_ref() != Some(&snap) {
             self.last_snapshot = Some(snap.clone());
             self.out.push_back(Output::Persist(Box::new(snap)));

@@ -1,11 +1,17 @@
 //! A minimal MCAP writer for the flight record: one channel per record kind
 //! (`/ganpd/<kind>`), JSON-encoded messages with a JSON schema, log times in Unix nanoseconds.
-//! Foxglove, PlotJuggler and Rerun open it.
+//! Foxglove, PlotJuggler and Rerun open it. Beside them, [`foxglove`] derives messages of
+//! Foxglove's well-known schemas from the records, so Foxglove's 3D and Log panels show the
+//! flight without a layout: `/pose` (the fix) and `/setpoint` as `foxglove.PoseInFrame`,
+//! `/path` as `foxglove.PosesInFrame`, `/anchors` as `foxglove.SceneUpdate` (a sphere and a
+//! label per anchor, coloured by surveyed / dropped / corrected), `/log` as `foxglove.Log`
+//! (mission events, failsafes, link events).
 //!
 //! Unchunked and unindexed on purpose: every record is appended and flushed as it happens, so a
 //! SIGKILL leaves a readable prefix (MCAP readers recover unindexed files by scanning); a clean
 //! stop writes the data-end record, the footer and the closing magic.
 
+use super::foxglove;
 use std::collections::HashMap;
 use std::io::{self, Write};
 
@@ -50,17 +56,15 @@ impl<W: Write> McapWriter<W> {
         w.write_all(body)
     }
 
-    fn channel(&mut self, kind: &str) -> io::Result<u16> {
-        if let Some(&id) = self.channels.get(kind) {
+    /// The channel of `topic`, registered (with its schema) on first use.
+    fn channel(&mut self, topic: &str, schema_name: &str, schema: &str) -> io::Result<u16> {
+        if let Some(&id) = self.channels.get(topic) {
             return Ok(id);
         }
         let id = self.channels.len() as u16 + 1;
-        let schema = format!(
-            "{{\"$schema\":\"https://json-schema.org/draft/2020-12/schema\",\"title\":\"ganpd.{kind}\",\"type\":\"object\",\"properties\":{{\"kind\":{{\"const\":\"{kind}\"}}}}}}"
-        );
         let mut s = Vec::new();
         s.extend_from_slice(&id.to_le_bytes());
-        put_str(&mut s, &format!("ganpd.{kind}"));
+        put_str(&mut s, schema_name);
         put_str(&mut s, "jsonschema");
         s.extend_from_slice(&(schema.len() as u32).to_le_bytes());
         s.extend_from_slice(schema.as_bytes());
@@ -68,17 +72,51 @@ impl<W: Write> McapWriter<W> {
         let mut c = Vec::new();
         c.extend_from_slice(&id.to_le_bytes());
         c.extend_from_slice(&id.to_le_bytes());
-        put_str(&mut c, &format!("/ganpd/{kind}"));
+        put_str(&mut c, topic);
         put_str(&mut c, "json");
         c.extend_from_slice(&0u32.to_le_bytes()); // empty metadata map
         Self::record(&mut self.w, OP_CHANNEL, &c)?;
-        self.channels.insert(kind.to_string(), id);
+        self.channels.insert(topic.to_string(), id);
         Ok(id)
     }
 
-    /// Append one JSON message of record kind `kind` at Unix time `log_time_ns`.
+    /// Append one JSON message of record kind `kind` at Unix time `log_time_ns`, on
+    /// `/ganpd/<kind>`, and the Foxglove messages derived from it.
     pub fn message(&mut self, kind: &str, log_time_ns: u64, json: &[u8]) -> io::Result<()> {
-        let ch = self.channel(kind)?;
+        let schema = format!(
+            "{{\"$schema\":\"https://json-schema.org/draft/2020-12/schema\",\"title\":\"ganpd.{kind}\",\"type\":\"object\",\"properties\":{{\"kind\":{{\"const\":\"{kind}\"}}}}}}"
+        );
+        self.message_on(
+            &format!("/ganpd/{kind}"),
+            &format!("ganpd.{kind}"),
+            &schema,
+            log_time_ns,
+            json,
+        )?;
+        if let Ok(v) = serde_json::from_slice::<serde_json::Value>(json) {
+            for m in foxglove::derive(&v, log_time_ns) {
+                self.message_on(
+                    m.topic,
+                    m.schema.name(),
+                    m.schema.json(),
+                    log_time_ns,
+                    m.json.to_string().as_bytes(),
+                )?;
+            }
+        }
+        Ok(())
+    }
+
+    /// Append one JSON message on `topic` with the schema given (registered on first use).
+    pub fn message_on(
+        &mut self,
+        topic: &str,
+        schema_name: &str,
+        schema: &str,
+        log_time_ns: u64,
+        json: &[u8],
+    ) -> io::Result<()> {
+        let ch = self.channel(topic, schema_name, schema)?;
         let mut m = Vec::with_capacity(22 + json.len());
         m.extend_from_slice(&ch.to_le_bytes());
         m.extend_from_slice(&self.seq.to_le_bytes());
@@ -132,10 +170,11 @@ mod tests {
 
     #[test]
     fn records_are_framed_and_channels_registered_once() {
+        // Kinds with no Foxglove counterpart: one channel each.
         let mut w = McapWriter::new(Vec::new()).unwrap();
-        w.message("fix", 10, b"{\"kind\":\"fix\"}").unwrap();
-        w.message("fix", 20, b"{\"kind\":\"fix\"}").unwrap();
-        w.message("mission", 30, b"{\"kind\":\"mission\"}").unwrap();
+        w.message("ranges", 10, b"{\"kind\":\"ranges\"}").unwrap();
+        w.message("ranges", 20, b"{\"kind\":\"ranges\"}").unwrap();
+        w.message("no_fix", 30, b"{\"kind\":\"no_fix\"}").unwrap();
         let b = w.finish().unwrap();
         let ops: Vec<u8> = walk(&b).iter().map(|r| r.0).collect();
         assert_eq!(
@@ -153,5 +192,29 @@ mod tests {
                 OP_FOOTER
             ]
         );
+    }
+
+    #[test]
+    fn a_fix_also_goes_to_the_foxglove_pose_topic() {
+        let mut w = McapWriter::new(Vec::new()).unwrap();
+        w.message("fix", 10, b"{\"kind\":\"fix\",\"x\":1.0,\"y\":2.0}")
+            .unwrap();
+        w.message("fix", 20, b"{\"kind\":\"fix\",\"x\":1.5,\"y\":2.0}")
+            .unwrap();
+        let b = w.finish().unwrap();
+        let recs = walk(&b);
+        let topics: Vec<String> = recs
+            .iter()
+            .filter(|r| r.0 == OP_CHANNEL)
+            .map(|r| {
+                let n = u32::from_le_bytes(r.1[4..8].try_into().unwrap()) as usize;
+                String::from_utf8(r.1[8..8 + n].to_vec()).unwrap()
+            })
+            .collect();
+        assert_eq!(topics, vec!["/ganpd/fix", "/pose"]);
+        assert_eq!(recs.iter().filter(|r| r.0 == OP_MESSAGE).count(), 4);
+        let schema = recs.iter().filter(|r| r.0 == OP_SCHEMA).nth(1).unwrap();
+        let n = u32::from_le_bytes(schema.1[2..6].try_into().unwrap()) as usize;
+        assert_eq!(&schema.1[6..6 + n], b"foxglove.PoseInFrame");
     }
 }

@@ -223,12 +223,16 @@ fn stream_mav(s: Box<dyn SerialIo>) -> Mav {
 
 fn log_record(r: &Record) {
     match r {
-        Record::Fix { .. } => tracing::trace!(record = ?r),
+        Record::Fix { .. }
+        | Record::Ranges { .. }
+        | Record::Setpoint { .. }
+        | Record::Anchors { .. }
+        | Record::PlanRequest { .. } => tracing::trace!(record = ?r),
         Record::Failsafe { what, .. } => tracing::warn!(failsafe = %what),
         Record::SerialInput { what, .. } => tracing::warn!(serial = %what),
         Record::MavlinkInput { what, .. } => tracing::warn!(mavlink = %what),
         Record::NoFix { reason, .. } => tracing::debug!(no_fix = %reason),
-        Record::PlanLatency {
+        Record::PlanResult {
             id,
             latency_ms,
             outcome,

@@ -324,6 +324,7 @@ async fn fly(o: &SitlOptions, scen_path: &Path) -> Result<SitlReport, String> {
     let mut buf = vec![0u8; 65536];
     let mut device: Option<Device> = None;
     let mut trajectory = Vec::new();
+    let mut heights: Vec<f64> = Vec::new();
     let mut pdop_rows = Vec::new();
     let (mut distance, mut max_pdop, mut violations, mut max_near) = (0.0, 0.0f64, 0usize, 0.0f64);
     let mut next_row = 0.0;
@@ -530,6 +531,7 @@ async fn fly(o: &SitlOptions, scen_path: &Path) -> Result<SitlReport, String> {
             }
             trajectory.push([now, pos[0], pos[1]]);
             pdop_rows.push([now, cap(p_true), cap(p_near)]);
+            heights.push(pos[2]);
             while progress + 1 < path_pts.len() && (path_pts[progress + 1] - xy).norm() < 1.0 {
                 progress += 1;
             }
@@ -649,7 +651,7 @@ async fn fly(o: &SitlOptions, scen_path: &Path) -> Result<SitlReport, String> {
         .collect();
     let lat: Vec<f64> = records
         .iter()
-        .filter(|r| r["kind"] == "plan_latency")
+        .filter(|r| r["kind"] == "plan_result")
         .filter_map(|r| r["latency_ms"].as_f64())
         .map(|ms| ms / clock.speedup())
         .collect();
@@ -693,6 +695,14 @@ async fn fly(o: &SitlOptions, scen_path: &Path) -> Result<SitlReport, String> {
     };
     let verr: Vec<f64> = v.vision_errors.iter().map(|(_, e)| *e).collect();
     let vrms = rms(verr.iter().map(|e| e * e).sum(), verr.len());
+    write_truth(
+        &flight_log.with_extension("truth.jsonl"),
+        &trajectory,
+        &pdop_rows,
+        &heights,
+        &w.truth,
+        v.released(),
+    )?;
     let sim = SimReport {
         scenario: s.name.clone(),
         planner: "ganp".into(),
@@ -740,6 +750,35 @@ async fn fly(o: &SitlOptions, scen_path: &Path) -> Result<SitlReport, String> {
             events,
         },
     })
+}
+
+/// The simulator's truth beside the flight record, for `ganpd review`: `flight-<unix>.truth.jsonl`
+/// with one `truth_anchor` line per anchor on the ground (surveyed, or released with its time)
+/// and one `truth` line per 0.1 s: true position, height, the true PDoP of the best 4 anchors
+/// and of the nearest 4 (the ones the firmware ranges to).
+fn write_truth(
+    path: &Path,
+    trajectory: &[[f64; 3]],
+    pdop_rows: &[[f64; 3]],
+    heights: &[f64],
+    anchors: &[(u16, [f64; 3])],
+    released: &[super::vehicle::Released],
+) -> Result<(), String> {
+    use std::io::Write;
+    let err = |e: std::io::Error| format!("{}: {e}", path.display());
+    let mut w = std::io::BufWriter::new(std::fs::File::create(path).map_err(err)?);
+    for (id, a) in anchors {
+        let t = released.iter().find(|r| r.id == *id).map(|r| r.t);
+        let line = serde_json::json!({"kind": "truth_anchor", "id": fmt_id(*id), "x": a[0], "y": a[1],
+            "released_at": t});
+        writeln!(w, "{line}").map_err(err)?;
+    }
+    for ((p, d), z) in trajectory.iter().zip(pdop_rows).zip(heights) {
+        let line = serde_json::json!({"kind": "truth", "t": p[0], "x": p[1], "y": p[2], "z": z,
+            "pdop": d[1], "pdop_nearest4": d[2]});
+        writeln!(w, "{line}").map_err(err)?;
+    }
+    w.flush().map_err(err)
 }
 
 fn stop_is_open(s: &tokio::sync::oneshot::Sender<()>) -> bool {
