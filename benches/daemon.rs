@@ -74,6 +74,22 @@ fn main() {
         let v = peer.vehicle.lock().unwrap();
         v.armed && v.pos[2] > 1.2
     });
+    // An idle probe thread that sleeps 1 ms at a time: a wake more than 20 ms late is a pause
+    // of the machine (this one stops for 100-220 ms every few seconds, whatever runs on it).
+    let pauses: Arc<Mutex<Vec<(Instant, Instant)>>> = Arc::default();
+    let probe_stop = Arc::new(std::sync::atomic::AtomicBool::new(false));
+    let probe = {
+        let (pauses, stop) = (pauses.clone(), probe_stop.clone());
+        std::thread::spawn(move || {
+            while !stop.load(std::sync::atomic::Ordering::Relaxed) {
+                let t = Instant::now();
+                std::thread::sleep(Duration::from_millis(1));
+                if t.elapsed() > Duration::from_millis(20) {
+                    pauses.lock().unwrap().push((t, Instant::now()));
+                }
+            }
+        })
+    };
     // Warm-up done: measure.
     let (cpu0, t0) = (proc_cpu_s(pid), Instant::now());
     let (l0, v0) = {
@@ -89,19 +105,27 @@ fn main() {
     let hwm = proc_mem_kib(pid, "VmHWM:");
     let lines: Vec<Instant> = peer.vehicle.lock().unwrap().lines_at[l0..].to_vec();
     let visions: Vec<Instant> = seen.lock().unwrap().vision_at[v0..].to_vec();
+    probe_stop.store(true, std::sync::atomic::Ordering::Relaxed);
+    probe.join().unwrap();
+    let pauses = pauses.lock().unwrap().clone();
     stop_daemon(daemon);
     *peer.stop.lock().unwrap() = true;
     drop(slave);
     // Each vision message answers the latest line written before it (lines are 100 ms
     // apart, far more than the latency).
-    let mut lat: Vec<f64> = visions
+    let pairs: Vec<(Instant, Instant)> = visions
         .iter()
         .filter_map(|v| {
             let k = lines.partition_point(|l| l <= v);
-            (k > 0).then(|| v.duration_since(lines[k - 1]).as_secs_f64() * 1e3)
+            (k > 0).then(|| (lines[k - 1], *v))
         })
         .collect();
+    let ms = |(a, b): &(Instant, Instant)| b.duration_since(*a).as_secs_f64() * 1e3;
+    let mut lat: Vec<f64> = pairs.iter().map(ms).collect();
     lat.sort_by(f64::total_cmp);
+    let overlaps = |(a, b): &(Instant, Instant)| pauses.iter().any(|(x, y)| a < y && b > x);
+    let mut calm: Vec<f64> = pairs.iter().filter(|p| !overlaps(p)).map(ms).collect();
+    calm.sort_by(f64::total_cmp);
     let mission = std::fs::read_to_string(dir.join("state/state.json"))
         .ok()
         .and_then(|t| serde_json::from_str::<serde_json::Value>(&t).ok())
@@ -121,6 +145,24 @@ fn main() {
             percentile(&lat, 0.99),
             lat[lat.len() - 1]
         );
+        let longest = pauses
+            .iter()
+            .map(|(a, b)| b.duration_since(*a).as_secs_f64() * 1e3)
+            .fold(0.0, f64::max);
+        println!(
+            "  machine pauses seen by an idle probe thread: {} (longest {longest:.0} ms); {} of {} samples overlap one",
+            pauses.len(),
+            lat.len() - calm.len(),
+            lat.len()
+        );
+        if !calm.is_empty() {
+            println!(
+                "  the same outside those pauses: p50 {:.3} ms, p99 {:.3} ms, max {:.3} ms",
+                percentile(&calm, 0.5),
+                percentile(&calm, 0.99),
+                calm[calm.len() - 1]
+            );
+        }
     }
     println!(
         "  CPU {:.2} % of one core (target < 3 %), VmRSS {:.1} MiB, VmHWM {:.1} MiB (target < 30 MiB)",

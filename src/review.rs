@@ -840,7 +840,7 @@ pub fn write(review: &Review, out: &Path) -> Result<(), String> {
 }
 
 /// `ganpd export LOG --csv DIR`: the record's time series as CSV (PlotJuggler, pandas):
-/// `fixes.csv` (t, x, y, sigma_x, sigma_y, pdop, map_pdop, anchors, rejected), `events.csv`
+/// `fixes.csv` (t, x, y, sigma_x, sigma_y, cov_xy, pdop, map_pdop, anchors, rejected), `events.csv`
 /// (t, kind, what), `plans.csv` (t, id, latency_ms, outcome, sites, predicted_max_pdop,
 /// evaluations), `setpoints.csv` (t, x, y, z) and `ranges.csv` (t, id, range_m, one row per
 /// range). Returns the rows written per file, in that order.
@@ -848,7 +848,7 @@ pub fn export_csv(log: &Path, dir: &Path) -> Result<[usize; 5], String> {
     let name = log.display().to_string();
     let text = std::fs::read_to_string(log).map_err(|e| format!("{name}: {e}"))?;
     std::fs::create_dir_all(dir).map_err(|e| format!("{}: {e}", dir.display()))?;
-    let mut fixes = String::from("t,x,y,sigma_x,sigma_y,pdop,map_pdop,anchors,rejected\n");
+    let mut fixes = String::from("t,x,y,sigma_x,sigma_y,cov_xy,pdop,map_pdop,anchors,rejected\n");
     let mut events = String::from("t,kind,what\n");
     let mut plans = String::from("t,id,latency_ms,outcome,sites,predicted_max_pdop,evaluations\n");
     let mut setpoints = String::from("t,x,y,z\n");
@@ -864,12 +864,13 @@ pub fn export_csv(log: &Path, dir: &Path) -> Result<[usize; 5], String> {
                 n[0] += 1;
                 let _ = writeln!(
                     fixes,
-                    "{},{},{},{},{},{},{},{},{}",
+                    "{},{},{},{},{},{},{},{},{},{}",
                     f(&r, "t"),
                     f(&r, "x"),
                     f(&r, "y"),
                     f(&r, "sigma_x"),
                     f(&r, "sigma_y"),
+                    f(&r, "cov_xy"),
                     f(&r, "pdop"),
                     f(&r, "map_pdop"),
                     r["anchors"].as_u64().unwrap_or(0),

@@ -119,7 +119,7 @@ fn reviews_a_whole_flight_a_cut_one_and_one_with_a_fault() {
     assert_eq!(n[0], s.fixes);
     let fixes = std::fs::read_to_string(dir.join("csv/fixes.csv")).unwrap();
     assert_eq!(fixes.lines().count(), s.fixes + 1);
-    assert!(fixes.starts_with("t,x,y,sigma_x,sigma_y,pdop,map_pdop,anchors,rejected\n"));
+    assert!(fixes.starts_with("t,x,y,sigma_x,sigma_y,cov_xy,pdop,map_pdop,anchors,rejected\n"));
     let plans = std::fs::read_to_string(dir.join("csv/plans.csv")).unwrap();
     assert_eq!(plans.lines().count(), s.planning_calls + 1);
 

@@ -11,6 +11,8 @@ use ganpd::sitl::run::{SitlOptions, run_sitl};
 use mavlink::dialects::common::MavMessage;
 use mavlink::{MavlinkReader, Message};
 
+mod common;
+
 /// (timestamp, frame) records, and the byte count left over (a cut record).
 fn records(bytes: &[u8]) -> (Vec<(u64, Vec<u8>)>, usize) {
     let mut out = Vec::new();
@@ -150,22 +152,6 @@ fn a_sitl_flight_leaves_a_tlog_that_independent_readers_parse() {
 /// Per topic: messages and schema name, as the Python reader sees them. The reader also checks
 /// the fields Foxglove's panels read on its well-known messages.
 fn python_mcap_counts(path: &std::path::Path) -> std::collections::BTreeMap<String, (u64, String)> {
-    let deps = std::path::PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("target/pydeps");
-    let probe = std::process::Command::new("python3")
-        .args(["-c", "import mcap"])
-        .env("PYTHONPATH", &deps)
-        .stderr(std::process::Stdio::null())
-        .status()
-        .unwrap();
-    if !probe.success() {
-        let ok = std::process::Command::new("python3")
-            .args(["-m", "pip", "install", "--quiet", "--target"])
-            .arg(&deps)
-            .arg("mcap==1.3.0")
-            .status()
-            .unwrap();
-        assert!(ok.success(), "pip install mcap failed");
-    }
     let script = r#"
 import sys, json
 from mcap.reader import make_reader
@@ -196,16 +182,5 @@ with open(sys.argv[1], 'rb') as f:
         n[0] += 1
 print(json.dumps(c))
 "#;
-    let out = std::process::Command::new("python3")
-        .args(["-c", script])
-        .arg(path)
-        .env("PYTHONPATH", &deps)
-        .output()
-        .unwrap();
-    assert!(
-        out.status.success(),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
-    serde_json::from_slice(&out.stdout).unwrap()
+    serde_json::from_value(common::pydeps::run_reader(script, path)).unwrap()
 }

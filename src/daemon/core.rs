@@ -69,6 +69,8 @@ pub enum Record {
         y: f64,
         sigma_x: f64,
         sigma_y: f64,
+        /// The off-diagonal of the fix's covariance, m^2.
+        cov_xy: f64,
         pdop: f64,
         map_pdop: f64,
         anchors: usize,
@@ -678,6 +680,7 @@ impl Core {
                     y: p.y,
                     sigma_x: fx.fix.covariance[(0, 0)].sqrt(),
                     sigma_y: fx.fix.covariance[(1, 1)].sqrt(),
+                    cov_xy: fx.fix.covariance[(0, 1)],
                     pdop: fx.pdop,
                     map_pdop,
                     anchors: fx.used.len(),

@@ -83,6 +83,29 @@ impl<W: Write> McapWriter<W> {
     /// Append one JSON message of record kind `kind` at Unix time `log_time_ns`, on
     /// `/ganpd/<kind>`, and the Foxglove messages derived from it.
     pub fn message(&mut self, kind: &str, log_time_ns: u64, json: &[u8]) -> io::Result<()> {
+        let v: serde_json::Value =
+            serde_json::from_slice(json).unwrap_or_else(|_| serde_json::json!({ "kind": kind }));
+        self.write_record(kind, &v, json, log_time_ns)
+    }
+
+    /// Append a flight record `v` (its `kind` names the channel) whose JSON text is `line`.
+    pub fn flight_record(
+        &mut self,
+        v: &serde_json::Value,
+        line: &str,
+        log_time_ns: u64,
+    ) -> io::Result<()> {
+        let kind = v["kind"].as_str().unwrap_or("record");
+        self.write_record(kind, v, line.as_bytes(), log_time_ns)
+    }
+
+    fn write_record(
+        &mut self,
+        kind: &str,
+        v: &serde_json::Value,
+        json: &[u8],
+        log_time_ns: u64,
+    ) -> io::Result<()> {
         let schema = format!(
             "{{\"$schema\":\"https://json-schema.org/draft/2020-12/schema\",\"title\":\"ganpd.{kind}\",\"type\":\"object\",\"properties\":{{\"kind\":{{\"const\":\"{kind}\"}}}}}}"
         );
@@ -93,16 +116,14 @@ impl<W: Write> McapWriter<W> {
             log_time_ns,
             json,
         )?;
-        if let Ok(v) = serde_json::from_slice::<serde_json::Value>(json) {
-            for m in foxglove::derive(&v, log_time_ns) {
-                self.message_on(
-                    m.topic,
-                    m.schema.name(),
-                    m.schema.json(),
-                    log_time_ns,
-                    m.json.to_string().as_bytes(),
-                )?;
-            }
+        for m in foxglove::derive(v, log_time_ns) {
+            self.message_on(
+                m.topic,
+                m.schema.name(),
+                m.schema.json(),
+                log_time_ns,
+                m.json.to_string().as_bytes(),
+            )?;
         }
         Ok(())
     }

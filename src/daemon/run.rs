@@ -351,7 +351,7 @@ pub async fn run(
                 }
                 Output::Record(r) => {
                     log_record(&r);
-                    logs.record(&r);
+                    logs.record(r);
                 }
             }
         }
@@ -413,7 +413,8 @@ pub async fn run(
 }
 
 enum LogItem {
-    Record(String, String, u64),
+    /// A record and its Unix time in nanoseconds: serialised on the writer thread.
+    Record(Box<Record>, u64),
     Tlog(Vec<u8>, u64),
     Flush,
 }
@@ -439,12 +440,16 @@ impl LogWriter {
                 use std::io::Write;
                 for item in rx {
                     match item {
-                        LogItem::Record(kind, line, ns) => {
+                        LogItem::Record(r, ns) => {
+                            let Ok(v) = serde_json::to_value(&*r) else {
+                                continue;
+                            };
+                            let line = v.to_string();
                             if let Some(w) = jsonl.as_mut() {
                                 writeln!(w, "{line}")?;
                             }
                             if let Some(m) = mcap.as_mut() {
-                                m.message(&kind, ns, line.as_bytes())?;
+                                m.flight_record(&v, &line, ns)?;
                             }
                         }
                         LogItem::Tlog(frame, us) => {
@@ -496,11 +501,8 @@ impl LogWriter {
         }
     }
 
-    fn record(&self, r: &Record) {
-        if let Ok(v) = serde_json::to_value(r) {
-            let kind = v["kind"].as_str().unwrap_or("record").to_string();
-            self.send(LogItem::Record(kind, v.to_string(), Self::now_ns()));
-        }
+    fn record(&self, r: Record) {
+        self.send(LogItem::Record(Box::new(r), Self::now_ns()));
     }
 
     fn tlog(&self, frame: Vec<u8>) {

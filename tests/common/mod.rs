@@ -1,2 +1,3 @@
 pub mod debian;
 pub mod peer;
+pub mod pydeps;
