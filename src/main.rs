@@ -218,7 +218,13 @@ fn main() -> ExitCode {
         return match ganpd::daemon::service::main(config, fresh) {
             Ok(()) => ExitCode::SUCCESS,
             Err(stop) => {
-                eprintln!("error: {}", stop.message);
+                // Under systemd the journal reads "<3>" as priority "err".
+                let prio = if ganpd::daemon::service::under_journald() {
+                    "<3>"
+                } else {
+                    ""
+                };
+                eprintln!("{prio}error: {}", stop.message);
                 ExitCode::from(stop.code)
             }
         };

@@ -161,5 +161,19 @@ fn a_corrupt_state_file_is_kept_and_start_up_refused() {
         })
         .count();
     assert_eq!(copies, 1);
+    // Under systemd (JOURNAL_STREAM set) every stderr line carries a syslog priority for the
+    // journal: the refusal is an error, "<3>".
+    let (code, err) = run(&d, &base(&d), &[("JOURNAL_STREAM", "8:12345")]);
+    assert_eq!(code, 65, "{err}");
+    assert!(
+        err.lines()
+            .any(|l| l.starts_with("<3>error: ") && l.contains("corrupt")),
+        "{err}"
+    );
+    assert!(
+        err.lines()
+            .all(|l| l.starts_with('<') && !l.contains('\x1b')),
+        "{err}"
+    );
     std::fs::remove_dir_all(&d).unwrap();
 }

@@ -50,8 +50,49 @@ pub fn init_logging(format: LogFormat, level: &str) {
     let _ = match format {
         LogFormat::Pretty => b.try_init(),
         LogFormat::Json => b.json().flatten_event(true).try_init(),
-        LogFormat::Journald => b.without_time().with_ansi(false).try_init(),
+        LogFormat::Journald => b.with_ansi(false).event_format(JournalLine).try_init(),
     };
+}
+
+/// True when stderr goes to the journal (systemd sets JOURNAL_STREAM for the unit's streams).
+pub fn under_journald() -> bool {
+    std::env::var_os("JOURNAL_STREAM").is_some()
+}
+
+/// A log line for journald's stream reader: the syslog priority prefix it parses into the
+/// entry's PRIORITY (`<3>` error, `<4>` warning, `<6>` info, `<7>` debug and trace), then the
+/// target and fields; no timestamp and no colour (the journal stamps and colours itself), so
+/// `journalctl -u ganpd -p warning` shows the warnings and errors only.
+pub struct JournalLine;
+
+impl<S, N> tracing_subscriber::fmt::FormatEvent<S, N> for JournalLine
+where
+    S: tracing::Subscriber + for<'a> tracing_subscriber::registry::LookupSpan<'a>,
+    N: for<'a> tracing_subscriber::fmt::FormatFields<'a> + 'static,
+{
+    fn format_event(
+        &self,
+        ctx: &tracing_subscriber::fmt::FmtContext<'_, S, N>,
+        mut writer: tracing_subscriber::fmt::format::Writer<'_>,
+        event: &tracing::Event<'_>,
+    ) -> std::fmt::Result {
+        write!(writer, "<{}>", syslog_priority(*event.metadata().level()))?;
+        tracing_subscriber::fmt::format()
+            .without_time()
+            .with_ansi(false)
+            .with_level(false)
+            .format_event(ctx, writer, event)
+    }
+}
+
+/// The syslog priority of a tracing level.
+pub fn syslog_priority(l: tracing::Level) -> u8 {
+    match l {
+        tracing::Level::ERROR => 3,
+        tracing::Level::WARN => 4,
+        tracing::Level::INFO => 6,
+        _ => 7,
+    }
 }
 
 /// The waypoints of a `continue` path file: `waypoints = [[x, y], ...]` (map frame, metres).
@@ -203,5 +244,50 @@ pub fn main(config_file: Option<PathBuf>, fresh: bool) -> Result<(), Stop> {
     match result {
         Ok(_) => Ok(()),
         Err(e) => Err(stop(EX_IOERR, e.to_string())),
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use std::sync::{Arc, Mutex};
+
+    #[derive(Clone, Default)]
+    struct Buf(Arc<Mutex<Vec<u8>>>);
+
+    impl std::io::Write for Buf {
+        fn write(&mut self, b: &[u8]) -> std::io::Result<usize> {
+            self.0.lock().unwrap().extend_from_slice(b);
+            Ok(b.len())
+        }
+        fn flush(&mut self) -> std::io::Result<()> {
+            Ok(())
+        }
+    }
+
+    #[test]
+    fn journal_lines_carry_the_syslog_priority_and_no_time_or_colour() {
+        let buf = Buf::default();
+        let w = buf.clone();
+        let sub = tracing_subscriber::fmt()
+            .with_ansi(false)
+            .event_format(JournalLine)
+            .with_writer(move || w.clone())
+            .with_max_level(tracing::Level::DEBUG)
+            .finish();
+        tracing::subscriber::with_default(sub, || {
+            tracing::error!(code = 78, "bad key");
+            tracing::warn!("serial port lost");
+            tracing::info!(seed = 7, "flight record started");
+            tracing::debug!("detail");
+        });
+        let text = String::from_utf8(buf.0.lock().unwrap().clone()).unwrap();
+        let lines: Vec<&str> = text.lines().collect();
+        assert_eq!(lines.len(), 4, "{text}");
+        for (l, p) in lines.iter().zip(["<3>", "<4>", "<6>", "<7>"]) {
+            assert!(l.starts_with(p), "{l}");
+        }
+        assert!(lines[2].contains("flight record started") && lines[2].contains("seed=7"));
+        assert!(!text.contains('\x1b') && !text.contains("INFO") && !text.contains('Z'));
     }
 }
