@@ -85,7 +85,7 @@ pub enum Phase {
 }
 
 /// What a command was for.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+#[derive(Clone, Copy, PartialEq, Eq)]
 pub enum Purpose {
     /// Mode switch to OFFBOARD/GUIDED.
     SetMode,
@@ -97,6 +97,20 @@ pub enum Purpose {
     Land,
     /// Release of anchor `id`.
     Drop { id: u16 },
+}
+
+/// As derived, but the anchor's short address in the hex the DWM1001 and the logs use
+/// (`Drop { id: D001 }`, not `Drop { id: 53249 }`).
+impl std::fmt::Debug for Purpose {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match self {
+            Purpose::SetMode => f.write_str("SetMode"),
+            Purpose::Arm => f.write_str("Arm"),
+            Purpose::Takeoff => f.write_str("Takeoff"),
+            Purpose::Land => f.write_str("Land"),
+            Purpose::Drop { id } => write!(f, "Drop {{ id: {} }}", crate::anchors::fmt_id(*id)),
+        }
+    }
 }
 
 /// Something the core must know.
@@ -786,6 +800,15 @@ mod tests {
                 _ => None,
             })
             .collect()
+    }
+
+    #[test]
+    fn a_drop_names_its_anchor_in_hex() {
+        assert_eq!(
+            format!("{:?}", Purpose::Drop { id: 0xD001 }),
+            "Drop { id: D001 }"
+        );
+        assert_eq!(format!("{:?}", Purpose::SetMode), "SetMode");
     }
 
     #[test]
