@@ -68,11 +68,34 @@ fn fly_with(
         r.daemon.pilot_handbacks,
         r.daemon.vision_error_rms_m
     );
-    let _ = std::fs::remove_dir_all(&log_dir);
+    // The logs stay for a flight that fails its judgement (the caller removes them after).
+    FLOWN_LOGS.lock().unwrap().push(log_dir);
     r
 }
 
+/// Log directories of the flights of this process, removed by [`judge`] when a flight passes.
+static FLOWN_LOGS: std::sync::Mutex<Vec<PathBuf>> = std::sync::Mutex::new(Vec::new());
+
 fn judge(r: &SitlReport, tag: &str) {
+    let log_dir = FLOWN_LOGS
+        .lock()
+        .unwrap()
+        .iter()
+        .find(|d| d.to_string_lossy().ends_with(&format!("-{tag}")))
+        .cloned();
+    eprintln!(
+        "{tag}: flight logs in {} (removed if the flight passes)",
+        log_dir
+            .as_ref()
+            .map_or("?".into(), |d| d.display().to_string())
+    );
+    judge_report(r, tag);
+    if let Some(d) = log_dir {
+        let _ = std::fs::remove_dir_all(d);
+    }
+}
+
+fn judge_report(r: &SitlReport, tag: &str) {
     let m = &r.sim.metrics;
     assert!(m.completed, "{tag}: {:?}", r.sim.reason);
     // The truth: the best 4 of the anchors on the ground at the vehicle's true position,
