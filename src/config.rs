@@ -153,9 +153,6 @@ pub struct RangingSection {
     /// Which 4 anchors the planner assumes the tag ranges to: `nearest` (what the DWM1001
     /// firmware does) or `best` (the paper's best-PDoP subset).
     pub selection: crate::pdop::Selection,
-    /// Least horizontal distance of a planned drop site from the path points it serves,
-    /// metres: flying over an anchor, its range carries almost no horizontal information.
-    pub path_clearance_m: f64,
     /// Estimate and apply the offset of dropped anchors (paper section IV-B).
     pub offset_correction: bool,
     /// Chi-square gate of the residual test.
@@ -462,12 +459,6 @@ pub fn validate(c: &DaemonConfig) -> Result<(), ConfigError> {
         5.0,
     )?;
     range("ranging.residual_gate", c.ranging.residual_gate, 1.0, 1e6)?;
-    range(
-        "ranging.path_clearance_m",
-        c.ranging.path_clearance_m,
-        0.0,
-        20.0,
-    )?;
     crate::daemon::link::Address::parse(&c.mavlink.address)
         .map_err(|e| ConfigError(format!("key `mavlink.address`: {e}")))?;
     if c.mavlink.system_id == 0 {

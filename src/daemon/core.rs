@@ -111,9 +111,6 @@ pub enum Record {
         margin: f64,
         detour_factor: f64,
         range_max_m: f64,
-        path_clearance_m: f64,
-        /// Last path index an earlier plan verified (held to p^m rather than the margin).
-        verified_until: Option<usize>,
         /// Believed anchor positions the plan starts from.
         anchors: Vec<[f64; 2]>,
     },
@@ -276,7 +273,6 @@ pub fn mission_config(
     );
     m.acceptance_radius_m = cfg.mission.acceptance_radius_m;
     m.limits.selection = cfg.ranging.selection;
-    m.limits.path_clearance_m = cfg.ranging.path_clearance_m;
     m.offset.enabled = cfg.ranging.offset_correction;
     m.fusion = FusionSettings {
         calibration: cfg.ranging.calibration,
@@ -972,8 +968,6 @@ impl Core {
                         margin: req.limits.margin,
                         detour_factor: req.limits.detour_factor,
                         range_max_m: req.limits.range_max_m,
-                        path_clearance_m: req.limits.path_clearance_m,
-                        verified_until: req.verified_until,
                         anchors: req.anchors.iter().map(|a| [a.x, a.y]).collect(),
                     });
                     self.out.push_back(Output::Plan { id, request: req });

@@ -207,12 +207,18 @@ impl Timeline {
             max_pdop: 0.0,
             samples: 0,
         };
+        let path_limit = |k: usize| {
+            if relaxed_until.is_some_and(|r| k <= r) {
+                limits.pdop_max
+            } else {
+                limits.path_limit()
+            }
+        };
         let detour_limit = limits.detour_limit();
         // `at`: the next path index not yet sampled.
         let mut at = from;
         for (n, leg) in manoeuvre.legs.iter().enumerate() {
             for (k, q) in path.iter().enumerate().take(leg.junction + 1).skip(at) {
-                let lim = self.path_limit_at(k, base, path, limits, relaxed_until);
                 let cached = (n == 0)
                     .then(|| {
                         k.checked_sub(self.base_from)
@@ -221,8 +227,8 @@ impl Timeline {
                     .flatten()
                     .copied();
                 match cached {
-                    Some(p) => record(p, lim, &mut acc),
-                    None => self.sample(*q, lim, limits.range_max_m, &mut acc),
+                    Some(p) => record(p, path_limit(k), &mut acc),
+                    None => self.sample(*q, path_limit(k), limits.range_max_m, &mut acc),
                 }
             }
             at = at.max(leg.junction + 1);
@@ -244,58 +250,9 @@ impl Timeline {
             self.segment(prev, q, detour_limit, limits.range_max_m, spacing, &mut acc);
         }
         for (k, q) in path.iter().enumerate().take(to + 1).skip(at) {
-            let lim = self.path_limit_at(k, base, path, limits, relaxed_until);
-            self.sample(*q, lim, limits.range_max_m, &mut acc);
-        }
-        // New anchors keep their clearance from the path points they are planned for.
-        if limits.path_clearance_m > 0.0 {
-            for s in manoeuvre.sites() {
-                let d = path[from..=to.min(path.len() - 1)]
-                    .iter()
-                    .map(|q| (q - s).norm())
-                    .fold(f64::INFINITY, f64::min);
-                if d < limits.path_clearance_m {
-                    acc.violation += 1.0 + limits.path_clearance_m - d;
-                }
-            }
+            self.sample(*q, path_limit(k), limits.range_max_m, &mut acc);
         }
         acc
-    }
-
-    /// The limit on path point `k`: the margin, except at a point an earlier plan verified
-    /// (`k <= relaxed_until`), which may stay above the margin by what the drop errors of that
-    /// plan's anchors did to it (its PDoP with the `base` anchors as they are now), never by what
-    /// this plan's anchors do, and never above p^m. (Holding verified points to p^m itself let a
-    /// plan use the whole margin there, and the next drop's error then took them above p^m, the
-    /// replan infeasible: SITL spiral.)
-    fn path_limit_at(
-        &mut self,
-        k: usize,
-        base: &[Vec2],
-        path: &[Vec2],
-        limits: &Limits,
-        relaxed_until: Option<usize>,
-    ) -> f64 {
-        let margin = limits.path_limit();
-        if relaxed_until.is_none_or(|r| k > r) {
-            return margin;
-        }
-        let cached = k
-            .checked_sub(self.base_from)
-            .and_then(|i| self.base_pdop.get(i))
-            .copied();
-        let now = match cached {
-            Some(p) => p,
-            None => subset_with(
-                &mut self.scratch,
-                base,
-                path[k],
-                limits.range_max_m,
-                self.selection,
-            )
-            .map_or(f64::INFINITY, |b| b.pdop),
-        };
-        now.max(margin).min(limits.pdop_max)
     }
 
     /// PDoP of the base anchors plus `extra` at point `s` (a helper for fitness sums).
@@ -408,36 +365,6 @@ mod tests {
     }
 
     #[test]
-    fn a_site_on_the_path_violates_the_clearance() {
-        let base = [v2(0.0, -5.0), v2(0.0, 5.0), v2(10.0, -5.0), v2(10.0, 5.0)];
-        let path: Vec<Vec2> = (0..31).map(|k| v2(k as f64, 0.0)).collect();
-        let mut limits = Limits {
-            selection: crate::pdop::Selection::Best,
-            pdop_max: 1e9,
-            range_max_m: 60.0,
-            margin: 1.0,
-            path_clearance_m: 1.0,
-            detour_factor: 1.0,
-        };
-        let mut t = Timeline::new(Selection::Best);
-        let on = choose(&path, 0, 30, &[v2(25.3, 0.4)]);
-        let off = choose(&path, 0, 30, &[v2(25.0, 1.5)]);
-        let c = t.check(&base, &path, 0, 30, &on, &limits, 0.5, None);
-        assert!(c.violation >= 1.0, "{}", c.violation);
-        assert_eq!(
-            t.check(&base, &path, 0, 30, &off, &limits, 0.5, None)
-                .violation,
-            0.0
-        );
-        limits.path_clearance_m = 0.0;
-        assert_eq!(
-            t.check(&base, &path, 0, 30, &on, &limits, 0.5, None)
-                .violation,
-            0.0
-        );
-    }
-
-    #[test]
     fn timeline_counts_anchors_only_after_their_drop() {
         // Four anchors around x = 0..10, path to x = 30; an anchor at (25, 5) helps only the
         // tail of the path, and not the detour to it.
@@ -448,7 +375,6 @@ mod tests {
             pdop_max: 1e9,
             range_max_m: 60.0,
             margin: 1.0,
-            path_clearance_m: 0.0,
             detour_factor: 1.0,
         };
         let m = choose(&path, 0, 30, &[v2(25.0, 5.0)]);

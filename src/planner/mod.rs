@@ -33,12 +33,6 @@ pub struct Limits {
     pub detour_factor: f64,
     /// Which 4 anchors the tag uses (the paper: the best 4; a DWM1001: the nearest 4).
     pub selection: crate::pdop::Selection,
-    /// Least horizontal distance of a new anchor from the path points it is planned for,
-    /// metres (0: none, as in the paper). Flying over an anchor, the tag's range to it carries
-    /// almost no horizontal information, and the 2-D PDoP at a path point a few centimetres
-    /// from an anchor swings with the drop error (SITL saw 1.13 planned become 1.71 believed
-    /// for a 12 cm drop offset, and the replan there fail).
-    pub path_clearance_m: f64,
 }
 
 impl Limits {
@@ -50,7 +44,6 @@ impl Limits {
             margin: g.margin,
             detour_factor: g.detour_factor,
             selection: crate::pdop::Selection::Best,
-            path_clearance_m: 0.0,
         }
     }
 
