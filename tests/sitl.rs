@@ -81,7 +81,11 @@ fn judge(r: &SitlReport, tag: &str) {
         .lock()
         .unwrap()
         .iter()
-        .find(|d| d.to_string_lossy().ends_with(&format!("-{tag}")))
+        .find(|d| {
+            d.file_name().is_some_and(|n| {
+                n.to_string_lossy() == format!("ganpd-sitl-{}-{tag}", std::process::id())
+            })
+        })
         .cloned();
     eprintln!(
         "{tag}: flight logs in {} (removed if the flight passes)",
