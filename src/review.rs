@@ -120,7 +120,6 @@ fn f(v: &Value, k: &str) -> f64 {
 
 /// Review the flight record at `path`.
 pub fn review(path: &Path) -> Result<Review, String> {
-    let log_path = path;
     let name = path.display().to_string();
     let text = std::fs::read_to_string(path).map_err(|e| format!("{name}: {e}"))?;
     let mut bad_lines = 0usize;
@@ -145,7 +144,7 @@ pub fn review(path: &Path) -> Result<Review, String> {
     let scen =
         Scenario::parse(&format!("{name} (start record)"), stoml).map_err(|e| e.to_string())?;
     let seed = start["seed"].as_u64().unwrap_or(0);
-    let path: Vec<[f64; 2]> = start["path"]
+    let path_pts: Vec<[f64; 2]> = start["path"]
         .as_array()
         .map(|a| {
             a.iter()
@@ -196,7 +195,7 @@ pub fn review(path: &Path) -> Result<Review, String> {
         .map(|w| w[1] - w[0])
         .filter(|d| *d > 0.0)
         .fold(0.0f64, f64::max);
-    let truth = load_truth(log_path);
+    let truth = load_truth(path);
     let duration =
         fixes.last().map_or(0.0, |x| f(x, "t")) - fixes.first().map_or(0.0, |x| f(x, "t"));
     let events: Vec<&Value> = recs
@@ -359,7 +358,7 @@ pub fn review(path: &Path) -> Result<Review, String> {
         anchors,
         trajectory,
         pdop: pdop_rows.clone(),
-        path,
+        path: path_pts,
         metrics: Metrics {
             anchors_deployed: dropped,
             distance_m: distance,

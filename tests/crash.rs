@@ -17,15 +17,21 @@ fn unix_s() -> f64 {
         .as_secs_f64()
 }
 
-fn only_file(dir: &Path, suffix: &str) -> PathBuf {
-    let v: Vec<PathBuf> = std::fs::read_dir(dir)
-        .unwrap()
-        .map(|e| e.unwrap().path())
+/// The flight-log files in `dir` ending in `suffix` (not the SITL truth); none if no `dir`.
+fn flight_files(dir: &Path, suffix: &str) -> Vec<PathBuf> {
+    let Ok(rd) = std::fs::read_dir(dir) else {
+        return Vec::new();
+    };
+    rd.filter_map(|e| e.ok().map(|e| e.path()))
         .filter(|p| {
             let n = p.file_name().unwrap().to_string_lossy().to_string();
             n.starts_with("flight-") && n.ends_with(suffix) && !n.ends_with(".truth.jsonl")
         })
-        .collect();
+        .collect()
+}
+
+fn only_file(dir: &Path, suffix: &str) -> PathBuf {
+    let v = flight_files(dir, suffix);
     assert_eq!(v.len(), 1, "{suffix} files in {}: {v:?}", dir.display());
     v[0].clone()
 }
@@ -64,7 +70,9 @@ fn a_sigkilled_flight_loses_at_most_a_second_and_still_reviews() {
     let t0 = Instant::now();
     let fixes = loop {
         std::thread::sleep(Duration::from_millis(100));
-        let n = only_jsonl(&dir)
+        let n = flight_files(&dir, ".jsonl")
+            .into_iter()
+            .next()
             .and_then(|p| std::fs::File::open(p).ok())
             .map_or(0, |f| {
                 std::io::BufReader::new(f)
@@ -147,13 +155,4 @@ print(json.dumps({"messages": n, "last_s": last / 1e9, "ganpd": g, "tail": tail}
         m["tail"]
     );
     let _ = std::fs::remove_dir_all(&dir);
-}
-
-fn only_jsonl(dir: &Path) -> Option<PathBuf> {
-    std::fs::read_dir(dir).ok()?.find_map(|e| {
-        let p = e.ok()?.path();
-        let n = p.file_name()?.to_string_lossy().to_string();
-        (n.starts_with("flight-") && n.ends_with(".jsonl") && !n.ends_with(".truth.jsonl"))
-            .then_some(p)
-    })
 }

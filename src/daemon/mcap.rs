@@ -56,15 +56,21 @@ impl<W: Write> McapWriter<W> {
         w.write_all(body)
     }
 
-    /// The channel of `topic`, registered (with its schema) on first use.
-    fn channel(&mut self, topic: &str, schema_name: &str, schema: &str) -> io::Result<u16> {
+    /// The channel of `topic`, registered on first use with the schema `schema()` names and
+    /// gives (built only then).
+    fn channel(
+        &mut self,
+        topic: &str,
+        schema: impl FnOnce() -> (String, String),
+    ) -> io::Result<u16> {
         if let Some(&id) = self.channels.get(topic) {
             return Ok(id);
         }
+        let (schema_name, schema) = schema();
         let id = self.channels.len() as u16 + 1;
         let mut s = Vec::new();
         s.extend_from_slice(&id.to_le_bytes());
-        put_str(&mut s, schema_name);
+        put_str(&mut s, &schema_name);
         put_str(&mut s, "jsonschema");
         s.extend_from_slice(&(schema.len() as u32).to_le_bytes());
         s.extend_from_slice(schema.as_bytes());
@@ -80,15 +86,8 @@ impl<W: Write> McapWriter<W> {
         Ok(id)
     }
 
-    /// Append one JSON message of record kind `kind` at Unix time `log_time_ns`, on
-    /// `/ganpd/<kind>`, and the Foxglove messages derived from it.
-    pub fn message(&mut self, kind: &str, log_time_ns: u64, json: &[u8]) -> io::Result<()> {
-        let v: serde_json::Value =
-            serde_json::from_slice(json).unwrap_or_else(|_| serde_json::json!({ "kind": kind }));
-        self.write_record(kind, &v, json, log_time_ns)
-    }
-
-    /// Append a flight record `v` (its `kind` names the channel) whose JSON text is `line`.
+    /// Append a flight record `v` whose JSON text is `line` at Unix time `log_time_ns`: on
+    /// `/ganpd/<kind>` (its `kind`), and the Foxglove messages derived from it.
     pub fn flight_record(
         &mut self,
         v: &serde_json::Value,
@@ -96,48 +95,26 @@ impl<W: Write> McapWriter<W> {
         log_time_ns: u64,
     ) -> io::Result<()> {
         let kind = v["kind"].as_str().unwrap_or("record");
-        self.write_record(kind, v, line.as_bytes(), log_time_ns)
-    }
-
-    fn write_record(
-        &mut self,
-        kind: &str,
-        v: &serde_json::Value,
-        json: &[u8],
-        log_time_ns: u64,
-    ) -> io::Result<()> {
-        let schema = format!(
-            "{{\"$schema\":\"https://json-schema.org/draft/2020-12/schema\",\"title\":\"ganpd.{kind}\",\"type\":\"object\",\"properties\":{{\"kind\":{{\"const\":\"{kind}\"}}}}}}"
-        );
-        self.message_on(
-            &format!("/ganpd/{kind}"),
-            &format!("ganpd.{kind}"),
-            &schema,
-            log_time_ns,
-            json,
-        )?;
+        let ch = self.channel(&format!("/ganpd/{kind}"), || {
+            (
+                format!("ganpd.{kind}"),
+                format!(
+                    "{{\"$schema\":\"https://json-schema.org/draft/2020-12/schema\",\"title\":\"ganpd.{kind}\",\"type\":\"object\",\"properties\":{{\"kind\":{{\"const\":\"{kind}\"}}}}}}"
+                ),
+            )
+        })?;
+        self.message(ch, log_time_ns, line.as_bytes())?;
         for m in foxglove::derive(v, log_time_ns) {
-            self.message_on(
-                m.topic,
-                m.schema.name(),
-                m.schema.json(),
-                log_time_ns,
-                m.json.to_string().as_bytes(),
-            )?;
+            let ch = self.channel(m.topic, || {
+                (m.schema.name().to_string(), m.schema.json().to_string())
+            })?;
+            self.message(ch, log_time_ns, m.json.to_string().as_bytes())?;
         }
         Ok(())
     }
 
-    /// Append one JSON message on `topic` with the schema given (registered on first use).
-    pub fn message_on(
-        &mut self,
-        topic: &str,
-        schema_name: &str,
-        schema: &str,
-        log_time_ns: u64,
-        json: &[u8],
-    ) -> io::Result<()> {
-        let ch = self.channel(topic, schema_name, schema)?;
+    /// Append one message on channel `ch`.
+    fn message(&mut self, ch: u16, log_time_ns: u64, json: &[u8]) -> io::Result<()> {
         let mut m = Vec::with_capacity(22 + json.len());
         m.extend_from_slice(&ch.to_le_bytes());
         m.extend_from_slice(&self.seq.to_le_bytes());
@@ -193,9 +170,14 @@ mod tests {
     fn records_are_framed_and_channels_registered_once() {
         // Kinds with no Foxglove counterpart: one channel each.
         let mut w = McapWriter::new(Vec::new()).unwrap();
-        w.message("ranges", 10, b"{\"kind\":\"ranges\"}").unwrap();
-        w.message("ranges", 20, b"{\"kind\":\"ranges\"}").unwrap();
-        w.message("no_fix", 30, b"{\"kind\":\"no_fix\"}").unwrap();
+        for (ns, line) in [
+            (10, r#"{"kind":"ranges"}"#),
+            (20, r#"{"kind":"ranges"}"#),
+            (30, r#"{"kind":"no_fix"}"#),
+        ] {
+            w.flight_record(&serde_json::from_str(line).unwrap(), line, ns)
+                .unwrap();
+        }
         let b = w.finish().unwrap();
         let ops: Vec<u8> = walk(&b).iter().map(|r| r.0).collect();
         assert_eq!(
@@ -218,10 +200,13 @@ mod tests {
     #[test]
     fn a_fix_also_goes_to_the_foxglove_pose_topic() {
         let mut w = McapWriter::new(Vec::new()).unwrap();
-        w.message("fix", 10, b"{\"kind\":\"fix\",\"x\":1.0,\"y\":2.0}")
-            .unwrap();
-        w.message("fix", 20, b"{\"kind\":\"fix\",\"x\":1.5,\"y\":2.0}")
-            .unwrap();
+        for (ns, line) in [
+            (10, r#"{"kind":"fix","x":1.0,"y":2.0}"#),
+            (20, r#"{"kind":"fix","x":1.5,"y":2.0}"#),
+        ] {
+            w.flight_record(&serde_json::from_str(line).unwrap(), line, ns)
+                .unwrap();
+        }
         let b = w.finish().unwrap();
         let recs = walk(&b);
         let topics: Vec<String> = recs
