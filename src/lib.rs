@@ -46,6 +46,7 @@ pub mod pdop;
 pub mod planner;
 pub mod plot;
 pub mod ranging;
+pub mod replan;
 pub mod review;
 pub mod scenario;
 pub mod sim;

@@ -153,6 +153,18 @@ enum Command {
         #[arg(long, default_value = "review")]
         out: PathBuf,
     },
+    /// Repeat the planner's calls from a flight record: every one (compared with what was
+    /// recorded), or one in full with `--id`.
+    Replan {
+        /// The flight record.
+        log: PathBuf,
+        /// The plan_request id to show in full.
+        #[arg(long)]
+        id: Option<u64>,
+        /// Replay with this margin instead of the recorded one (a what-if).
+        #[arg(long)]
+        margin: Option<f64>,
+    },
     /// The onboard service: DWM1001 serial in, MAVLink to the autopilot, GANP in between.
     Run {
         /// Configuration file (default /etc/ganpd/ganpd.toml when present).
@@ -281,6 +293,7 @@ fn dispatch(cli: Cli) -> Result<()> {
             );
             Ok(())
         }
+        Command::Replan { log, id, margin } => run_replan(&log, id, margin),
         Command::Review { log, out } => {
             let r = ganpd::review::review(&log).map_err(anyhow::Error::msg)?;
             ganpd::review::write(&r, &out).map_err(anyhow::Error::msg)?;
@@ -555,6 +568,40 @@ fn run_tune(scenario: PathBuf, seeds: u64, json: Option<PathBuf>) -> Result<()> 
     print!("{}", experiments::render_tune(&report));
     if let Some(path) = json {
         write_json(&path, &report)?;
+    }
+    Ok(())
+}
+
+fn run_replan(log: &std::path::Path, id: Option<u64>, margin: Option<f64>) -> Result<()> {
+    use ganpd::replan;
+    if let Some(m) = margin {
+        if !(m > 0.0 && m <= 1.0) {
+            anyhow::bail!("--margin {m}: must be in (0, 1]");
+        }
+    }
+    let recs = replan::read(log).map_err(anyhow::Error::msg)?;
+    match id {
+        Some(id) => {
+            let rec = recs.iter().find(|r| r.id == id).ok_or_else(|| {
+                anyhow::anyhow!(
+                    "{}: no plan_request with id {id} (the record has {} of them{})",
+                    log.display(),
+                    recs.len(),
+                    match (recs.first(), recs.last()) {
+                        (Some(a), Some(b)) => format!(", ids {}..={}", a.id, b.id),
+                        _ => String::new(),
+                    }
+                )
+            })?;
+            print!("{}", replan::detail(&replan::replay(rec, margin)));
+        }
+        None => {
+            let all: Vec<_> = recs.iter().map(|r| replan::replay(r, margin)).collect();
+            print!("{}", replan::summary_table(&all));
+            let same = all.iter().filter(|r| r.same == Some(true)).count();
+            let compared = all.iter().filter(|r| r.same.is_some()).count();
+            println!("{same} of {compared} replayed requests give the recorded outcome and sites");
+        }
     }
     Ok(())
 }

@@ -314,3 +314,80 @@ fn compare_prints_the_table_for_given_scenarios() {
         assert!(stdout.contains(p), "{stdout}");
     }
 }
+
+#[test]
+fn replan_replays_a_flight_record_and_names_what_it_cannot_use() {
+    let log =
+        PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("tests/data/spiral-replan-after-drop.jsonl");
+    let all = ok(&[os("replan"), log.as_os_str()]);
+    assert!(all.contains("[same] plan of 1 anchors"), "{all}");
+    assert!(all.contains("[DIFFERS] infeasible"), "{all}");
+    assert!(
+        all.contains("1 of 2 replayed requests give the recorded outcome and sites"),
+        "{all}"
+    );
+    let one = ok(&[os("replan"), log.as_os_str(), os("--id"), os("28")]);
+    assert!(
+        one.contains("plan_request 28 at t 596.89 s: q_781"),
+        "{one}"
+    );
+    assert!(
+        one.contains("verified until q_799") && one.contains("replayed: plan of 1 anchors"),
+        "{one}"
+    );
+    // A what-if margin nobody can meet: the plan is made at p^m and says so.
+    let what_if = ok(&[
+        os("replan"),
+        log.as_os_str(),
+        os("--id"),
+        os("27"),
+        os("--margin"),
+        os("0.66"),
+    ]);
+    assert!(
+        what_if.contains("margin 0.660") && what_if.contains("(margin relaxed to p^m)"),
+        "{what_if}"
+    );
+
+    let out = ganpd()
+        .args(["replan"])
+        .arg(&log)
+        .args(["--id", "5"])
+        .output()
+        .unwrap();
+    assert!(!out.status.success());
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(
+        err.contains("no plan_request with id 5") && err.contains("ids 27..=28"),
+        "{err}"
+    );
+    // A request without the planner's settings (a record of an older ganpd), named by line.
+    let old = tmp("old-record.jsonl");
+    let text = std::fs::read_to_string(&log).unwrap();
+    let lines: Vec<String> = text
+        .lines()
+        .map(|l| {
+            let mut v: serde_json::Value = serde_json::from_str(l).unwrap();
+            if v["kind"] == "plan_request" {
+                v.as_object_mut().unwrap().remove("settings");
+            }
+            v.to_string()
+        })
+        .collect();
+    std::fs::write(&old, lines.join("\n")).unwrap();
+    let out = ganpd().arg("replan").arg(&old).output().unwrap();
+    assert!(!out.status.success());
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(
+        err.contains(&format!("{}:2:", old.display())) && err.contains("`settings`"),
+        "{err}"
+    );
+    let out = ganpd()
+        .arg("replan")
+        .arg(&log)
+        .args(["--margin", "1.5"])
+        .output()
+        .unwrap();
+    assert!(!out.status.success());
+    assert!(String::from_utf8_lossy(&out.stderr).contains("--margin 1.5"));
+}

@@ -3,7 +3,7 @@
 
 use ganpd::geometry::Vec2;
 use ganpd::mission::{EndAction, Event};
-use ganpd::pdop::best_pdop;
+use ganpd::pdop::selected_pdop;
 use ganpd::planner::{PlanOutcome, PlanRequest, PlannerKind};
 use ganpd::scenario::Scenario;
 use ganpd::sim::{PlannerChoice, SimOptions, SimReport, simulate, simulate_with};
@@ -42,21 +42,24 @@ fn run(s: &Scenario, planner: PlannerChoice, seed: u64) -> SimReport {
 
 /// Recompute a plan's constraints without the planner's code: walk the flown timeline at
 /// 0.1 m, anchors counted once dropped, and return the largest PDoP on path points and on
-/// detours.
+/// detours. q_i, where the drone is when it plans, is not judged: no placement changes it.
 fn recheck(req: &PlanRequest, outcome: &PlanOutcome) -> Option<(f64, f64, usize)> {
     let PlanOutcome::Plan(p) = outcome else {
         return None;
     };
     let mut anchors: Vec<Vec2> = req.anchors.clone();
     let range = req.limits.range_max_m;
+    let sel = req.limits.selection;
+    let pdop = |anchors: &[Vec2], q: Vec2| selected_pdop(anchors, q, range, sel);
     let mut path_max: f64 = 0.0;
     let mut detour_max: f64 = 0.0;
-    let mut at = req.index;
-    let dense = |a: Vec2, b: Vec2, anchors: &[Vec2], worst: &mut f64| {
+    let mut at = req.index + 1;
+    // A detour's first sample, its junction, is a path point and judged as one.
+    let dense = |a: Vec2, b: Vec2, anchors: &[Vec2], worst: &mut f64, from_path: bool| {
         let n = ((b - a).norm() / 0.1).ceil().max(1.0) as usize;
-        for k in 0..=n {
+        for k in usize::from(from_path)..=n {
             let q = a + (b - a) * (k as f64 / n as f64);
-            *worst = worst.max(best_pdop(anchors, q, range));
+            *worst = worst.max(pdop(anchors, q));
         }
     };
     for leg in &p.manoeuvre.legs {
@@ -65,20 +68,20 @@ fn recheck(req: &PlanRequest, outcome: &PlanOutcome) -> Option<(f64, f64, usize)
             "junction outside the horizon"
         );
         while at <= leg.junction {
-            path_max = path_max.max(best_pdop(&anchors, req.path[at], range));
+            path_max = path_max.max(pdop(&anchors, req.path[at]));
             at += 1;
         }
         let q = req.path[leg.junction];
         let mut prev = q;
-        for s in &leg.sites {
-            dense(prev, *s, &anchors, &mut detour_max);
+        for (j, s) in leg.sites.iter().enumerate() {
+            dense(prev, *s, &anchors, &mut detour_max, j == 0);
             anchors.push(*s);
             prev = *s;
         }
-        dense(prev, q, &anchors, &mut detour_max);
+        dense(prev, q, &anchors, &mut detour_max, false);
     }
     while at <= p.horizon_end {
-        path_max = path_max.max(best_pdop(&anchors, req.path[at], range));
+        path_max = path_max.max(pdop(&anchors, req.path[at]));
         at += 1;
     }
     Some((path_max, detour_max, p.manoeuvre.anchor_count()))
@@ -128,7 +131,8 @@ fn ganp_keeps_the_limit_on_every_scenario_and_beats_the_trivial_rule() {
             );
             // Path points are sampled exactly by the planner: held to the margin, or to p^m
             // where an earlier plan verified them.
-            let path_limit = if req.verified_until.is_some() {
+            let relaxed = matches!(out, PlanOutcome::Plan(p) if p.stats.margin_relaxed);
+            let path_limit = if req.verified_until.is_some() || relaxed {
                 s.pdop_max
             } else {
                 0.95 * s.pdop_max
@@ -367,4 +371,88 @@ fn offsets_of_dropped_anchors_are_corrected_and_improve_the_map() {
             a.id
         );
     }
+}
+
+/// A request flown in SITL (the CI run that failed on 2026-12-12): after a drop 0.29 m from
+/// its planned site, the replan at the junction q_781 found every candidate infeasible,
+/// because q_781 itself, where the drone stood, was at nearest-4 PDoP 2.04. The record's
+/// requests replay: the one before gives exactly what was flown, the failed one now plans.
+#[test]
+fn the_flown_replan_after_a_drop_does_not_judge_where_the_drone_is() {
+    let log =
+        Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/data/spiral-replan-after-drop.jsonl");
+    let recs = ganpd::replan::read(&log).unwrap();
+    assert_eq!(recs.iter().map(|r| r.id).collect::<Vec<_>>(), [27, 28]);
+    let before = ganpd::replan::replay(&recs[0], None);
+    assert_eq!(before.same, Some(true), "{:?}", before.outcome);
+    let req = &recs[1].request;
+    let here = selected_pdop(
+        &req.anchors,
+        req.path[req.index],
+        req.limits.range_max_m,
+        req.limits.selection,
+    );
+    assert!(here > req.limits.pdop_max, "q_781 at {here}");
+    let after = ganpd::replan::replay(&recs[1], None);
+    assert_eq!(after.same, Some(false));
+    let PlanOutcome::Plan(p) = &after.outcome else {
+        panic!("{:?}", after.outcome)
+    };
+    assert!(!p.stats.margin_relaxed);
+    let (path_max, detour_max, count) = recheck(req, &after.outcome).unwrap();
+    assert_eq!(count, 1);
+    // Up to q_799 an earlier plan verified the points (p^m); beyond, the margin.
+    assert!(path_max <= req.limits.pdop_max, "{path_max}");
+    assert!(detour_max <= req.limits.pdop_max, "{detour_max}");
+    assert!(p.predicted_max_pdop <= req.limits.pdop_max);
+    // The detail view flags q_781 and shows the plan.
+    let text = ganpd::replan::detail(&after);
+    assert!(
+        text.contains("q_781") && text.contains("2.036 ") && text.contains("*"),
+        "{text}"
+    );
+}
+
+/// When no placement keeps the horizon within margin * p^m, the planner tries p^m itself and
+/// says so, rather than ending the mission.
+#[test]
+fn the_margin_is_relaxed_to_p_m_only_when_it_cannot_be_met() {
+    let s = load("corridor-60m.toml");
+    let mut first: Option<PlanRequest> = None;
+    simulate_with(
+        &s,
+        &SimOptions::default(),
+        &mut |req, _| {
+            first.get_or_insert_with(|| req.clone());
+        },
+        &mut |_| true,
+    );
+    let mut req = first.expect("the corridor needs a plan");
+    let normal = ganpd::planner::plan(&req);
+    let PlanOutcome::Plan(p) = &normal else {
+        panic!("{normal:?}")
+    };
+    assert!(!p.stats.margin_relaxed);
+    // A 2-D PDoP is never below 1 (four anchors at right angles), so a margin of 0.66 (limit
+    // 0.99) cannot be met anywhere.
+    req.limits.margin = 0.66;
+    let relaxed = ganpd::planner::plan(&req);
+    let PlanOutcome::Plan(p) = &relaxed else {
+        panic!("{relaxed:?}")
+    };
+    assert!(p.stats.margin_relaxed);
+    assert!(
+        relaxed.label().ends_with("(margin relaxed to p^m)"),
+        "{}",
+        relaxed.label()
+    );
+    let (path_max, detour_max, _) = recheck(&req, &relaxed).unwrap();
+    assert!(path_max <= s.pdop_max && path_max > 0.99, "{path_max}");
+    assert!(detour_max <= s.pdop_max, "{detour_max}");
+    // With no anchor to drop it is infeasible, and the reason names both limits.
+    req.budget = 0;
+    assert!(matches!(
+        ganpd::planner::plan(&req),
+        PlanOutcome::Infeasible { .. }
+    ));
 }

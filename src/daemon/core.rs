@@ -97,7 +97,8 @@ pub enum Record {
     Link { t: f64, what: String },
     /// A failsafe began, escalated or ended.
     Failsafe { t: f64, what: String },
-    /// A planning request sent to the worker pool: its inputs.
+    /// A planning request sent to the worker pool: every input but the path (which is in the
+    /// `start` record), so `ganpd replan` can repeat it bit for bit.
     PlanRequest {
         t: f64,
         id: u64,
@@ -111,6 +112,14 @@ pub enum Record {
         margin: f64,
         detour_factor: f64,
         range_max_m: f64,
+        /// The tag's anchor selection the planner models.
+        selection: crate::pdop::Selection,
+        /// Last path index an earlier plan verified (held to p^m rather than the margin).
+        verified_until: Option<usize>,
+        /// First anchor of the latest trivial pattern set (trivial rule only).
+        pattern_start: usize,
+        /// The planner and its settings (GANP's r, n, w, GA sizes ...).
+        settings: Box<crate::planner::PlannerKind>,
         /// Believed anchor positions the plan starts from.
         anchors: Vec<[f64; 2]>,
     },
@@ -909,11 +918,7 @@ impl Core {
             return;
         }
         self.pending_plan = None;
-        let label = match &outcome {
-            PlanOutcome::NotNeeded => "not_needed".to_string(),
-            PlanOutcome::Plan(p) => format!("plan of {} anchors", p.manoeuvre.anchor_count()),
-            PlanOutcome::Infeasible { reason, .. } => format!("infeasible: {reason}"),
-        };
+        let label = outcome.label();
         let (sites, manoeuvre, predicted, horizon_end, stats) = match &outcome {
             PlanOutcome::NotNeeded => (Vec::new(), None, None, None, None),
             PlanOutcome::Plan(p) => (
@@ -968,6 +973,10 @@ impl Core {
                         margin: req.limits.margin,
                         detour_factor: req.limits.detour_factor,
                         range_max_m: req.limits.range_max_m,
+                        selection: req.limits.selection,
+                        verified_until: req.verified_until,
+                        pattern_start: req.pattern_start,
+                        settings: Box::new(req.planner.clone()),
                         anchors: req.anchors.iter().map(|a| [a.x, a.y]).collect(),
                     });
                     self.out.push_back(Output::Plan { id, request: req });

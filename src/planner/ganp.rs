@@ -43,12 +43,13 @@ const GENES: usize = 2 * MAX_SUB_AREAS;
 /// Feasible candidates kept for the fine verification.
 const ARCHIVE: usize = 6;
 
-/// True when some point q_i..q_{i+r} not yet verified by an earlier plan exceeds the path
-/// limit with the current anchors (verified points are held to p^m itself).
+/// True when some point q_{i+1}..q_{i+r} exceeds the path limit with the current anchors
+/// (points verified by an earlier plan are held to p^m itself). q_i is where the drone is: no
+/// placement can change it, so it is not judged (see [`Timeline::check`]).
 pub fn horizon_violated(req: &PlanRequest, r: usize) -> bool {
     let last = req.path.len() - 1;
     let end = (req.index + r).min(last);
-    (req.index..=end).any(|j| {
+    (req.index + 1..=end).any(|j| {
         let limit = if req.verified_until.is_some_and(|v| j <= v) {
             req.limits.pdop_max
         } else {
@@ -451,6 +452,11 @@ fn mask_of(subset: &[usize]) -> u64 {
 }
 
 /// Plan at `req.index`; see the module docs.
+///
+/// When no placement keeps the horizon within margin * p^m, the search is repeated with the
+/// margin relaxed to p^m itself (the plan's stats say so) before the request is declared
+/// infeasible: the margin is a reserve for drop offsets, and spending it is better than ending
+/// the mission.
 pub fn plan(req: &PlanRequest, settings: &GanpSettings) -> PlanOutcome {
     let mut stats = PlanStats::default();
     if !horizon_violated(req, settings.horizon_points) {
@@ -462,9 +468,40 @@ pub fn plan(req: &PlanRequest, settings: &GanpSettings) -> PlanOutcome {
             stats,
         };
     }
+    if let Some(p) = search(req, settings, 0, &mut stats) {
+        return PlanOutcome::Plan(p);
+    }
+    if req.limits.margin < 1.0 {
+        let mut relaxed = req.clone();
+        relaxed.limits.margin = 1.0;
+        if let Some(mut p) = search(&relaxed, settings, 32, &mut stats) {
+            p.stats.margin_relaxed = true;
+            return PlanOutcome::Plan(p);
+        }
+    }
+    PlanOutcome::Infeasible {
+        reason: format!(
+            "no placement of at most {} anchors keeps PDoP within {:.3} (nor within p^m {:.3}) from path point {}, down to a 2-point horizon",
+            settings.sub_areas.min(req.budget),
+            req.limits.path_limit(),
+            req.limits.pdop_max,
+            req.index
+        ),
+        stats,
+    }
+}
+
+/// One search at `req.limits`, horizon r halved down to 2 points; GA streams are numbered
+/// from `first_attempt` so a relaxed repeat draws fresh numbers.
+fn search(
+    req: &PlanRequest,
+    settings: &GanpSettings,
+    first_attempt: u64,
+    stats: &mut PlanStats,
+) -> Option<Plan> {
     let last = req.path.len() - 1;
     let mut horizon = settings.horizon_points;
-    let mut attempt = 0u64;
+    let mut attempt = first_attempt;
     while horizon >= 2 {
         let end = (req.index + horizon).min(last);
         if end <= req.index {
@@ -508,31 +545,56 @@ pub fn plan(req: &PlanRequest, settings: &GanpSettings) -> PlanOutcome {
             }
             if let Some((fitness, manoeuvre, check)) = chosen {
                 stats.fitness = fitness;
-                return PlanOutcome::Plan(Plan {
+                return Some(Plan {
                     manoeuvre,
                     horizon_end: end,
                     predicted_max_pdop: check.max_pdop,
-                    stats,
+                    stats: stats.clone(),
                 });
             }
         }
         horizon /= 2;
         attempt += 1;
     }
-    PlanOutcome::Infeasible {
-        reason: format!(
-            "no placement of at most {} anchors keeps PDoP within {:.3} at path point {}, down to a 2-point horizon",
-            settings.sub_areas.min(req.budget),
-            req.limits.path_limit(),
-            req.index
-        ),
-        stats,
-    }
+    None
 }
 
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn the_present_point_does_not_trigger_a_plan() {
+        use crate::geometry::v2;
+        use crate::planner::{Limits, PlannerKind};
+        let settings = GanpSettings::default();
+        let anchors = vec![
+            v2(-10.0, -10.0),
+            v2(10.0, -10.0),
+            v2(10.0, 10.0),
+            v2(-10.0, 10.0),
+        ];
+        // q_0 out of range of every anchor (no fix there), the rest inside the square.
+        let mut path: Vec<Vec2> = vec![v2(200.0, 0.0)];
+        path.extend((0..10).map(|k| v2(k as f64 - 5.0, 0.0)));
+        let mut req = PlanRequest {
+            anchors,
+            path: path.clone().into(),
+            index: 0,
+            budget: 3,
+            limits: Limits::new(1.5, 60.0, &settings),
+            seed: 1,
+            planner: PlannerKind::Ganp(settings),
+            pattern_start: 0,
+            verified_until: None,
+        };
+        assert!(!horizon_violated(&req, settings.horizon_points));
+        assert_eq!(plan(&req, &settings), PlanOutcome::NotNeeded);
+        // The same point one step ahead is judged.
+        path.insert(0, v2(-6.0, 0.0));
+        req.path = path.into();
+        assert!(horizon_violated(&req, settings.horizon_points));
+    }
 
     #[test]
     fn subsets_are_deepest_first() {

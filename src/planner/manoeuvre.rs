@@ -162,11 +162,6 @@ impl Timeline {
         }
     }
 
-    /// Check the flight from path index `from` to `to` with `manoeuvre` flown on the way, the
-    /// anchors in `base` present from the start and each new anchor present once dropped.
-    /// Path points up to `relaxed_until` (already verified by an earlier plan) are held to
-    /// p^m itself rather than the margin: the margin is there for the drop offsets they were
-    /// planned with.
     /// Remember the PDoP of `base` at path points `from..=to`, for every later [`check`] with
     /// the same base anchors (the caller's promise).
     ///
@@ -188,6 +183,17 @@ impl Timeline {
             .collect();
     }
 
+    /// Check the flight from path index `from` to `to` with `manoeuvre` flown on the way, the
+    /// anchors in `base` present from the start and each new anchor present once dropped.
+    /// Path points up to `relaxed_until` (already verified by an earlier plan) are held to
+    /// p^m itself rather than the margin: the margin is there for the drop offsets they were
+    /// planned with.
+    ///
+    /// q_from is where the drone is when it plans: it is not judged (nor counted in
+    /// `max_pdop`, a prediction of the flight ahead), since no placement can change it; after
+    /// a drop whose position differs from the planned site it can be above the limit, and
+    /// judging it made every candidate infeasible. A detour's first sample is its junction, a path point already
+    /// judged at the path limit, so it is not sampled again.
     #[allow(clippy::too_many_arguments)]
     pub fn check(
         &mut self,
@@ -226,6 +232,9 @@ impl Timeline {
                     })
                     .flatten()
                     .copied();
+                if k == from {
+                    continue;
+                }
                 match cached {
                     Some(p) => record(p, path_limit(k), &mut acc),
                     None => self.sample(*q, path_limit(k), limits.range_max_m, &mut acc),
@@ -234,22 +243,31 @@ impl Timeline {
             at = at.max(leg.junction + 1);
             let q = path[leg.junction];
             let mut prev = q;
-            for s in &leg.sites {
+            for (j, s) in leg.sites.iter().enumerate() {
                 self.segment(
                     prev,
                     *s,
                     detour_limit,
                     limits.range_max_m,
                     spacing,
+                    j == 0,
                     &mut acc,
                 );
                 // The anchor exists once it is on the ground.
                 self.anchors.push(*s);
                 prev = *s;
             }
-            self.segment(prev, q, detour_limit, limits.range_max_m, spacing, &mut acc);
+            self.segment(
+                prev,
+                q,
+                detour_limit,
+                limits.range_max_m,
+                spacing,
+                false,
+                &mut acc,
+            );
         }
-        for (k, q) in path.iter().enumerate().take(to + 1).skip(at) {
+        for (k, q) in path.iter().enumerate().take(to + 1).skip(at.max(from + 1)) {
             self.sample(*q, path_limit(k), limits.range_max_m, &mut acc);
         }
         acc
@@ -301,6 +319,7 @@ impl Timeline {
         record(p, limit, acc);
     }
 
+    #[allow(clippy::too_many_arguments)]
     fn segment(
         &mut self,
         a: Vec2,
@@ -308,11 +327,12 @@ impl Timeline {
         limit: f64,
         range_max: f64,
         spacing: f64,
+        skip_start: bool,
         acc: &mut TimelineCheck,
     ) {
         let n = ((b - a).norm() / spacing).ceil().max(1.0) as usize;
-        // Both ends are sampled: the start of a leg is a path point, its end a site.
-        for k in 0..=n {
+        // Both ends are sampled, unless the start is a path point judged already.
+        for k in usize::from(skip_start)..=n {
             self.sample(a + (b - a) * (k as f64 / n as f64), limit, range_max, acc);
         }
     }
@@ -381,8 +401,10 @@ mod tests {
         let mut t = Timeline::new(Selection::Best);
         let c = t.check(&base, &path, 0, 30, &m, &limits, 0.5, None);
         assert_eq!(c.violation, 0.0);
-        let n_path = 31;
-        let n_detour = 2 * (11);
+        // q_0 is where the drone is (not judged); the detour's first sample is its junction
+        // q_25, judged once as a path point.
+        let n_path = 30;
+        let n_detour = 10 + 11;
         assert_eq!(c.samples as usize, n_path + n_detour);
         // Max PDoP is at the drop site itself, before the anchor exists.
         let at_site = t.pdop_with(&base, &[], v2(25.0, 5.0), 60.0);

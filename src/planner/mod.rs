@@ -59,7 +59,7 @@ impl Limits {
 }
 
 /// Which planner, with its settings.
-#[derive(Debug, Clone, PartialEq, Serialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, serde::Deserialize)]
 #[serde(tag = "kind", rename_all = "snake_case")]
 pub enum PlannerKind {
     /// GANP with its settings.
@@ -104,6 +104,25 @@ pub enum PlanOutcome {
     Plan(Plan),
     /// No placement within the limits and the budget.
     Infeasible { reason: String, stats: PlanStats },
+}
+
+impl PlanOutcome {
+    /// The one-line outcome the flight record keeps (`plan_result.outcome`).
+    pub fn label(&self) -> String {
+        match self {
+            PlanOutcome::NotNeeded => "not_needed".to_string(),
+            PlanOutcome::Plan(p) => format!(
+                "plan of {} anchors{}",
+                p.manoeuvre.anchor_count(),
+                if p.stats.margin_relaxed {
+                    " (margin relaxed to p^m)"
+                } else {
+                    ""
+                }
+            ),
+            PlanOutcome::Infeasible { reason, .. } => format!("infeasible: {reason}"),
+        }
+    }
 }
 
 /// A placement and how to fly it.
@@ -155,6 +174,8 @@ pub struct PlanStats {
     pub fitness: f64,
     /// Generations run over all GA runs.
     pub generations: u32,
+    /// No placement met margin * p^m, so the plan holds the horizon to p^m itself.
+    pub margin_relaxed: bool,
 }
 
 /// Run the planner the request names.

@@ -1,0 +1,284 @@
+//! `ganpd replan LOG [--id N] [--margin X]`: repeat the planner's calls from a flight record.
+//!
+//! Every `plan_request` record carries the planner's inputs but the path (the `start` record
+//! before it has that): believed anchors, path index, budget, seed, limits, the planner and its
+//! settings, and how far an earlier plan verified. The planner is a pure function of them, so
+//! replaying a request must give the recorded `plan_result` bit for bit; `--margin` asks "what
+//! if" with another margin. Without `--id` every request is replayed and compared (a check of
+//! determinism and of a planner change against flown data); with it, one request is shown in
+//! full: its outcome and the PDoP of every horizon point with the anchors before and after.
+
+use crate::geometry::Vec2;
+use crate::pdop::{Selection, selected_pdop};
+use crate::planner::{self, Limits, PlanOutcome, PlanRequest, PlannerKind};
+use serde_json::Value;
+use std::fmt::Write as _;
+use std::path::Path;
+use std::sync::Arc;
+
+/// One recorded request, rebuilt.
+#[derive(Debug, Clone)]
+pub struct Recorded {
+    pub id: u64,
+    pub t: f64,
+    pub request: PlanRequest,
+    /// The `plan_result` record of the same id, if the flight got that far.
+    pub result: Option<Value>,
+}
+
+/// A replayed request.
+#[derive(Debug, Clone)]
+pub struct Replayed {
+    pub recorded: Recorded,
+    /// The request as replayed (the recorded one, or with the what-if margin).
+    pub request: PlanRequest,
+    pub outcome: PlanOutcome,
+    /// Whether the replay's outcome label and sites equal the recorded ones (None: no result
+    /// was recorded).
+    pub same: Option<bool>,
+}
+
+fn num(v: &Value, k: &str, name: &str, line: usize) -> Result<f64, String> {
+    v[k].as_f64().ok_or_else(|| {
+        format!(
+            "{name}:{line}: `{}` record without numeric `{k}`",
+            v["kind"]
+        )
+    })
+}
+
+fn points(v: &Value) -> Option<Vec<Vec2>> {
+    v.as_array()?
+        .iter()
+        .map(|p| Some(Vec2::new(p[0].as_f64()?, p[1].as_f64()?)))
+        .collect()
+}
+
+/// Read every `plan_request` of the record at `log` (and its `plan_result`).
+pub fn read(log: &Path) -> Result<Vec<Recorded>, String> {
+    let name = log.display().to_string();
+    let text = std::fs::read_to_string(log).map_err(|e| format!("{name}: {e}"))?;
+    let mut path: Option<Arc<[Vec2]>> = None;
+    let mut out: Vec<Recorded> = Vec::new();
+    for (k, l) in text.lines().enumerate() {
+        let line = k + 1;
+        // A line cut by a kill mid-write is skipped, as `review` does.
+        let Ok(v) = serde_json::from_str::<Value>(l) else {
+            continue;
+        };
+        match v["kind"].as_str() {
+            Some("start") => {
+                let p = points(&v["path"])
+                    .ok_or_else(|| format!("{name}:{line}: `start` record without `path`"))?;
+                path = Some(p.into());
+            }
+            Some("plan_request") => {
+                let path = path.clone().ok_or_else(|| {
+                    format!("{name}:{line}: `plan_request` before any `start` record")
+                })?;
+                let id = v["id"]
+                    .as_u64()
+                    .ok_or_else(|| format!("{name}:{line}: `plan_request` without `id`"))?;
+                let planner: PlannerKind = serde_json::from_value(v["settings"].clone())
+                    .map_err(|e| {
+                        format!(
+                            "{name}:{line}: `plan_request` {id} has no usable `settings` ({e}); records before ganpd 0.1 of 2026-12-12 cannot be replayed"
+                        )
+                    })?;
+                let selection: Selection = serde_json::from_value(v["selection"].clone())
+                    .map_err(|e| format!("{name}:{line}: `selection`: {e}"))?;
+                let anchors = points(&v["anchors"]).ok_or_else(|| {
+                    format!("{name}:{line}: `plan_request` {id} without `anchors`")
+                })?;
+                let index = v["index"].as_u64().unwrap_or(u64::MAX) as usize;
+                if index >= path.len() {
+                    return Err(format!(
+                        "{name}:{line}: `plan_request` {id} at path index {index}, but the path has {} points",
+                        path.len()
+                    ));
+                }
+                let request = PlanRequest {
+                    anchors,
+                    path,
+                    index,
+                    budget: v["budget"].as_u64().unwrap_or(0) as usize,
+                    limits: Limits {
+                        pdop_max: num(&v, "pdop_max", &name, line)?,
+                        range_max_m: num(&v, "range_max_m", &name, line)?,
+                        margin: num(&v, "margin", &name, line)?,
+                        detour_factor: num(&v, "detour_factor", &name, line)?,
+                        selection,
+                    },
+                    seed: v["seed"].as_u64().unwrap_or(0),
+                    planner,
+                    pattern_start: v["pattern_start"].as_u64().unwrap_or(0) as usize,
+                    verified_until: v["verified_until"].as_u64().map(|u| u as usize),
+                };
+                out.push(Recorded {
+                    id,
+                    t: num(&v, "t", &name, line)?,
+                    request,
+                    result: None,
+                });
+            }
+            Some("plan_result") => {
+                let id = v["id"].as_u64();
+                if let Some(r) = out.iter_mut().rev().find(|r| Some(r.id) == id) {
+                    r.result = Some(v);
+                }
+            }
+            _ => {}
+        }
+    }
+    Ok(out)
+}
+
+/// The sites of a plan in drop order.
+pub fn sites(outcome: &PlanOutcome) -> Vec<Vec2> {
+    match outcome {
+        PlanOutcome::Plan(p) => p.manoeuvre.sites().collect(),
+        _ => Vec::new(),
+    }
+}
+
+/// Replay one recorded request, with the margin replaced when `margin` is given.
+pub fn replay(rec: &Recorded, margin: Option<f64>) -> Replayed {
+    let mut req = rec.request.clone();
+    if let Some(m) = margin {
+        req.limits.margin = m;
+        if let PlannerKind::Ganp(g) = &mut req.planner {
+            g.margin = m;
+        }
+    }
+    let outcome = planner::plan(&req);
+    let same = rec.result.as_ref().map(|r| {
+        let recorded_sites = points(&r["sites"]).unwrap_or_default();
+        let now = sites(&outcome);
+        r["outcome"].as_str() == Some(outcome.label().as_str())
+            && recorded_sites.len() == now.len()
+            && recorded_sites
+                .iter()
+                .zip(&now)
+                .all(|(a, b)| (a - b).norm() < 1e-9)
+    });
+    Replayed {
+        recorded: rec.clone(),
+        request: req,
+        outcome,
+        same,
+    }
+}
+
+/// One line per replayed request.
+pub fn summary_table(all: &[Replayed]) -> String {
+    let mut s = String::from("  id        t  index  recorded -> replayed\n");
+    for r in all {
+        let rec = r
+            .recorded
+            .result
+            .as_ref()
+            .and_then(|v| v["outcome"].as_str())
+            .unwrap_or("(no result recorded)");
+        let now = r.outcome.label();
+        let mark = match r.same {
+            Some(true) => "same",
+            Some(false) => "DIFFERS",
+            None => "-",
+        };
+        let _ = writeln!(
+            s,
+            "{:>4} {:>8.1} {:>6}  [{mark}] {rec}{}",
+            r.recorded.id,
+            r.recorded.t,
+            r.recorded.request.index,
+            if r.same == Some(true) {
+                String::new()
+            } else {
+                format!(" -> {now}")
+            }
+        );
+    }
+    s
+}
+
+/// One request in full: inputs, outcome, and the horizon's PDoP before and after the plan.
+pub fn detail(r: &Replayed) -> String {
+    let req = &r.request;
+    let mut s = String::new();
+    let q = req.path[req.index];
+    let _ = writeln!(
+        s,
+        "plan_request {} at t {:.2} s: q_{} ({:.2}, {:.2}) of {} points, {} anchors in the map, budget {}, seed {}",
+        r.recorded.id,
+        r.recorded.t,
+        req.index,
+        q.x,
+        q.y,
+        req.path.len(),
+        req.anchors.len(),
+        req.budget,
+        req.seed
+    );
+    let _ = writeln!(
+        s,
+        "limits: p^m {:.3}, margin {:.3} (path limit {:.3}), p* {:.3}, rho^m {:.0} m, selection {:?}, verified until {}",
+        req.limits.pdop_max,
+        req.limits.margin,
+        req.limits.path_limit(),
+        req.limits.detour_limit(),
+        req.limits.range_max_m,
+        req.limits.selection,
+        req.verified_until
+            .map_or("-".to_string(), |v| format!("q_{v}"))
+    );
+    if let Some(v) = &r.recorded.result {
+        let _ = writeln!(s, "recorded: {}", v["outcome"].as_str().unwrap_or("?"));
+    }
+    let _ = writeln!(s, "replayed: {}", r.outcome.label());
+    if let PlanOutcome::Plan(p) = &r.outcome {
+        let _ = writeln!(
+            s,
+            "  {:?}, predicted max PDoP {:.3}, verified to q_{}",
+            p.manoeuvre.kind, p.predicted_max_pdop, p.horizon_end
+        );
+        for l in &p.manoeuvre.legs {
+            for site in &l.sites {
+                let _ = writeln!(
+                    s,
+                    "  from q_{}: site ({:.2}, {:.2})",
+                    l.junction, site.x, site.y
+                );
+            }
+        }
+    }
+    let r_points = match &req.planner {
+        PlannerKind::Ganp(g) => g.horizon_points,
+        _ => 30,
+    };
+    let end = (req.index + r_points).min(req.path.len() - 1);
+    let mut after = req.anchors.clone();
+    after.extend(sites(&r.outcome));
+    let _ = writeln!(s, "  point        x        y   PDoP now   PDoP after");
+    for j in req.index..=end {
+        let p = req.path[j];
+        let now = selected_pdop(
+            &req.anchors,
+            p,
+            req.limits.range_max_m,
+            req.limits.selection,
+        );
+        let then = selected_pdop(&after, p, req.limits.range_max_m, req.limits.selection);
+        let flag = if now > req.limits.path_limit() {
+            " *"
+        } else {
+            ""
+        };
+        let _ = writeln!(
+            s,
+            "  q_{j:<5} {:>8.2} {:>8.2} {:>10.3} {:>12.3}{flag}",
+            p.x, p.y, now, then
+        );
+    }
+    let _ = writeln!(s, "  (* above the path limit with the anchors now)");
+    s
+}
