@@ -11,16 +11,12 @@ fn record() -> PathBuf {
     let dir = std::env::temp_dir().join(format!("ganpd-review-bench-{}", std::process::id()));
     let _ = std::fs::remove_dir_all(&dir);
     let r = ganpd::sitl::run::run_sitl(&ganpd::sitl::run::SitlOptions {
-        scenario: ganpd::scenario::Scenario::load(&scen).unwrap(),
-        scenario_path: Some(scen),
-        autopilot: ganpd::config::Autopilot::Px4,
         speedup: 25.0,
-        seed: 1,
-        log_dir: dir.clone(),
-        faults: Vec::new(),
-        status_line: false,
-        interface: ganpd::dwm::Interface::Shell,
-        external_port: None,
+        ..ganpd::sitl::run::SitlOptions::new(
+            ganpd::scenario::Scenario::load(&scen).unwrap(),
+            Some(scen),
+            dir.clone(),
+        )
     })
     .unwrap();
     let p = PathBuf::from(&r.daemon.flight_log);

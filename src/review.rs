@@ -208,17 +208,7 @@ pub fn review(path: &Path) -> Result<Review, String> {
     let mut anchors: Vec<AnchorReport> = scen
         .anchors
         .iter()
-        .map(|a| AnchorReport {
-            id: a.id.clone(),
-            x: a.position.x,
-            y: a.position.y,
-            x_est: None,
-            y_est: None,
-            x_corr: None,
-            y_corr: None,
-            deployed: false,
-            t: None,
-        })
+        .map(|a| AnchorReport::surveyed(a.id.clone(), a.position.x, a.position.y))
         .collect();
     let mut corrected = 0usize;
     for d in of("dropped") {
@@ -236,18 +226,13 @@ pub fn review(path: &Path) -> Result<Review, String> {
                 )
             });
         corrected += usize::from(corr.is_some());
-        let (x, y) = corr.unwrap_or((ex, ey));
-        anchors.push(AnchorReport {
+        anchors.push(AnchorReport::dropped(
             id,
-            x,
-            y,
-            x_est: Some(ex),
-            y_est: Some(ey),
-            x_corr: corr.map(|c| c.0),
-            y_corr: corr.map(|c| c.1),
-            deployed: true,
-            t: d["t"].as_f64(),
-        });
+            corr.unwrap_or((ex, ey)),
+            (ex, ey),
+            corr,
+            d["t"].as_f64(),
+        ));
     }
     let dropped = of("dropped").count();
     let lost = of("drop_lost").count();

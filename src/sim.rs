@@ -89,6 +89,45 @@ pub struct AnchorReport {
     pub t: Option<f64>,
 }
 
+impl AnchorReport {
+    /// An anchor with no drop estimate (surveyed, or released but not in the map), at `x, y`.
+    pub fn surveyed(id: String, x: f64, y: f64) -> Self {
+        Self {
+            id,
+            x,
+            y,
+            x_est: None,
+            y_est: None,
+            x_corr: None,
+            y_corr: None,
+            deployed: false,
+            t: None,
+        }
+    }
+
+    /// A dropped anchor at `x, y` (true, or believed where no truth is known), with the
+    /// believed position at the drop, the corrected position if any, and the drop time.
+    pub fn dropped(
+        id: String,
+        (x, y): (f64, f64),
+        estimate: (f64, f64),
+        corrected: Option<(f64, f64)>,
+        t: Option<f64>,
+    ) -> Self {
+        Self {
+            id,
+            x,
+            y,
+            x_est: Some(estimate.0),
+            y_est: Some(estimate.1),
+            x_corr: corrected.map(|c| c.0),
+            y_corr: corrected.map(|c| c.1),
+            deployed: true,
+            t,
+        }
+    }
+}
+
 /// Mission figures.
 #[derive(Debug, Clone, Serialize)]
 pub struct Metrics {
@@ -371,29 +410,15 @@ pub fn simulate_with(
                 corrected += usize::from(corr);
                 anchor_err2 += (e.position - a.pos).norm_squared();
                 drop_err2 += (d.estimate - a.pos).norm_squared();
-                anchors.push(AnchorReport {
-                    id: fmt_id(a.id),
-                    x: a.pos.x,
-                    y: a.pos.y,
-                    x_est: Some(d.estimate.x),
-                    y_est: Some(d.estimate.y),
-                    x_corr: corr.then_some(e.position.x),
-                    y_corr: corr.then_some(e.position.y),
-                    deployed: true,
-                    t: Some(d.t),
-                });
+                anchors.push(AnchorReport::dropped(
+                    fmt_id(a.id),
+                    (a.pos.x, a.pos.y),
+                    (d.estimate.x, d.estimate.y),
+                    corr.then_some((e.position.x, e.position.y)),
+                    Some(d.t),
+                ));
             }
-            None => anchors.push(AnchorReport {
-                id: fmt_id(a.id),
-                x: a.pos.x,
-                y: a.pos.y,
-                x_est: None,
-                y_est: None,
-                x_corr: None,
-                y_corr: None,
-                deployed: false,
-                t: None,
-            }),
+            None => anchors.push(AnchorReport::surveyed(fmt_id(a.id), a.pos.x, a.pos.y)),
         }
     }
     let deployed = drops.len();

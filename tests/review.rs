@@ -1,8 +1,6 @@
 //! `ganpd review` of SITL flight records: a whole flight, the same record cut short in the
 //! middle of a line (a SIGKILL mid-write), and a flight with a fault.
 
-use ganpd::config::Autopilot;
-use ganpd::dwm::Interface;
 use ganpd::scenario::Scenario;
 use ganpd::sitl::faults;
 use ganpd::sitl::run::{SitlOptions, SitlReport, run_sitl};
@@ -14,18 +12,11 @@ fn fly(tag: &str, fault: Option<&str>) -> (SitlReport, PathBuf) {
     let log_dir = std::env::temp_dir().join(format!("ganpd-review-{}-{tag}", std::process::id()));
     let _ = std::fs::remove_dir_all(&log_dir);
     let r = run_sitl(&SitlOptions {
-        scenario: Scenario::load(&path).unwrap(),
-        scenario_path: Some(path),
-        autopilot: Autopilot::Px4,
-        speedup: 10.0,
         seed: 2,
-        log_dir: log_dir.clone(),
         faults: fault
             .map(|f| faults::load(&root.join("sitl/faults").join(f)).unwrap())
             .unwrap_or_default(),
-        status_line: false,
-        interface: Interface::Shell,
-        external_port: None,
+        ..SitlOptions::new(Scenario::load(&path).unwrap(), Some(path), log_dir.clone())
     })
     .unwrap();
     (r, log_dir)
@@ -96,6 +87,14 @@ fn reviews_a_whole_flight_a_cut_one_and_one_with_a_fault() {
             .iter()
             .any(|r| r["stats"]["evaluations"].as_u64().unwrap_or(0) > 0)
     );
+    // Every planning call of the flight replays from its record to the flown outcome and
+    // sites, bit for bit (`ganpd replan`).
+    let calls = ganpd::replan::read(&log).unwrap();
+    assert_eq!(calls.len(), requests);
+    for c in &calls {
+        let again = ganpd::replan::replay(c, None);
+        assert_eq!(again.same, Some(true), "plan {}: {:?}", c.id, again.outcome);
+    }
     let last_map = recs.iter().rfind(|r| r["kind"] == "anchors").unwrap();
     assert_eq!(
         last_map["anchors"].as_array().unwrap().len(),

@@ -34,16 +34,12 @@ fn the_report_renders_in_headless_chromium() {
     let root = PathBuf::from(env!("CARGO_MANIFEST_DIR"));
     let scen = root.join("sitl/scenarios/corridor-60m.toml");
     let r = ganpd::sitl::run::run_sitl(&ganpd::sitl::run::SitlOptions {
-        scenario: ganpd::scenario::Scenario::load(&scen).unwrap(),
-        scenario_path: Some(scen),
-        autopilot: ganpd::config::Autopilot::Px4,
-        speedup: 10.0,
         seed: 4,
-        log_dir: dir.join("logs"),
-        faults: Vec::new(),
-        status_line: false,
-        interface: ganpd::dwm::Interface::Shell,
-        external_port: None,
+        ..ganpd::sitl::run::SitlOptions::new(
+            ganpd::scenario::Scenario::load(&scen).unwrap(),
+            Some(scen),
+            dir.join("logs"),
+        )
     })
     .unwrap();
     let rev = ganpd::review::review(Path::new(&r.daemon.flight_log)).unwrap();

@@ -43,16 +43,11 @@ fn fly_with(
     let log_dir = std::env::temp_dir().join(format!("ganpd-sitl-{}-{tag}", std::process::id()));
     let _ = std::fs::remove_dir_all(&log_dir);
     let r = run_sitl(&SitlOptions {
-        scenario: s,
-        scenario_path: Some(scenario.to_path_buf()),
         autopilot,
         speedup: SPEEDUP,
-        seed: 1,
-        log_dir: log_dir.clone(),
         faults,
-        status_line: false,
         interface,
-        external_port: None,
+        ..SitlOptions::new(s, Some(scenario.to_path_buf()), log_dir.clone())
     })
     .unwrap();
     eprintln!(

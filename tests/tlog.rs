@@ -4,8 +4,6 @@
 //! skips the timestamps as QGroundControl and MAVProxy do). A copy cut in the middle of a
 //! record (a SIGKILL mid-write) still yields every complete record.
 
-use ganpd::config::Autopilot;
-use ganpd::dwm::Interface;
 use ganpd::scenario::Scenario;
 use ganpd::sitl::run::{SitlOptions, run_sitl};
 use mavlink::dialects::common::MavMessage;
@@ -47,16 +45,9 @@ fn a_sitl_flight_leaves_a_tlog_that_independent_readers_parse() {
     let log_dir = std::env::temp_dir().join(format!("ganpd-tlog-{}", std::process::id()));
     let _ = std::fs::remove_dir_all(&log_dir);
     let r = run_sitl(&SitlOptions {
-        scenario: s,
-        scenario_path: Some(path.clone()),
-        autopilot: Autopilot::Px4,
         speedup: SPEEDUP,
         seed: 3,
-        log_dir: log_dir.clone(),
-        faults: Vec::new(),
-        status_line: false,
-        interface: Interface::Shell,
-        external_port: None,
+        ..SitlOptions::new(s, Some(path.clone()), log_dir.clone())
     })
     .unwrap();
     assert!(r.sim.metrics.completed, "{:?}", r.sim.reason);

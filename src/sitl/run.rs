@@ -55,6 +55,25 @@ pub struct SitlOptions {
     pub external_port: Option<u16>,
 }
 
+impl SitlOptions {
+    /// A PX4 flight of `scenario` at 10x in shell mode, seed 1, no faults, no status line:
+    /// what `ganpd sitl --scenario FILE` flies.
+    pub fn new(scenario: Scenario, scenario_path: Option<PathBuf>, log_dir: PathBuf) -> Self {
+        Self {
+            scenario,
+            scenario_path,
+            autopilot: Flavour::Px4,
+            speedup: 10.0,
+            seed: 1,
+            log_dir,
+            faults: Vec::new(),
+            status_line: false,
+            interface: crate::dwm::Interface::Shell,
+            external_port: None,
+        }
+    }
+}
+
 /// The daemon's own figures, beside the truth.
 #[derive(Debug, Clone, Serialize)]
 pub struct DaemonFigures {
@@ -613,28 +632,20 @@ async fn fly(o: &SitlOptions, scen_path: &Path) -> Result<SitlReport, String> {
             corrected += usize::from(corr);
             drop_e2 += (r.estimate[0] - a[0]).powi(2) + (r.estimate[1] - a[1]).powi(2);
             map_e2 += (r.position[0] - a[0]).powi(2) + (r.position[1] - a[1]).powi(2);
-            anchors.push(AnchorReport {
-                id: fmt_id(*id),
-                x: a[0],
-                y: a[1],
-                x_est: Some(r.estimate[0]),
-                y_est: Some(r.estimate[1]),
-                x_corr: corr.then_some(r.position[0]),
-                y_corr: corr.then_some(r.position[1]),
-                deployed: true,
-                t: Some(r.t),
-            });
+            anchors.push(AnchorReport::dropped(
+                fmt_id(*id),
+                (a[0], a[1]),
+                (r.estimate[0], r.estimate[1]),
+                corr.then_some((r.position[0], r.position[1])),
+                Some(r.t),
+            ));
         } else {
+            // Released by the vehicle but not in the daemon's map (a lost drop), or surveyed.
+            let released = v.released().iter().find(|r| r.id == *id);
             anchors.push(AnchorReport {
-                id: fmt_id(*id),
-                x: a[0],
-                y: a[1],
-                x_est: None,
-                y_est: None,
-                x_corr: None,
-                y_corr: None,
-                deployed: v.released().iter().any(|r| r.id == *id),
-                t: v.released().iter().find(|r| r.id == *id).map(|r| r.t),
+                deployed: released.is_some(),
+                t: released.map(|r| r.t),
+                ..AnchorReport::surveyed(fmt_id(*id), a[0], a[1])
             });
         }
     }
