@@ -152,7 +152,13 @@ pub fn fuse(
         });
     }
     let mut rejected = Vec::new();
-    let (mut fix, mut used, mut chi2) = solve(anchors, &usable, prior, settings.refine)?;
+    let (mut fix, mut used, mut chi2) = solve(
+        anchors,
+        &usable,
+        prior,
+        settings.refine,
+        settings.residual_gate,
+    )?;
     // Residual test: leave each used range out in turn, keep the subset that fits best, and
     // repeat while the fit fails the gate. The range-domain refinement leaves one degree of
     // freedom even with 3 ranges, so a tag that hears only 4 anchors (a DWM1001) can still
@@ -164,7 +170,13 @@ pub fn fuse(
         for &k in &used {
             let mut rest = usable.clone();
             rest.remove(k);
-            if let Ok((f, u, c)) = solve(anchors, &rest, prior, settings.refine) {
+            if let Ok((f, u, c)) = solve(
+                anchors,
+                &rest,
+                prior,
+                settings.refine,
+                settings.residual_gate,
+            ) {
                 if best.as_ref().is_none_or(|b| c < b.3) {
                     best = Some((k, f, u, c));
                 }
@@ -205,6 +217,7 @@ fn solve(
     usable: &[Usable],
     prior: Option<Vec2>,
     refine_fix: bool,
+    gate: f64,
 ) -> Result<(Fix, Vec<usize>, f64), FusionError> {
     let obs_of = |ks: &[usize]| -> Vec<RangeObs> {
         ks.iter()
@@ -231,14 +244,30 @@ fn solve(
         all
     };
     let obs = obs_of(&chosen);
+    let chi2_at = |s: Vec2| -> f64 {
+        chosen
+            .iter()
+            .map(|&k| residual(anchors, &usable[k], s).powi(2))
+            .sum()
+    };
     let mut fix = wls(&obs)?;
     if refine_fix {
         fix = refine(&obs, fix.position, RefineOptions::default())?.fix;
+        // Ranges to nearly collinear anchors fit the position's mirror image across their
+        // line about as well as the position (3 ranges always have two solutions), and the
+        // WLS start can fall on either side; with believed anchor positions a few decimetres
+        // off, the mirror can even fit better. A tracker stays on its branch: the solution
+        // reached from the last position is kept while it passes the gate, and the WLS
+        // start decides only when it does not (the first fix, or after the prior went stale).
+        if let Some(p) = prior {
+            if let Ok(r) = refine(&obs, p, RefineOptions::default()) {
+                if chi2_at(r.fix.position) <= gate {
+                    fix = r.fix;
+                }
+            }
+        }
     }
-    let chi2 = chosen
-        .iter()
-        .map(|&k| residual(anchors, &usable[k], fix.position).powi(2))
-        .sum();
+    let chi2 = chi2_at(fix.position);
     Ok((fix, chosen, chi2))
 }
 
@@ -302,6 +331,45 @@ mod tests {
         let f = fuse(&m, &r, 1.5, Some(s), None, &st).unwrap();
         assert_eq!(f.rejected, vec![victim]);
         assert!((f.fix.position - s).norm() < 1e-6);
+    }
+
+    /// A SITL lawnmower flight (2026-12-12, t = 239.96 s): three of the tag's four anchors
+    /// on one line (y ~ 18), the fourth 18 m off. The 4-range fit failed the gate (one of the
+    /// three was 0.41 m from where the map had it); leaving the far one out left three nearly
+    /// collinear ranges, which fit the mirror image of the position across their line, 10 m
+    /// away, as well as the position itself. The fix flipped to the mirror every few epochs
+    /// and the drone never reached its waypoint. These are that epoch's believed anchors,
+    /// raw ranges and prior (the fix 0.15 s before).
+    #[test]
+    fn leaving_a_range_out_does_not_jump_to_the_mirror_image() {
+        let mut m = AnchorMap::surveyed([]);
+        // Believed positions and drop covariances (m^2) from the flight's state file.
+        for (id, p, c) in [
+            (0xD00D, v2(3.2458, 18.4262), [0.00238, -0.00011, 0.00046]),
+            (0xD00C, v2(-4.8307, 18.2398), [0.00745, 0.00439, 0.00311]),
+            (0xD00B, v2(14.0395, 17.8392), [0.00353, 0.0, 0.00101]),
+            (0xD002, v2(9.5141, 5.9502), [0.00055, -0.00043, 0.00119]),
+        ] {
+            let cov = nalgebra::Matrix2::new(c[0], c[1], c[1], c[2]);
+            m.add_dropped(id, 0.0, p, cov, 0.0);
+        }
+        let st = FusionSettings::default();
+        let r: Vec<RangeSample> = [
+            (0xD00D, 5.83),
+            (0xD00C, 10.94),
+            (0xD00B, 11.35),
+            (0xD002, 18.96),
+        ]
+        .into_iter()
+        .map(|(id, range_m)| RangeSample { id, range_m })
+        .collect();
+        let prior = v2(4.2275, 23.9668);
+        let f = fuse(&m, &r, 1.5, Some(prior), None, &st).unwrap();
+        assert!(
+            (f.fix.position - prior).norm() < 1.0,
+            "{:?} from the prior {prior:?}",
+            f.fix.position
+        );
     }
 
     #[test]

@@ -84,8 +84,13 @@ pub struct DaemonFigures {
     pub setpoint_max_gap_at_s: f64,
     /// Setpoint rate at the vehicle, Hz (simulated time).
     pub setpoint_rate_hz: f64,
-    /// RMS of the vision position error at the vehicle, metres.
+    /// RMS of the vision position error at the vehicle, metres: against the true position,
+    /// so it includes the drift of the whole anchor map along a chain of drops.
     pub vision_error_rms_m: f64,
+    /// RMS of the vision position error against the daemon's own map, metres: the estimate
+    /// minus where noise-free ranges to the 4 nearest anchors on the ground put the vehicle
+    /// in the map the daemon believes. The fusion's own error, without the map's drift.
+    pub vision_error_own_map_rms_m: f64,
     /// Vision messages received.
     pub vision_messages: usize,
     /// Largest true PDoP of the 4 anchors the firmware ranged to (nearest 4), against the
@@ -704,8 +709,20 @@ async fn fly(o: &SitlOptions, scen_path: &Path) -> Result<SitlReport, String> {
     } else {
         0.0
     };
-    let verr: Vec<f64> = v.vision_errors.iter().map(|(_, e)| *e).collect();
+    let verr: Vec<f64> = v
+        .vision_samples
+        .iter()
+        .map(|(_, est, truth)| (est - truth).norm())
+        .collect();
     let vrms = rms(verr.iter().map(|e| e * e).sum(), verr.len());
+    let map_err = vision_error_in_own_map(
+        &v.vision_samples,
+        &w.truth,
+        v.released(),
+        &dropped,
+        s.range_max_m,
+    );
+    let map_rms = rms(map_err.iter().map(|e| e * e).sum(), map_err.len());
     write_truth(
         &flight_log.with_extension("truth.jsonl"),
         &trajectory,
@@ -749,6 +766,7 @@ async fn fly(o: &SitlOptions, scen_path: &Path) -> Result<SitlReport, String> {
             setpoint_max_gap_at_s: max_gap_at,
             setpoint_rate_hz: sp_rate,
             vision_error_rms_m: vrms,
+            vision_error_own_map_rms_m: map_rms,
             vision_messages: verr.len(),
             max_pdop_nearest4: cap(max_near),
             starts,
@@ -792,6 +810,61 @@ fn write_truth(
     w.flush().map_err(err)
 }
 
+/// For each vision sample, the estimate's distance from where noise-free horizontal ranges to
+/// the (up to) 4 nearest anchors on the ground within `range_max` put the vehicle in the
+/// believed map (surveyed anchors where surveyed, dropped ones where the daemon's state has
+/// them). Samples with fewer than 3 such anchors are left out.
+fn vision_error_in_own_map(
+    samples: &[(f64, Vec2, Vec2)],
+    truth: &[(u16, [f64; 3])],
+    released: &[super::vehicle::Released],
+    dropped: &[crate::daemon::state::DroppedRecord],
+    range_max: f64,
+) -> Vec<f64> {
+    use crate::multilateration::{RangeObs, RefineOptions, refine};
+    let anchors: Vec<(Option<f64>, Vec2, Vec2)> = truth
+        .iter()
+        .map(|(id, a)| {
+            let at = Vec2::new(a[0], a[1]);
+            let t = released.iter().find(|r| r.id == *id).map(|r| r.t);
+            let believed = dropped
+                .iter()
+                .find(|d| parse_id(&d.id) == Some(*id))
+                .map_or(at, |d| Vec2::new(d.position[0], d.position[1]));
+            (t, at, believed)
+        })
+        .collect();
+    let mut out = Vec::with_capacity(samples.len());
+    let mut near: Vec<(f64, Vec2)> = Vec::new();
+    for (t, est, pos) in samples {
+        near.clear();
+        near.extend(
+            anchors
+                .iter()
+                .filter(|(tr, ..)| tr.is_none_or(|tr| tr <= *t))
+                .map(|(_, at, b)| ((at - pos).norm(), *b))
+                .filter(|(d, _)| *d <= range_max),
+        );
+        near.sort_by(|a, b| a.0.total_cmp(&b.0));
+        near.truncate(4);
+        if near.len() < 3 {
+            continue;
+        }
+        let obs: Vec<RangeObs> = near
+            .iter()
+            .map(|(d, b)| RangeObs {
+                anchor: *b,
+                range_m: *d,
+                sigma_m: 1.0,
+            })
+            .collect();
+        if let Ok(r) = refine(&obs, *est, RefineOptions::default()) {
+            out.push((est - r.fix.position).norm());
+        }
+    }
+    out
+}
+
 fn stop_is_open(s: &tokio::sync::oneshot::Sender<()>) -> bool {
     !s.is_closed()
 }
@@ -818,7 +891,7 @@ pub fn summary(r: &SitlReport) -> String {
     let m = &r.sim.metrics;
     let d = &r.daemon;
     format!(
-        "sitl {} ({}): {}\n  anchors dropped {}   distance {:.1} m   mission time {:.1} s (wall {:.1} s, machine paused {:.2} s)\n  max PDoP (true, best 4) {:.3} (limit {:.2})   rows above the limit {}   nearest-4 max {:.2}\n  planning: {} calls, worst {:.1} ms\n  vision error RMS {:.3} m over {} messages; drop error RMS {:.3} m, map error {:.3} m ({} corrected)\n  setpoints {:.1} Hz, longest gap {:.3} s; daemon starts {}; every dropped anchor in the state file: {}\n  flight log {}\n",
+        "sitl {} ({}): {}\n  anchors dropped {}   distance {:.1} m   mission time {:.1} s (wall {:.1} s, machine paused {:.2} s)\n  max PDoP (true, best 4) {:.3} (limit {:.2})   rows above the limit {}   nearest-4 max {:.2}\n  planning: {} calls, worst {:.1} ms\n  vision error RMS {:.3} m (in the daemon's own map {:.3} m) over {} messages; drop error RMS {:.3} m, map error {:.3} m ({} corrected)\n  setpoints {:.1} Hz, longest gap {:.3} s; daemon starts {}; every dropped anchor in the state file: {}\n  flight log {}\n",
         r.sim.scenario,
         r.sim.planner,
         if m.completed {
@@ -838,6 +911,7 @@ pub fn summary(r: &SitlReport) -> String {
         m.planning_calls,
         m.planning_ms_max,
         d.vision_error_rms_m,
+        d.vision_error_own_map_rms_m,
         d.vision_messages,
         m.drop_error_rms_m,
         m.anchor_error_rms_m,

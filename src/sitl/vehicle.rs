@@ -77,8 +77,8 @@ pub struct SimVehicle {
     landed_since: Option<f64>,
     flown_time: f64,
     released: Vec<Released>,
-    /// Vision estimates received: (t, horizontal error to the truth).
-    pub vision_errors: Vec<(f64, f64)>,
+    /// Vision estimates received: (t, the estimate, the true position), map frame.
+    pub vision_samples: Vec<(f64, Vec2, Vec2)>,
     /// The EKF's error: the last external position minus the truth at its arrival. The
     /// autopilot flies its estimate, so the truth ends where estimate and setpoint meet.
     nav_error: Vec2,
@@ -131,7 +131,7 @@ impl SimVehicle {
             landed_since: Some(0.0),
             flown_time: 0.0,
             released: Vec::new(),
-            vision_errors: Vec::new(),
+            vision_samples: Vec::new(),
             nav_error: Vec2::zeros(),
             setpoint_times: Vec::new(),
             companion_state: None,
@@ -285,8 +285,9 @@ impl SimVehicle {
         if !(p.x.is_finite() && p.y.is_finite()) {
             return;
         }
-        let err = p - Vec2::new(self.pos[0], self.pos[1]);
-        self.vision_errors.push((now, err.norm()));
+        let truth = Vec2::new(self.pos[0], self.pos[1]);
+        let err = p - truth;
+        self.vision_samples.push((now, p, truth));
         // An EKF smooths: follow the measured error with a short time constant.
         self.nav_error += (err - self.nav_error) * 0.3;
     }
