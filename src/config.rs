@@ -113,6 +113,9 @@ pub struct MissionSection {
     pub altitude_m: f64,
     /// A target counts as reached within this distance, metres.
     pub acceptance_radius_m: f64,
+    /// Consecutive fixes within the acceptance radius of a drop site, within 0.1 m of their
+    /// mean, before the anchor is released at that mean (1: at the first fix in the radius).
+    pub drop_settle_fixes: usize,
     /// Climb rate of the PX4 take-off ramp, m/s.
     pub climb_rate_m_s: f64,
     /// Seed of the planner (each call adds its number).
@@ -389,6 +392,12 @@ pub fn validate(c: &DaemonConfig) -> Result<(), ConfigError> {
         100.0,
     )?;
     range("mission.altitude_m", c.mission.altitude_m, 0.2, 50.0)?;
+    range(
+        "mission.drop_settle_fixes",
+        c.mission.drop_settle_fixes as f64,
+        1.0,
+        100.0,
+    )?;
     range(
         "mission.acceptance_radius_m",
         c.mission.acceptance_radius_m,

@@ -66,7 +66,18 @@ pub struct MissionConfig {
     pub seed: u64,
     /// Drop retries before an anchor is declared lost.
     pub drop_retries: u32,
+    /// Consecutive fixes within the acceptance radius of a drop site, all within
+    /// [`DROP_SETTLE_SPREAD_M`] of their mean, before the anchor is released at that mean
+    /// (the vehicle hovers rather than passes). 1: at the first fix in the radius, as the
+    /// paper's experiments do.
+    pub drop_settle_fixes: usize,
 }
+
+/// Largest distance of a settling fix from the settling fixes' mean, metres. It must admit
+/// the fixes' noise (a few centimetres), so over five fixes at 10 Hz it admits up to 0.5 m/s;
+/// a vehicle told to hold the site is slower by then (about 0.1 m/s at the release in SITL,
+/// against 0.3 to 1.1 m/s when dropping at the first fix in the radius).
+pub const DROP_SETTLE_SPREAD_M: f64 = 0.1;
 
 /// The states of Fig. "Overall logic", plus the end states.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, serde::Deserialize)]
@@ -194,6 +205,22 @@ struct PendingDrop {
     tries: u32,
 }
 
+/// The release position and covariance once the last `n` fixes at a drop site have settled:
+/// `n` of them, all within [`DROP_SETTLE_SPREAD_M`] of their mean. The covariance is the
+/// fixes' mean, not divided by `n`: their errors share the anchor map's and are far from
+/// independent.
+fn settled(fixes: &[(Vec2, Matrix2<f64>)], n: usize) -> Option<(Vec2, Matrix2<f64>)> {
+    if fixes.len() != n || n == 0 {
+        return None;
+    }
+    let k = n as f64;
+    let mean = fixes.iter().map(|s| s.0).sum::<Vec2>() / k;
+    fixes
+        .iter()
+        .all(|s| (s.0 - mean).norm() <= DROP_SETTLE_SPREAD_M)
+        .then(|| (mean, fixes.iter().map(|s| s.1).sum::<Matrix2<f64>>() / k))
+}
+
 /// The mission state machine.
 #[derive(Debug)]
 pub struct Mission {
@@ -206,6 +233,8 @@ pub struct Mission {
     legs: VecDeque<Leg>,
     leg: Option<ActiveLeg>,
     drop: Option<PendingDrop>,
+    /// Fixes within the acceptance radius of the current drop site (position, covariance).
+    settling: Vec<(Vec2, Matrix2<f64>)>,
     spares: VecDeque<u16>,
     pattern_start: usize,
     verified_until: Option<usize>,
@@ -233,6 +262,7 @@ impl Mission {
             legs: VecDeque::new(),
             leg: None,
             drop: None,
+            settling: Vec::new(),
             spares,
             pattern_start: 0,
             verified_until: None,
@@ -481,8 +511,22 @@ impl Mission {
             State::Deployment => {
                 let Some(leg) = self.leg.as_ref() else { return };
                 let site = leg.sites[leg.k];
-                if self.drop.is_none() && self.reached(site) {
-                    self.command_drop();
+                if self.drop.is_some() {
+                    return;
+                }
+                if !self.reached(site) {
+                    self.settling.clear();
+                    return;
+                }
+                let f = &self.fix.as_ref().expect("reached() needs a fix").fix;
+                self.settling.push((f.position, f.covariance));
+                let n = self.cfg.drop_settle_fixes.max(1);
+                if self.settling.len() > n {
+                    self.settling.remove(0);
+                }
+                if let Some((mean, cov)) = settled(&self.settling, n) {
+                    self.settling.clear();
+                    self.command_drop(mean, cov);
                 }
             }
             State::Placed => {
@@ -579,19 +623,17 @@ impl Mission {
         self.set_target(first);
     }
 
-    fn command_drop(&mut self) {
+    fn command_drop(&mut self, estimate: Vec2, covariance: Matrix2<f64>) {
         let Some(id) = self.spares.front().copied() else {
             self.fail("no anchor left to drop");
             return;
         };
-        let f = self.fix.as_ref().expect("reached() needs a fix");
         self.drop = Some(PendingDrop {
             id,
-            estimate: f.fix.position,
-            covariance: f.fix.covariance,
+            estimate,
+            covariance,
             tries: 1,
         });
-        let estimate = f.fix.position;
         self.outputs.push_back(Output::Drop { id, estimate });
     }
 
@@ -761,4 +803,36 @@ fn resample(w: &[Vec2], spacing: f64) -> Arc<[Vec2]> {
         .points()
         .to_vec()
         .into()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::geometry::v2;
+
+    #[test]
+    fn a_drop_waits_for_the_vehicle_to_settle_and_uses_the_mean() {
+        let c = Matrix2::identity() * 0.0025;
+        // Passing through at 0.5 m/s (0.05 m per 10 Hz fix): 0.1 m from the mean at the ends.
+        let passing: Vec<_> = (0..5)
+            .map(|k| (v2(0.05 * k as f64 - 0.1, 0.0), c))
+            .collect();
+        assert_eq!(settled(&passing, 5).map(|s| s.0), Some(v2(0.0, 0.0)));
+        let faster: Vec<_> = (0..5).map(|k| (v2(0.06 * k as f64, 0.0), c)).collect();
+        assert!(settled(&faster, 5).is_none());
+        // Hovering with fix noise: released at the mean, covariance the fixes' mean.
+        let hover = [
+            (v2(10.02, 5.0), c),
+            (v2(9.97, 5.03), c * 2.0),
+            (v2(10.01, 4.98), c),
+            (v2(10.0, 4.99), c),
+            (v2(10.0, 5.0), c),
+        ];
+        let (p, cov) = settled(&hover, 5).unwrap();
+        assert!((p - v2(10.0, 5.0)).norm() < 1e-12, "{p:?}");
+        assert!((cov[(0, 0)] - 0.0025 * 1.2).abs() < 1e-12);
+        // Too few fixes yet; and n = 1 is the paper's drop at the first fix.
+        assert!(settled(&hover[..4], 5).is_none());
+        assert_eq!(settled(&hover[..1], 1).map(|s| s.0), Some(v2(10.02, 5.0)));
+    }
 }

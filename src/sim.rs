@@ -243,6 +243,7 @@ pub fn mission_config(
         end_action,
         seed,
         drop_retries: 1,
+        drop_settle_fixes: 1,
     }
 }
 

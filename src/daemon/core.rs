@@ -281,6 +281,7 @@ pub fn mission_config(
         end,
     );
     m.acceptance_radius_m = cfg.mission.acceptance_radius_m;
+    m.drop_settle_fixes = cfg.mission.drop_settle_fixes;
     m.limits.selection = cfg.ranging.selection;
     m.offset.enabled = cfg.ranging.offset_correction;
     m.fusion = FusionSettings {
