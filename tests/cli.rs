@@ -19,6 +19,17 @@ fn ok(args: &[&std::ffi::OsStr]) -> String {
     String::from_utf8_lossy(&out.stdout).into_owned()
 }
 
+/// Run `ganpd` with `args`; it must fail: return its stderr.
+fn fails(args: &[&std::ffi::OsStr]) -> String {
+    let out = ganpd().args(args).output().unwrap();
+    assert!(
+        !out.status.success(),
+        "succeeded: {}",
+        String::from_utf8_lossy(&out.stdout)
+    );
+    String::from_utf8_lossy(&out.stderr).into_owned()
+}
+
 fn read_json(path: &std::path::Path) -> serde_json::Value {
     serde_json::from_str(&std::fs::read_to_string(path).unwrap()).unwrap()
 }
@@ -129,13 +140,7 @@ fn calibrate_fits_and_reports_errors_by_line() {
 
     let bad = tmp("bad.csv");
     std::fs::write(&bad, "1.0,1.06\n3.0,x\n").unwrap();
-    let out = ganpd()
-        .args(["calibrate", "--samples"])
-        .arg(&bad)
-        .output()
-        .unwrap();
-    assert!(!out.status.success());
-    let err = String::from_utf8_lossy(&out.stderr);
+    let err = fails(&[os("calibrate"), os("--samples"), bad.as_os_str()]);
     assert!(
         err.contains(&format!("{}:2: column 2", bad.display())),
         "{err}"
@@ -181,13 +186,7 @@ fn simulate_names_the_file_and_key_of_a_bad_scenario() {
         .unwrap()
         .replace("pdop_max = 1.5", "pdop_max = \"high\"");
     std::fs::write(&bad, text).unwrap();
-    let out = ganpd()
-        .args(["simulate", "--scenario"])
-        .arg(&bad)
-        .output()
-        .unwrap();
-    assert!(!out.status.success());
-    let err = String::from_utf8_lossy(&out.stderr);
+    let err = fails(&[os("simulate"), os("--scenario"), bad.as_os_str()]);
     assert!(
         err.contains(&bad.display().to_string()) && err.contains("pdop_max"),
         "{err}"
@@ -197,13 +196,7 @@ fn simulate_names_the_file_and_key_of_a_bad_scenario() {
     let cut = text.rfind("[[anchor]]").unwrap();
     let end = text[cut..].find("[path]").unwrap() + cut;
     std::fs::write(&three, format!("{}{}", &text[..cut], &text[end..])).unwrap();
-    let out = ganpd()
-        .args(["simulate", "--scenario"])
-        .arg(&three)
-        .output()
-        .unwrap();
-    assert!(!out.status.success());
-    let err = String::from_utf8_lossy(&out.stderr);
+    let err = fails(&[os("simulate"), os("--scenario"), three.as_os_str()]);
     assert!(
         err.contains("key `anchor`") && err.contains("found 3"),
         "{err}"
@@ -349,14 +342,7 @@ fn replan_replays_a_flight_record_and_names_what_it_cannot_use() {
         "{what_if}"
     );
 
-    let out = ganpd()
-        .args(["replan"])
-        .arg(&log)
-        .args(["--id", "5"])
-        .output()
-        .unwrap();
-    assert!(!out.status.success());
-    let err = String::from_utf8_lossy(&out.stderr);
+    let err = fails(&[os("replan"), log.as_os_str(), os("--id"), os("5")]);
     assert!(
         err.contains("no plan_request with id 5") && err.contains("ids 27..=28"),
         "{err}"
@@ -375,19 +361,11 @@ fn replan_replays_a_flight_record_and_names_what_it_cannot_use() {
         })
         .collect();
     std::fs::write(&old, lines.join("\n")).unwrap();
-    let out = ganpd().arg("replan").arg(&old).output().unwrap();
-    assert!(!out.status.success());
-    let err = String::from_utf8_lossy(&out.stderr);
+    let err = fails(&[os("replan"), old.as_os_str()]);
     assert!(
         err.contains(&format!("{}:2:", old.display())) && err.contains("`settings`"),
         "{err}"
     );
-    let out = ganpd()
-        .arg("replan")
-        .arg(&log)
-        .args(["--margin", "1.5"])
-        .output()
-        .unwrap();
-    assert!(!out.status.success());
-    assert!(String::from_utf8_lossy(&out.stderr).contains("--margin 1.5"));
+    let err = fails(&[os("replan"), log.as_os_str(), os("--margin"), os("1.5")]);
+    assert!(err.contains("--margin 1.5"), "{err}");
 }
