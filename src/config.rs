@@ -116,6 +116,9 @@ pub struct MissionSection {
     /// Consecutive fixes within the acceptance radius of a drop site, within 0.1 m of their
     /// mean, before the anchor is released at that mean (1: at the first fix in the radius).
     pub drop_settle_fixes: usize,
+    /// The planner counts an anchor within rho^m minus this (metres), so that hovering off a
+    /// drop site, fix noise and the map's distortion do not lose the 4th anchor at rho^m.
+    pub range_margin_m: f64,
     /// Climb rate of the PX4 take-off ramp, m/s.
     pub climb_rate_m_s: f64,
     /// Seed of the planner (each call adds its number).
@@ -397,6 +400,12 @@ pub fn validate(c: &DaemonConfig) -> Result<(), ConfigError> {
         c.mission.drop_settle_fixes as f64,
         1.0,
         100.0,
+    )?;
+    range(
+        "mission.range_margin_m",
+        c.mission.range_margin_m,
+        0.0,
+        10.0,
     )?;
     range(
         "mission.acceptance_radius_m",

@@ -164,6 +164,9 @@ enum Command {
         /// Replay with this margin instead of the recorded one (a what-if).
         #[arg(long)]
         margin: Option<f64>,
+        /// Replay with this planner range margin under rho^m, metres (a what-if).
+        #[arg(long = "range-margin")]
+        range_margin: Option<f64>,
     },
     /// The onboard service: DWM1001 serial in, MAVLink to the autopilot, GANP in between.
     Run {
@@ -293,7 +296,19 @@ fn dispatch(cli: Cli) -> Result<()> {
             );
             Ok(())
         }
-        Command::Replan { log, id, margin } => run_replan(&log, id, margin),
+        Command::Replan {
+            log,
+            id,
+            margin,
+            range_margin,
+        } => run_replan(
+            &log,
+            id,
+            &ganpd::replan::WhatIf {
+                margin,
+                range_margin_m: range_margin,
+            },
+        ),
         Command::Review { log, out } => {
             let r = ganpd::review::review(&log).map_err(anyhow::Error::msg)?;
             ganpd::review::write(&r, &out).map_err(anyhow::Error::msg)?;
@@ -572,11 +587,20 @@ fn run_tune(scenario: PathBuf, seeds: u64, json: Option<PathBuf>) -> Result<()> 
     Ok(())
 }
 
-fn run_replan(log: &std::path::Path, id: Option<u64>, margin: Option<f64>) -> Result<()> {
+fn run_replan(
+    log: &std::path::Path,
+    id: Option<u64>,
+    what_if: &ganpd::replan::WhatIf,
+) -> Result<()> {
     use ganpd::replan;
-    if let Some(m) = margin {
+    if let Some(m) = what_if.margin {
         if !(m > 0.0 && m <= 1.0) {
             anyhow::bail!("--margin {m}: must be in (0, 1]");
+        }
+    }
+    if let Some(r) = what_if.range_margin_m {
+        if !(0.0..=10.0).contains(&r) {
+            anyhow::bail!("--range-margin {r}: must be in [0, 10] metres");
         }
     }
     let recs = replan::read(log).map_err(anyhow::Error::msg)?;
@@ -593,10 +617,10 @@ fn run_replan(log: &std::path::Path, id: Option<u64>, margin: Option<f64>) -> Re
                     }
                 )
             })?;
-            print!("{}", replan::detail(&replan::replay(rec, margin)));
+            print!("{}", replan::detail(&replan::replay(rec, what_if)));
         }
         None => {
-            let all: Vec<_> = recs.iter().map(|r| replan::replay(r, margin)).collect();
+            let all: Vec<_> = recs.iter().map(|r| replan::replay(r, what_if)).collect();
             print!("{}", replan::summary_table(&all));
             let same = all.iter().filter(|r| r.same == Some(true)).count();
             let compared = all.iter().filter(|r| r.same.is_some()).count();

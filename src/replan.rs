@@ -1,4 +1,4 @@
-//! `ganpd replan LOG [--id N] [--margin X]`: repeat the planner's calls from a flight record.
+//! `ganpd replan LOG [--id N] [--margin X] [--range-margin M]`: repeat the planner's calls from a flight record.
 //!
 //! Every `plan_request` record carries the planner's inputs but the path (the `start` record
 //! before it has that): believed anchors, path index, budget, seed, limits, the planner and its
@@ -105,6 +105,8 @@ pub fn read(log: &Path) -> Result<Vec<Recorded>, String> {
                     limits: Limits {
                         pdop_max: num(&v, "pdop_max", &name, line)?,
                         range_max_m: num(&v, "range_max_m", &name, line)?,
+                        // Records before the range margin existed planned with none.
+                        range_margin_m: v["range_margin_m"].as_f64().unwrap_or(0.0),
                         margin: num(&v, "margin", &name, line)?,
                         detour_factor: num(&v, "detour_factor", &name, line)?,
                         selection,
@@ -141,14 +143,26 @@ pub fn sites(outcome: &PlanOutcome) -> Vec<Vec2> {
     }
 }
 
-/// Replay one recorded request, with the margin replaced when `margin` is given.
-pub fn replay(rec: &Recorded, margin: Option<f64>) -> Replayed {
+/// What to change in a recorded request before replaying it (nothing by default).
+#[derive(Debug, Clone, Copy, Default, PartialEq)]
+pub struct WhatIf {
+    /// The PDoP margin (fraction of p^m on path points).
+    pub margin: Option<f64>,
+    /// The planner's range margin under rho^m, metres.
+    pub range_margin_m: Option<f64>,
+}
+
+/// Replay one recorded request, with the limits `what_if` names replaced.
+pub fn replay(rec: &Recorded, what_if: &WhatIf) -> Replayed {
     let mut req = rec.request.clone();
-    if let Some(m) = margin {
+    if let Some(m) = what_if.margin {
         req.limits.margin = m;
         if let PlannerKind::Ganp(g) = &mut req.planner {
             g.margin = m;
         }
+    }
+    if let Some(r) = what_if.range_margin_m {
+        req.limits.range_margin_m = r;
     }
     let outcome = planner::plan(&req);
     let same = rec.result.as_ref().map(|r| {
@@ -221,12 +235,13 @@ pub fn detail(r: &Replayed) -> String {
     );
     let _ = writeln!(
         s,
-        "limits: p^m {:.3}, margin {:.3} (path limit {:.3}), p* {:.3}, rho^m {:.0} m, selection {:?}, verified until {}",
+        "limits: p^m {:.3}, margin {:.3} (path limit {:.3}), p* {:.3}, rho^m {:.0} m (planned within {:.1} m), selection {:?}, verified until {}",
         req.limits.pdop_max,
         req.limits.margin,
         req.limits.path_limit(),
         req.limits.detour_limit(),
         req.limits.range_max_m,
+        req.limits.planning_range_m(),
         req.limits.selection,
         req.verified_until
             .map_or("-".to_string(), |v| format!("q_{v}"))
@@ -264,10 +279,15 @@ pub fn detail(r: &Replayed) -> String {
         let now = selected_pdop(
             &req.anchors,
             p,
-            req.limits.range_max_m,
+            req.limits.planning_range_m(),
             req.limits.selection,
         );
-        let then = selected_pdop(&after, p, req.limits.range_max_m, req.limits.selection);
+        let then = selected_pdop(
+            &after,
+            p,
+            req.limits.planning_range_m(),
+            req.limits.selection,
+        );
         let flag = if now > req.limits.path_limit() {
             " *"
         } else {

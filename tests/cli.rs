@@ -368,4 +368,43 @@ fn replan_replays_a_flight_record_and_names_what_it_cannot_use() {
     );
     let err = fails(&[os("replan"), log.as_os_str(), os("--margin"), os("1.5")]);
     assert!(err.contains("--margin 1.5"), "{err}");
+
+    // The range margin as a what-if: the tunnel's sites at rho^m move inside it.
+    let tunnel = PathBuf::from(env!("CARGO_MANIFEST_DIR"))
+        .join("tests/data/tunnel-sites-at-range-limit.jsonl");
+    let flown = ok(&[os("replan"), tunnel.as_os_str(), os("--id"), os("23")]);
+    assert!(
+        flown.contains("rho^m 60 m (planned within 60.0 m)")
+            && flown.contains("site (269.85, 27.50)"),
+        "{flown}"
+    );
+    let moved = ok(&[
+        os("replan"),
+        tunnel.as_os_str(),
+        os("--range-margin"),
+        os("1"),
+    ]);
+    assert!(
+        moved.contains("0 of 2 replayed requests give the recorded outcome and sites"),
+        "{moved}"
+    );
+    let one = ok(&[
+        os("replan"),
+        tunnel.as_os_str(),
+        os("--id"),
+        os("23"),
+        os("--range-margin"),
+        os("1"),
+    ]);
+    assert!(
+        one.contains("(planned within 59.0 m)") && !one.contains("site (269.85, 27.50)"),
+        "{one}"
+    );
+    let err = fails(&[
+        os("replan"),
+        tunnel.as_os_str(),
+        os("--range-margin"),
+        os("12"),
+    ]);
+    assert!(err.contains("--range-margin 12"), "{err}");
 }

@@ -383,7 +383,7 @@ fn the_flown_replan_after_a_drop_does_not_judge_where_the_drone_is() {
         Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/data/spiral-replan-after-drop.jsonl");
     let recs = ganpd::replan::read(&log).unwrap();
     assert_eq!(recs.iter().map(|r| r.id).collect::<Vec<_>>(), [27, 28]);
-    let before = ganpd::replan::replay(&recs[0], None);
+    let before = ganpd::replan::replay(&recs[0], &Default::default());
     assert_eq!(before.same, Some(true), "{:?}", before.outcome);
     let req = &recs[1].request;
     let here = selected_pdop(
@@ -393,7 +393,7 @@ fn the_flown_replan_after_a_drop_does_not_judge_where_the_drone_is() {
         req.limits.selection,
     );
     assert!(here > req.limits.pdop_max, "q_781 at {here}");
-    let after = ganpd::replan::replay(&recs[1], None);
+    let after = ganpd::replan::replay(&recs[1], &Default::default());
     assert_eq!(after.same, Some(false));
     let PlanOutcome::Plan(p) = &after.outcome else {
         panic!("{:?}", after.outcome)
@@ -455,4 +455,74 @@ fn the_margin_is_relaxed_to_p_m_only_when_it_cannot_be_met() {
         ganpd::planner::plan(&req),
         PlanOutcome::Infeasible { .. }
     ));
+}
+
+/// The worst PDoP (at rho^m itself, the anchors before the drop) on a ring of `radius` around
+/// every site of a plan: where a hover off the site, within the acceptance radius and the
+/// fix noise, can put the drone before the release.
+fn worst_pdop_around_sites(req: &PlanRequest, outcome: &PlanOutcome, radius: f64) -> f64 {
+    let PlanOutcome::Plan(p) = outcome else {
+        panic!("{outcome:?}")
+    };
+    let mut anchors = req.anchors.clone();
+    let mut worst: f64 = 0.0;
+    for site in p.manoeuvre.sites() {
+        for k in 0..32 {
+            let a = k as f64 * std::f64::consts::TAU / 32.0;
+            let q = site + Vec2::new(a.cos(), a.sin()) * radius;
+            worst = worst.max(selected_pdop(
+                &anchors,
+                q,
+                req.limits.range_max_m,
+                req.limits.selection,
+            ));
+        }
+        anchors.push(site);
+    }
+    worst
+}
+
+/// Requests flown in SITL (the tunnel run of CI that failed on 2026-12-12): GANP pushed each
+/// site as deep as the map allowed, so the 4th anchor sat 2 cm inside rho^m (request 23), and
+/// the drone hovering 0.5 m off the site ranged to 3 anchors, then held, then landed. With the
+/// daemon's range margin every site keeps 4 anchors anywhere within 0.5 m of it.
+#[test]
+fn a_range_margin_keeps_four_anchors_around_the_flown_drop_sites() {
+    let log =
+        Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/data/tunnel-sites-at-range-limit.jsonl");
+    let recs = ganpd::replan::read(&log).unwrap();
+    assert_eq!(recs.iter().map(|r| r.id).collect::<Vec<_>>(), [20, 23]);
+    let mut flown_worst: f64 = 0.0;
+    for rec in &recs {
+        let req = &rec.request;
+        assert_eq!(req.limits.range_margin_m, 0.0, "recorded before the margin");
+        let flown = ganpd::replan::replay(rec, &Default::default());
+        assert_eq!(flown.same, Some(true), "{:?}", flown.outcome);
+        flown_worst = flown_worst.max(worst_pdop_around_sites(req, &flown.outcome, 0.5));
+        let what_if = ganpd::replan::WhatIf {
+            range_margin_m: Some(1.0),
+            ..Default::default()
+        };
+        let margined = ganpd::replan::replay(rec, &what_if);
+        let PlanOutcome::Plan(p) = &margined.outcome else {
+            panic!("{:?}", margined.outcome)
+        };
+        assert_eq!(
+            p.manoeuvre.anchor_count(),
+            ganpd::replan::sites(&flown.outcome).len(),
+            "request {}: the margin costs no anchor here",
+            rec.id
+        );
+        let around = worst_pdop_around_sites(req, &margined.outcome, 0.5);
+        assert!(
+            around <= req.limits.detour_limit(),
+            "request {}: PDoP {around} within 0.5 m of a site",
+            rec.id
+        );
+        let (path_max, detour_max, _) = recheck(req, &margined.outcome).unwrap();
+        assert!(path_max <= req.limits.pdop_max, "{path_max}");
+        assert!(detour_max <= req.limits.detour_limit(), "{detour_max}");
+    }
+    // What was flown lost the 4th anchor within 0.5 m of a site (no PDoP: 99).
+    assert!(flown_worst > 50.0, "{flown_worst}");
 }

@@ -92,7 +92,7 @@ fn reviews_a_whole_flight_a_cut_one_and_one_with_a_fault() {
     let calls = ganpd::replan::read(&log).unwrap();
     assert_eq!(calls.len(), requests);
     for c in &calls {
-        let again = ganpd::replan::replay(c, None);
+        let again = ganpd::replan::replay(c, &Default::default());
         assert_eq!(again.same, Some(true), "plan {}: {:?}", c.id, again.outcome);
     }
     let last_map = recs.iter().rfind(|r| r["kind"] == "anchors").unwrap();

@@ -112,6 +112,8 @@ pub enum Record {
         margin: f64,
         detour_factor: f64,
         range_max_m: f64,
+        /// The planner counted anchors within range_max_m - range_margin_m.
+        range_margin_m: f64,
         /// The tag's anchor selection the planner models.
         selection: crate::pdop::Selection,
         /// Last path index an earlier plan verified (held to p^m rather than the margin).
@@ -283,6 +285,7 @@ pub fn mission_config(
     m.acceptance_radius_m = cfg.mission.acceptance_radius_m;
     m.drop_settle_fixes = cfg.mission.drop_settle_fixes;
     m.limits.selection = cfg.ranging.selection;
+    m.limits.range_margin_m = cfg.mission.range_margin_m;
     m.offset.enabled = cfg.ranging.offset_correction;
     m.fusion = FusionSettings {
         calibration: cfg.ranging.calibration,
@@ -974,6 +977,7 @@ impl Core {
                         margin: req.limits.margin,
                         detour_factor: req.limits.detour_factor,
                         range_max_m: req.limits.range_max_m,
+                        range_margin_m: req.limits.range_margin_m,
                         selection: req.limits.selection,
                         verified_until: req.verified_until,
                         pattern_start: req.pattern_start,

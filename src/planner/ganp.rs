@@ -58,7 +58,7 @@ pub fn horizon_violated(req: &PlanRequest, r: usize) -> bool {
         selected_pdop(
             &req.anchors,
             req.path[j],
-            req.limits.range_max_m,
+            req.limits.planning_range_m(),
             req.limits.selection,
         ) > limit
     })
@@ -211,7 +211,7 @@ impl Problem<'_> {
             tl.load(&req.anchors, &sites);
             (req.index..=self.end)
                 .zip(&self.weights)
-                .map(|(j, w)| tl.pdop_loaded(req.path[j], req.limits.range_max_m) * w)
+                .map(|(j, w)| tl.pdop_loaded(req.path[j], req.limits.planning_range_m()) * w)
                 .sum()
         } else {
             f64::INFINITY
@@ -240,7 +240,7 @@ impl Problem<'_> {
                 if selected_pdop(
                     &self.req.anchors,
                     p,
-                    self.req.limits.range_max_m,
+                    self.req.limits.planning_range_m(),
                     self.req.limits.selection,
                 ) <= limit
                 {
@@ -262,7 +262,7 @@ impl Problem<'_> {
             &self.req.path,
             self.req.index,
             self.end,
-            self.req.limits.range_max_m,
+            self.req.limits.planning_range_m(),
         );
         // The search samples detours coarsely; the best few feasible candidates are then
         // verified at the fine spacing, in fitness order.

@@ -237,7 +237,7 @@ impl Timeline {
                 }
                 match cached {
                     Some(p) => record(p, path_limit(k), &mut acc),
-                    None => self.sample(*q, path_limit(k), limits.range_max_m, &mut acc),
+                    None => self.sample(*q, path_limit(k), limits.planning_range_m(), &mut acc),
                 }
             }
             at = at.max(leg.junction + 1);
@@ -248,7 +248,7 @@ impl Timeline {
                     prev,
                     *s,
                     detour_limit,
-                    limits.range_max_m,
+                    limits.planning_range_m(),
                     spacing,
                     j == 0,
                     &mut acc,
@@ -261,14 +261,14 @@ impl Timeline {
                 prev,
                 q,
                 detour_limit,
-                limits.range_max_m,
+                limits.planning_range_m(),
                 spacing,
                 false,
                 &mut acc,
             );
         }
         for (k, q) in path.iter().enumerate().take(to + 1).skip(at.max(from + 1)) {
-            self.sample(*q, path_limit(k), limits.range_max_m, &mut acc);
+            self.sample(*q, path_limit(k), limits.planning_range_m(), &mut acc);
         }
         acc
     }
@@ -394,6 +394,7 @@ mod tests {
             selection: crate::pdop::Selection::Best,
             pdop_max: 1e9,
             range_max_m: 60.0,
+            range_margin_m: 0.0,
             margin: 1.0,
             detour_factor: 1.0,
         };

@@ -25,8 +25,13 @@ pub use manoeuvre::{Leg, Manoeuvre, ManoeuvreKind};
 pub struct Limits {
     /// p^m.
     pub pdop_max: f64,
-    /// rho^m, metres.
+    /// rho^m, metres: the tag's ranging limit, which the fusion and the PDoP failsafe use.
     pub range_max_m: f64,
+    /// How far inside rho^m the planner counts an anchor as in range (metres; 0 in the paper).
+    /// A drop site or path point whose 4th anchor sits at rho^m - 2 cm in the map is lost
+    /// by a hover 0.3 m off the site, or by the map's own distortion: the daemon plans with
+    /// a margin (`mission.range_margin_m`).
+    pub range_margin_m: f64,
     /// Fraction of p^m the path points must stay under (offset margin, 0.95 in the paper).
     pub margin: f64,
     /// p* / p^m on the deployment detours.
@@ -41,10 +46,16 @@ impl Limits {
         Self {
             pdop_max,
             range_max_m,
+            range_margin_m: 0.0,
             margin: g.margin,
             detour_factor: g.detour_factor,
             selection: crate::pdop::Selection::Best,
         }
+    }
+
+    /// The range within which the planner counts an anchor: rho^m - range_margin_m.
+    pub fn planning_range_m(&self) -> f64 {
+        self.range_max_m - self.range_margin_m
     }
 
     /// The limit on path points: margin * p^m.

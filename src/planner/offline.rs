@@ -107,7 +107,8 @@ fn uncovered(
     (0..path.len())
         .filter(|&j| {
             present(base, chosen, j, &mut buf);
-            selected_pdop(&buf, path[j], limits.range_max_m, limits.selection) > limits.path_limit()
+            selected_pdop(&buf, path[j], limits.planning_range_m(), limits.selection)
+                > limits.path_limit()
         })
         .collect()
 }
@@ -139,10 +140,10 @@ pub fn solve(
             trial.insert(pos, (jc, *c));
             let gain = open
                 .iter()
-                .filter(|&&j| j >= jc && (path[j] - c).norm() <= limits.range_max_m)
+                .filter(|&&j| j >= jc && (path[j] - c).norm() <= limits.planning_range_m())
                 .filter(|&&j| {
                     present(base, &trial, j, &mut buf);
-                    selected_pdop(&buf, path[j], limits.range_max_m, limits.selection)
+                    selected_pdop(&buf, path[j], limits.planning_range_m(), limits.selection)
                         <= limits.path_limit()
                 })
                 .count();

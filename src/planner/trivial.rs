@@ -17,12 +17,12 @@ pub fn triggered(req: &PlanRequest) -> bool {
     selected_pdop(
         &req.anchors,
         q,
-        req.limits.range_max_m,
+        req.limits.planning_range_m(),
         req.limits.selection,
     ) >= req.limits.pdop_max
         || latest
             .iter()
-            .any(|a| (a - q).norm() >= req.limits.range_max_m)
+            .any(|a| (a - q).norm() >= req.limits.planning_range_m())
 }
 
 /// The new set around the current point, toured in nearest-neighbour order.
