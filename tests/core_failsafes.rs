@@ -6,8 +6,10 @@ use ganpd::config::{DEFAULT_TOML, DaemonConfig, FailsafeAction};
 use ganpd::daemon::core::{Core, Output, Record};
 use ganpd::dwm::shell::encode_lec;
 use ganpd::dwm::{AnchorRange, LocationFrame};
+use ganpd::geometry::Vec2;
 use ganpd::mav::codec::{Decoded, Decoder, encode};
 use ganpd::mav::signing::Signing;
+use ganpd::pdop::selected_pdop;
 use ganpd::planner;
 use ganpd::scenario::Scenario;
 use mavlink::dialects::common::*;
@@ -29,6 +31,8 @@ struct Rig {
     /// Emulation switches.
     uwb_on: bool,
     heartbeat_on: bool,
+    /// The vehicle ignores setpoints (a pilot's stick or a gust moves it instead).
+    frozen: bool,
     lec: bool,
     serial_written: Vec<u8>,
     dec: Decoder,
@@ -72,6 +76,7 @@ impl Rig {
             on_ground: true,
             uwb_on: true,
             heartbeat_on: true,
+            frozen: false,
             lec: false,
             serial_written: Vec::new(),
             dec: Decoder::new(),
@@ -193,7 +198,7 @@ impl Rig {
             // NAV_LAND brings it down at 1 m/s.
             let offboard = (self.mode >> 16) & 0xFF == 6;
             let landing = self.mode == (4 << 16 | 6 << 24);
-            if self.armed && offboard {
+            if self.armed && offboard && !self.frozen {
                 if let Some(tg) = self.target {
                     let d: Vec<f64> = (0..3).map(|k| tg[k] - self.pos[k]).collect();
                     let n = d.iter().map(|x| x * x).sum::<f64>().sqrt();
@@ -388,6 +393,45 @@ fn pdop_above_the_limit_holds_at_the_last_good_point() {
     let hold = sp.last().unwrap();
     // NED east = map x: the hold point is back near the start, not at 45 m.
     assert!(f64::from(hold[1]) < 20.0, "hold at {hold:?}");
+}
+
+/// A slow drift out of coverage: the last good fix is at the edge (PDoP just under p^m), and a
+/// hold there would keep losing the limit to the hover's noise. The hold goes back along the
+/// track to a point with the planner's reserve (path limit, range margin).
+#[test]
+fn pdop_above_the_limit_after_a_drift_retreats_to_a_point_with_reserve() {
+    let mut r = Rig::new(config(), SCENARIO);
+    r.flying();
+    r.run(1.0);
+    r.frozen = true;
+    while !r.failsafes().iter().any(|f| f.starts_with("PdopHigh")) {
+        assert!(r.pos[1] < 40.0, "no PdopHigh failsafe: {:?}", r.failsafes());
+        r.pos[1] += 0.03;
+        r.run(0.1);
+    }
+    let lim = r.core.mission().limits();
+    let map = r.core.mission().map().positions();
+    let pdop = |x: f64, y: f64| {
+        selected_pdop(&map, Vec2::new(x, y), lim.planning_range_m(), lim.selection)
+    };
+    // The last fix within p^m, which the hold used to be.
+    let edge = r
+        .records
+        .iter()
+        .rev()
+        .find_map(|rec| match rec {
+            Record::Fix { map_pdop, x, y, .. } if *map_pdop <= lim.pdop_max => Some((*x, *y)),
+            _ => None,
+        })
+        .unwrap();
+    assert!(pdop(edge.0, edge.1) > lim.path_limit(), "{edge:?}");
+    r.frozen = false;
+    r.run(0.3);
+    let hold = *r.setpoints_between(r.t - 0.2, r.t).last().unwrap();
+    // NED north = map y, east = map x.
+    let (hx, hy) = (f64::from(hold[1]), f64::from(hold[0]));
+    assert!(pdop(hx, hy) <= lim.path_limit(), "hold at ({hx}, {hy})");
+    assert!(hy < edge.1 - 0.5, "hold ({hx}, {hy}), edge {edge:?}");
 }
 
 #[test]

@@ -1042,8 +1042,13 @@ impl Core {
         if self.failsafe.as_ref().is_some_and(|f| f.kind == kind) || self.ended {
             return;
         }
-        let hold = self
-            .last_good
+        let retreat = if kind == FailsafeKind::PdopHigh {
+            self.retreat_point()
+        } else {
+            None
+        };
+        let hold = retreat
+            .or(self.last_good)
             .or_else(|| self.mission.fix().map(|f| f.fix.position))
             .unwrap_or_else(|| self.mission.path()[0]);
         // Back in the same failsafe within 10 s of clearing it: the clock keeps running, so a
@@ -1067,6 +1072,23 @@ impl Core {
             MavSeverity::MAV_SEVERITY_CRITICAL,
             &format!("ganpd failsafe {what}"),
         );
+    }
+
+    /// Where a PdopHigh hold goes: the latest point flown (the last good fix, then the track
+    /// back, 1 m apart) whose PDoP in today's map is within the path limit when the planner's
+    /// range margin is applied. The last good fix alone is often at the edge (the PDoP crossed
+    /// p^m just after it), and a hold there keeps losing the 4th anchor to the hover's noise.
+    fn retreat_point(&self) -> Option<Vec2> {
+        let lim = self.mission.limits();
+        let anchors = self.mission.map().positions();
+        self.last_good
+            .iter()
+            .chain(self.flown.iter().rev())
+            .copied()
+            .find(|&q| {
+                selected_pdop(&anchors, q, lim.planning_range_m(), lim.selection)
+                    <= lim.path_limit()
+            })
     }
 
     fn escalate_failsafe(&mut self, now: f64) {
