@@ -68,8 +68,14 @@ fn a_sitl_flight_leaves_a_tlog_that_independent_readers_parse() {
     assert!(recs[0].0 > now_us - 3_600_000_000 && recs.last().unwrap().0 <= now_us);
     let span_s = (recs.last().unwrap().0 - recs[0].0) as f64 / 1e6;
 
-    // rust-mavlink's reader over the whole file.
-    let mut rd = MavlinkReader::new(std::io::Cursor::new(bytes.clone()));
+    // rust-mavlink's reader over the whole file. It finds frames by their magic byte, so a
+    // timestamp ending in 0xFE (MAVLink 1's magic) before the 0xFD of its frame reads as a
+    // v1 frame of 253 bytes; mid-file the CRC fails and it resyncs, but in the last 261 bytes
+    // it hits the end of the data and stops (a CI run lost the last 5 of 12263 records so).
+    // Zeros after the log let it fail the CRC and resync there too, as it would mid-file.
+    let mut padded = bytes.clone();
+    padded.extend(std::iter::repeat_n(0u8, 300));
+    let mut rd = MavlinkReader::new(std::io::Cursor::new(padded));
     let (mut ours, mut theirs, mut setpoints, mut vision, mut n) = (0, 0, 0, 0, 0);
     while let Ok((h, m)) = rd.read_any_message::<MavMessage>() {
         n += 1;
