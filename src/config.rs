@@ -405,7 +405,7 @@ pub fn validate(c: &DaemonConfig) -> Result<(), ConfigError> {
         "mission.range_margin_m",
         c.mission.range_margin_m,
         0.0,
-        10.0,
+        crate::planner::RANGE_MARGIN_MAX_M,
     )?;
     range(
         "mission.acceptance_radius_m",

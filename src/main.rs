@@ -599,8 +599,9 @@ fn run_replan(
         }
     }
     if let Some(r) = what_if.range_margin_m {
-        if !(0.0..=10.0).contains(&r) {
-            anyhow::bail!("--range-margin {r}: must be in [0, 10] metres");
+        let max = ganpd::planner::RANGE_MARGIN_MAX_M;
+        if !(0.0..=max).contains(&r) {
+            anyhow::bail!("--range-margin {r}: must be in [0, {max}] metres");
         }
     }
     let recs = replan::read(log).map_err(anyhow::Error::msg)?;

@@ -9,7 +9,7 @@
 //! full: its outcome and the PDoP of every horizon point with the anchors before and after.
 
 use crate::geometry::Vec2;
-use crate::pdop::{Selection, selected_pdop};
+use crate::pdop::Selection;
 use crate::planner::{self, Limits, PlanOutcome, PlanRequest, PlannerKind};
 use serde_json::Value;
 use std::fmt::Write as _;
@@ -276,18 +276,8 @@ pub fn detail(r: &Replayed) -> String {
     let _ = writeln!(s, "  point        x        y   PDoP now   PDoP after");
     for j in req.index..=end {
         let p = req.path[j];
-        let now = selected_pdop(
-            &req.anchors,
-            p,
-            req.limits.planning_range_m(),
-            req.limits.selection,
-        );
-        let then = selected_pdop(
-            &after,
-            p,
-            req.limits.planning_range_m(),
-            req.limits.selection,
-        );
+        let now = req.limits.pdop(&req.anchors, p);
+        let then = req.limits.pdop(&after, p);
         let flag = if now > req.limits.path_limit() {
             " *"
         } else {

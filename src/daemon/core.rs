@@ -1085,10 +1085,7 @@ impl Core {
             .iter()
             .chain(self.flown.iter().rev())
             .copied()
-            .find(|&q| {
-                selected_pdop(&anchors, q, lim.planning_range_m(), lim.selection)
-                    <= lim.path_limit()
-            })
+            .find(|&q| lim.pdop(&anchors, q) <= lim.path_limit())
     }
 
     fn escalate_failsafe(&mut self, now: f64) {

@@ -31,7 +31,6 @@
 use super::manoeuvre::{Manoeuvre, Timeline, TimelineCheck, choose};
 use super::{Plan, PlanOutcome, PlanRequest, PlanStats};
 use crate::geometry::{Vec2, left_normal};
-use crate::pdop::selected_pdop;
 use crate::scenario::GanpSettings;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
@@ -55,12 +54,7 @@ pub fn horizon_violated(req: &PlanRequest, r: usize) -> bool {
         } else {
             req.limits.path_limit()
         };
-        selected_pdop(
-            &req.anchors,
-            req.path[j],
-            req.limits.planning_range_m(),
-            req.limits.selection,
-        ) > limit
+        req.limits.pdop(&req.anchors, req.path[j]) > limit
     })
 }
 
@@ -237,13 +231,7 @@ impl Problem<'_> {
                 let t = (area as f64 + a as f64 / 4.0) / n;
                 let lateral = (b as f64 / 4.0 - 0.5) * self.settings.width_m;
                 let p = self.region.point(t, lateral);
-                if selected_pdop(
-                    &self.req.anchors,
-                    p,
-                    self.req.limits.planning_range_m(),
-                    self.req.limits.selection,
-                ) <= limit
-                {
+                if self.req.limits.pdop(&self.req.anchors, p) <= limit {
                     return false;
                 }
             }

@@ -20,6 +20,9 @@ use std::sync::Arc;
 
 pub use manoeuvre::{Leg, Manoeuvre, ManoeuvreKind};
 
+/// Largest planner range margin the config and `ganpd replan --range-margin` accept, metres.
+pub const RANGE_MARGIN_MAX_M: f64 = 10.0;
+
 /// The PDoP limits a plan must respect.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize)]
 pub struct Limits {
@@ -56,6 +59,12 @@ impl Limits {
     /// The range within which the planner counts an anchor: rho^m - range_margin_m.
     pub fn planning_range_m(&self) -> f64 {
         self.range_max_m - self.range_margin_m
+    }
+
+    /// The PDoP the planner judges at `q` with `anchors`: the tag's selection of those within
+    /// the planning range.
+    pub fn pdop(&self, anchors: &[Vec2], q: Vec2) -> f64 {
+        crate::pdop::selected_pdop(anchors, q, self.planning_range_m(), self.selection)
     }
 
     /// The limit on path points: margin * p^m.

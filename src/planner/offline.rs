@@ -16,7 +16,6 @@
 use super::manoeuvre::{Leg, Manoeuvre, ManoeuvreKind, Timeline, junction_for};
 use super::{Limits, Plan, PlanOutcome, PlanRequest, PlanStats};
 use crate::geometry::{Vec2, left_normal};
-use crate::pdop::selected_pdop;
 
 /// How the offline search ran.
 #[derive(Debug, Clone, PartialEq)]
@@ -107,8 +106,7 @@ fn uncovered(
     (0..path.len())
         .filter(|&j| {
             present(base, chosen, j, &mut buf);
-            selected_pdop(&buf, path[j], limits.planning_range_m(), limits.selection)
-                > limits.path_limit()
+            limits.pdop(&buf, path[j]) > limits.path_limit()
         })
         .collect()
 }
@@ -143,8 +141,7 @@ pub fn solve(
                 .filter(|&&j| j >= jc && (path[j] - c).norm() <= limits.planning_range_m())
                 .filter(|&&j| {
                     present(base, &trial, j, &mut buf);
-                    selected_pdop(&buf, path[j], limits.planning_range_m(), limits.selection)
-                        <= limits.path_limit()
+                    limits.pdop(&buf, path[j]) <= limits.path_limit()
                 })
                 .count();
             if gain == 0 || best.is_some_and(|(g, b)| gain < g || (gain == g && jc <= junctions[b]))

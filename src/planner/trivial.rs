@@ -7,19 +7,13 @@
 use super::manoeuvre::{Leg, Manoeuvre, ManoeuvreKind};
 use super::{Plan, PlanOutcome, PlanRequest, PlanStats};
 use crate::geometry::{Vec2, v2};
-use crate::pdop::selected_pdop;
 
 /// True when the rule fires at `req.index`: judged at the next path point.
 pub fn triggered(req: &PlanRequest) -> bool {
     let next = (req.index + 1).min(req.path.len() - 1);
     let q = req.path[next];
     let latest = &req.anchors[req.pattern_start.min(req.anchors.len())..];
-    selected_pdop(
-        &req.anchors,
-        q,
-        req.limits.planning_range_m(),
-        req.limits.selection,
-    ) >= req.limits.pdop_max
+    req.limits.pdop(&req.anchors, q) >= req.limits.pdop_max
         || latest
             .iter()
             .any(|a| (a - q).norm() >= req.limits.planning_range_m())
