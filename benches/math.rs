@@ -2,10 +2,10 @@
 //! offset solvers. Targets (README): best subset over 20 in-range anchors < 20 us, WLS < 5 us.
 
 use criterion::{BenchmarkId, Criterion, criterion_group, criterion_main};
-use ganpd::geometry::{Vec2, v2};
-use ganpd::multilateration::{RangeObs, RefineOptions, refine, wls};
-use ganpd::offset::{LmOptions, OffsetObservation, estimate_offset_lm, estimate_offset_ls};
-use ganpd::pdop::{best_subset, best_subset_brute_force, pdop};
+use ganpd::math::geometry::{Vec2, v2};
+use ganpd::math::multilateration::{RangeObs, RefineOptions, refine, wls};
+use ganpd::math::offset::{LmOptions, OffsetObservation, estimate_offset_lm, estimate_offset_ls};
+use ganpd::math::pdop::{best_subset, best_subset_brute_force, pdop};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use std::hint::black_box;

@@ -3,8 +3,8 @@
 //! over 50 ms on the shipped scenarios.
 
 use criterion::{Criterion, criterion_group, criterion_main};
+use ganpd::mission::scenario::Scenario;
 use ganpd::planner::{self, PlanRequest};
-use ganpd::scenario::Scenario;
 use ganpd::sim::{SimOptions, simulate, simulate_with};
 use std::hint::black_box;
 use std::path::Path;

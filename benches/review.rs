@@ -13,7 +13,7 @@ fn record() -> PathBuf {
     let r = ganpd::sitl::run::run_sitl(&ganpd::sitl::run::SitlOptions {
         speedup: 25.0,
         ..ganpd::sitl::run::SitlOptions::new(
-            ganpd::scenario::Scenario::load(&scen).unwrap(),
+            ganpd::mission::scenario::Scenario::load(&scen).unwrap(),
             Some(scen),
             dir.clone(),
         )
@@ -34,7 +34,7 @@ fn bench(c: &mut Criterion) {
     let mut g = c.benchmark_group("review");
     g.sample_size(10);
     g.bench_function("tunnel_flight", |b| {
-        b.iter(|| ganpd::review::review(&p).unwrap().html.len())
+        b.iter(|| ganpd::tools::review::review(&p).unwrap().html.len())
     });
     g.finish();
 }

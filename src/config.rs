@@ -9,7 +9,15 @@
 //! names the key and the layer it came from; the binary exits with 78 (`EX_CONFIG`).
 
 use crate::dwm::Interface;
-use crate::ranging::RangeCalibration;
+use crate::math::ranging::RangeCalibration;
+pub use crate::mav::autopilot::{DropMechanism, DropSettings, Flavour as Autopilot};
+use crate::mav::frame::NedFromMap;
+pub use crate::mav::vision::VisionMessage;
+use crate::mission::scenario::Scenario;
+use crate::mission::setup;
+use crate::mission::{EndAction, MissionConfig};
+use crate::nav::anchors::{AnchorMap, parse_id};
+use crate::nav::fusion::FusionSettings;
 use serde::{Deserialize, Serialize};
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
@@ -19,38 +27,6 @@ pub const EX_CONFIG: u8 = 78;
 
 /// The built-in defaults, also shipped as `config/default.toml`.
 pub const DEFAULT_TOML: &str = include_str!("../config/default.toml");
-
-/// Which autopilot firmware the daemon talks to.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
-#[serde(rename_all = "snake_case")]
-pub enum Autopilot {
-    /// PX4: OFFBOARD (custom main mode 6), setpoints streaming before the switch.
-    Px4,
-    /// ArduPilot Copter: GUIDED (mode 4), NAV_TAKEOFF.
-    Ardupilot,
-}
-
-/// How the fused position reaches the autopilot.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
-#[serde(rename_all = "snake_case")]
-pub enum VisionMessage {
-    /// VISION_POSITION_ESTIMATE (#102).
-    VisionPositionEstimate,
-    /// ODOMETRY (#331).
-    Odometry,
-}
-
-/// The release mechanism of the anchor payload.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
-#[serde(rename_all = "snake_case")]
-pub enum DropMechanism {
-    /// MAV_CMD_DO_GRIPPER (211), release.
-    Gripper,
-    /// MAV_CMD_DO_SET_SERVO (183) to the release PWM.
-    Servo,
-    /// MAV_CMD_DO_SET_ACTUATOR (187) to the release value.
-    Actuator,
-}
 
 /// What to do after a failsafe hold times out.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
@@ -158,7 +134,7 @@ pub struct RangingSection {
     pub height_tolerance_m: f64,
     /// Which 4 anchors the planner assumes the tag ranges to: `nearest` (what the DWM1001
     /// firmware does) or `best` (the paper's best-PDoP subset).
-    pub selection: crate::pdop::Selection,
+    pub selection: crate::math::pdop::Selection,
     /// Estimate and apply the offset of dropped anchors (paper section IV-B).
     pub offset_correction: bool,
     /// Chi-square gate of the residual test.
@@ -169,7 +145,7 @@ pub struct RangingSection {
 #[serde(deny_unknown_fields)]
 pub struct MavlinkSection {
     /// `udpin:HOST:PORT`, `udpout:HOST:PORT`, `tcpout:HOST:PORT` or `serial:DEVICE:BAUD`.
-    pub address: String,
+    pub address: crate::mav::link::Address,
     /// Autopilot flavour.
     pub autopilot: Autopilot,
     /// The vehicle's system id (MAV_SYS_ID / SYSID_THISMAV); ours is the same.
@@ -216,19 +192,15 @@ pub struct FrameSection {
     pub ekf_origin: Option<[f64; 3]>,
 }
 
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-#[serde(deny_unknown_fields)]
-pub struct DropSection {
-    /// Release mechanism.
-    pub mechanism: DropMechanism,
-    /// Gripper instance (MAV_CMD_DO_GRIPPER param1).
-    pub gripper_instance: u8,
-    /// Servo output number and release PWM, microseconds.
-    pub servo_number: u8,
-    pub servo_release_pwm: u16,
-    /// Actuator index (1..=6) and release value (-1..=1).
-    pub actuator_index: u8,
-    pub actuator_release_value: f64,
+impl From<&FrameSection> for NedFromMap {
+    fn from(f: &FrameSection) -> Self {
+        Self {
+            map_x_heading_deg: f.map_x_heading_deg,
+            origin_north_m: f.origin_north_m,
+            origin_east_m: f.origin_east_m,
+            plane_down_m: f.plane_down_m,
+        }
+    }
 }
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -271,7 +243,7 @@ pub struct DaemonConfig {
     pub ranging: RangingSection,
     pub mavlink: MavlinkSection,
     pub frame: FrameSection,
-    pub drop: DropSection,
+    pub drop: DropSettings,
     pub failsafe: FailsafeSection,
     pub state: StateSection,
     pub log: LogSection,
@@ -307,6 +279,50 @@ impl Sources {
                 .filter(|(k, _)| k.starts_with("GANPD_"))
                 .collect(),
         }
+    }
+}
+
+impl DaemonConfig {
+    /// The mission configuration this config and a scenario give: the scenario's set-up with
+    /// the daemon's acceptance radius, settle, selection, margin, offset and fusion settings.
+    pub fn mission_config(&self, s: &Scenario, next_path: Option<Vec<[f64; 2]>>) -> MissionConfig {
+        let end = match self.mission.end_action {
+            EndChoice::Land => EndAction::Land,
+            EndChoice::Return => EndAction::ReturnToStart,
+            EndChoice::Continue => EndAction::Continue {
+                path: next_path.unwrap_or_default(),
+            },
+        };
+        let mut m = setup::mission_config(
+            s,
+            setup::planner_for(s, setup::PlannerChoice::Ganp),
+            self.mission.seed,
+            end,
+        );
+        m.acceptance_radius_m = self.mission.acceptance_radius_m;
+        m.drop_settle_fixes = self.mission.drop_settle_fixes;
+        m.limits.selection = self.ranging.selection;
+        m.limits.range_margin_m = self.mission.range_margin_m;
+        m.offset.enabled = self.ranging.offset_correction;
+        m.fusion = FusionSettings {
+            calibration: self.ranging.calibration,
+            height_tolerance_m: self.ranging.height_tolerance_m,
+            residual_gate: self.ranging.residual_gate,
+            range_max_m: s.range_max_m,
+            refine: true,
+        };
+        m
+    }
+
+    /// The anchor map of a scenario with the per-anchor calibrations of this config.
+    pub fn anchor_map(&self, s: &Scenario) -> AnchorMap {
+        let mut map = setup::anchor_map(s);
+        for (id, cal) in &self.ranging.anchor_calibration {
+            if let Some(k) = parse_id(id).and_then(|i| map.index_of(i)) {
+                map.set_calibration(k, *cal);
+            }
+        }
+        map
     }
 }
 
@@ -421,7 +437,7 @@ pub fn validate(c: &DaemonConfig) -> Result<(), ConfigError> {
     range("mission.climb_rate_m_s", c.mission.climb_rate_m_s, 0.1, 5.0)?;
     range("failsafe.pdop_hold_s", c.failsafe.pdop_hold_s, 0.0, 30.0)?;
     if let Some(t) = &c.serial.tag_id {
-        if crate::anchors::parse_id(t).is_none() {
+        if crate::nav::anchors::parse_id(t).is_none() {
             return Err(ConfigError(format!(
                 "key `serial.tag_id`: `{t}` is not a 4-hex-digit short address"
             )));
@@ -463,7 +479,7 @@ pub fn validate(c: &DaemonConfig) -> Result<(), ConfigError> {
     };
     cal("ranging.calibration", &c.ranging.calibration)?;
     for (id, k) in &c.ranging.anchor_calibration {
-        if crate::anchors::parse_id(id).is_none() {
+        if crate::nav::anchors::parse_id(id).is_none() {
             return Err(ConfigError(format!(
                 "key `ranging.anchor_calibration.{id}`: `{id}` is not a 4-hex-digit short address"
             )));
@@ -477,8 +493,6 @@ pub fn validate(c: &DaemonConfig) -> Result<(), ConfigError> {
         5.0,
     )?;
     range("ranging.residual_gate", c.ranging.residual_gate, 1.0, 1e6)?;
-    crate::daemon::link::Address::parse(&c.mavlink.address)
-        .map_err(|e| ConfigError(format!("key `mavlink.address`: {e}")))?;
     if c.mavlink.system_id == 0 {
         return Err(ConfigError(
             "key `mavlink.system_id`: 0 is the broadcast id".into(),

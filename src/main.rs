@@ -2,10 +2,12 @@
 
 use anyhow::{Context, Result};
 use clap::{Parser, Subcommand};
+use ganpd::math::ranging::RangeCalibration;
 use ganpd::mission::EndAction;
-use ganpd::scenario::Scenario;
-use ganpd::sim::{self, PlannerChoice, SimOptions};
-use ganpd::{calibration, experiments, montecarlo, ranging::RangeCalibration};
+use ganpd::mission::scenario::Scenario;
+use ganpd::mission::setup::PlannerChoice;
+use ganpd::sim::{self, SimOptions};
+use ganpd::tools::{calibration, experiments, montecarlo};
 use indicatif::{ProgressBar, ProgressStyle};
 use std::path::PathBuf;
 use std::process::ExitCode;
@@ -195,11 +197,32 @@ struct MissionArgs {
     #[arg(long)]
     scenario: Option<PathBuf>,
     /// Planner.
-    #[arg(long, value_enum, default_value_t = PlannerChoice::Ganp)]
-    planner: PlannerChoice,
+    #[arg(long, value_enum, default_value_t = PlannerArg::Ganp)]
+    planner: PlannerArg,
     /// Seed of the ranging noise and the planner.
     #[arg(long, default_value_t = 1)]
     seed: u64,
+}
+
+/// `--planner`: the library's [`PlannerChoice`] as a flag (the library knows no clap).
+#[derive(Clone, Copy, clap::ValueEnum)]
+enum PlannerArg {
+    /// The paper's GANP.
+    Ganp,
+    /// The paper's trivial baseline.
+    Trivial,
+    /// The offline yardstick (path known before take-off).
+    Offline,
+}
+
+impl From<PlannerArg> for PlannerChoice {
+    fn from(p: PlannerArg) -> Self {
+        match p {
+            PlannerArg::Ganp => PlannerChoice::Ganp,
+            PlannerArg::Trivial => PlannerChoice::Trivial,
+            PlannerArg::Offline => PlannerChoice::Offline,
+        }
+    }
 }
 
 #[derive(Clone, Copy, clap::ValueEnum)]
@@ -284,7 +307,7 @@ fn dispatch(cli: Cli) -> Result<()> {
         Command::Heatmap { mission, out } => run_heatmap(mission, out),
         Command::Run { .. } => unreachable!("handled in main"),
         Command::Export { log, csv } => {
-            let n = ganpd::review::export_csv(&log, &csv).map_err(anyhow::Error::msg)?;
+            let n = ganpd::tools::review::export_csv(&log, &csv).map_err(anyhow::Error::msg)?;
             println!(
                 "{} fixes, {} events, {} plans, {} setpoints, {} ranges written to {}",
                 n[0],
@@ -304,14 +327,14 @@ fn dispatch(cli: Cli) -> Result<()> {
         } => run_replan(
             &log,
             id,
-            &ganpd::replan::WhatIf {
+            &ganpd::tools::replan::WhatIf {
                 margin,
                 range_margin_m: range_margin,
             },
         ),
         Command::Review { log, out } => {
-            let r = ganpd::review::review(&log).map_err(anyhow::Error::msg)?;
-            ganpd::review::write(&r, &out).map_err(anyhow::Error::msg)?;
+            let r = ganpd::tools::review::review(&log).map_err(anyhow::Error::msg)?;
+            ganpd::tools::review::write(&r, &out).map_err(anyhow::Error::msg)?;
             let s = &r.summary;
             println!(
                 "{}: {} anchors dropped, {:.0} s, max PDoP {:.3}, {} failsafe event(s){}",
@@ -433,6 +456,7 @@ fn run_simulate(m: MissionArgs, end: EndChoice, json: Option<PathBuf>) -> Result
         planner,
         seed,
     } = m;
+    let planner = PlannerChoice::from(planner);
     let s = load_or_default(scenario.as_deref())?;
     tracing::info!(scenario = %s.name, planner = planner.name(), seed, "simulate");
     let opts = SimOptions {
@@ -590,9 +614,9 @@ fn run_tune(scenario: PathBuf, seeds: u64, json: Option<PathBuf>) -> Result<()> 
 fn run_replan(
     log: &std::path::Path,
     id: Option<u64>,
-    what_if: &ganpd::replan::WhatIf,
+    what_if: &ganpd::tools::replan::WhatIf,
 ) -> Result<()> {
-    use ganpd::replan;
+    use ganpd::tools::replan;
     if let Some(m) = what_if.margin {
         if !(m > 0.0 && m <= 1.0) {
             anyhow::bail!("--margin {m}: must be in (0, 1]");
@@ -637,6 +661,7 @@ fn run_heatmap(m: MissionArgs, out: PathBuf) -> Result<()> {
         planner,
         seed,
     } = m;
+    let planner = PlannerChoice::from(planner);
     let ext = out
         .extension()
         .and_then(|e| e.to_str())
@@ -649,7 +674,7 @@ fn run_heatmap(m: MissionArgs, out: PathBuf) -> Result<()> {
     );
     let write_figure = |path: &std::path::Path, svg: String| -> Result<()> {
         let bytes = if ext == "png" {
-            ganpd::plot::svg_to_png(&svg)?
+            ganpd::tools::plot::svg_to_png(&svg)?
         } else {
             svg.into_bytes()
         };

@@ -3,15 +3,16 @@
 //! failsafe or end-of-mission path and checks what the core commands.
 
 use ganpd::config::{DEFAULT_TOML, DaemonConfig, FailsafeAction};
-use ganpd::daemon::core::{Core, Output, Record};
+use ganpd::daemon::core::{Core, Output};
 use ganpd::dwm::shell::encode_lec;
 use ganpd::dwm::{AnchorRange, LocationFrame};
-use ganpd::geometry::Vec2;
+use ganpd::math::geometry::Vec2;
+use ganpd::math::pdop::selected_pdop;
 use ganpd::mav::codec::{Decoded, Decoder, encode};
 use ganpd::mav::signing::Signing;
-use ganpd::pdop::selected_pdop;
+use ganpd::mission::scenario::Scenario;
 use ganpd::planner;
-use ganpd::scenario::Scenario;
+use ganpd::record::Record;
 use mavlink::dialects::common::*;
 
 mod common;
@@ -420,7 +421,9 @@ fn pdop_above_the_limit_after_a_drift_retreats_to_a_point_with_reserve() {
         .iter()
         .rev()
         .find_map(|rec| match rec {
-            Record::Fix { map_pdop, x, y, .. } if *map_pdop <= lim.pdop_max => Some((*x, *y)),
+            Record::Fix { map_pdop, x, y, .. } if map_pdop.is_some_and(|m| m <= lim.pdop_max) => {
+                Some((*x, *y))
+            }
             _ => None,
         })
         .unwrap();

@@ -142,7 +142,7 @@ print(json.dumps({"messages": n, "last_s": last / 1e9, "ganpd": g, "tail": tail}
         (complete - in_mcap).abs() <= 8,
         "{complete} JSON lines vs {in_mcap} MCAP records"
     );
-    let rev = ganpd::review::review(&log).unwrap();
+    let rev = ganpd::tools::review::review(&log).unwrap();
     let s = &rev.summary;
     assert!(!s.finished && s.bad_lines <= 1, "{s:?}");
     assert!(s.fixes >= fixes, "{} fixes reviewed, {fixes} seen", s.fixes);

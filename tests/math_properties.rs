@@ -1,9 +1,11 @@
 //! Property tests of the positioning mathematics against independent oracles.
 
-use ganpd::geometry::{Vec2, v2};
-use ganpd::multilateration::{RangeObs, RefineOptions, refine, wls};
-use ganpd::offset::{LmOptions, OffsetObservation, estimate_offset_lm, estimate_offset_ls};
-use ganpd::pdop::{best_subset, best_subset_brute_force, pdop, pdop_closed_form, pdop_lower_bound};
+use ganpd::math::geometry::{Vec2, v2};
+use ganpd::math::multilateration::{RangeObs, RefineOptions, refine, wls};
+use ganpd::math::offset::{LmOptions, OffsetObservation, estimate_offset_lm, estimate_offset_ls};
+use ganpd::math::pdop::{
+    best_subset, best_subset_brute_force, pdop, pdop_closed_form, pdop_lower_bound,
+};
 use nalgebra::Matrix2;
 use proptest::prelude::*;
 use rand::SeedableRng;
@@ -137,7 +139,7 @@ proptest! {
             position: v2(c[0], c[1]), range_m: c[2], samples: 1,
         }).collect();
         if let Ok(e) = estimate_offset_lm(v2(ax, 1.0), &obs, &LmOptions::default()) {
-            prop_assert!(e.delta.x.is_finite() || e.termination == ganpd::offset::Termination::MaxIterations);
+            prop_assert!(e.delta.x.is_finite() || e.termination == ganpd::math::offset::Termination::MaxIterations);
         }
         let _ = estimate_offset_ls(v2(ax, 1.0), &obs);
     }

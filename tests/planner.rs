@@ -1,12 +1,13 @@
 //! The planners and the mission, flown by the simulator over every shipped scenario, with the
 //! constraints of returned plans recomputed here independently of the planner.
 
-use ganpd::geometry::Vec2;
+use ganpd::math::geometry::Vec2;
+use ganpd::math::pdop::selected_pdop;
+use ganpd::mission::scenario::Scenario;
+use ganpd::mission::setup::PlannerChoice;
 use ganpd::mission::{EndAction, Event};
-use ganpd::pdop::selected_pdop;
 use ganpd::planner::{PlanOutcome, PlanRequest, PlannerKind};
-use ganpd::scenario::Scenario;
-use ganpd::sim::{PlannerChoice, SimOptions, SimReport, simulate, simulate_with};
+use ganpd::sim::{SimOptions, SimReport, simulate, simulate_with};
 use std::path::{Path, PathBuf};
 
 fn scenarios() -> Vec<PathBuf> {
@@ -381,9 +382,9 @@ fn offsets_of_dropped_anchors_are_corrected_and_improve_the_map() {
 fn the_flown_replan_after_a_drop_does_not_judge_where_the_drone_is() {
     let log =
         Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/data/spiral-replan-after-drop.jsonl");
-    let recs = ganpd::replan::read(&log).unwrap();
+    let recs = ganpd::tools::replan::read(&log).unwrap();
     assert_eq!(recs.iter().map(|r| r.id).collect::<Vec<_>>(), [27, 28]);
-    let before = ganpd::replan::replay(&recs[0], &Default::default());
+    let before = ganpd::tools::replan::replay(&recs[0], &Default::default());
     assert_eq!(before.same, Some(true), "{:?}", before.outcome);
     let req = &recs[1].request;
     let here = selected_pdop(
@@ -393,7 +394,7 @@ fn the_flown_replan_after_a_drop_does_not_judge_where_the_drone_is() {
         req.limits.selection,
     );
     assert!(here > req.limits.pdop_max, "q_781 at {here}");
-    let after = ganpd::replan::replay(&recs[1], &Default::default());
+    let after = ganpd::tools::replan::replay(&recs[1], &Default::default());
     assert_eq!(after.same, Some(false));
     let PlanOutcome::Plan(p) = &after.outcome else {
         panic!("{:?}", after.outcome)
@@ -406,7 +407,7 @@ fn the_flown_replan_after_a_drop_does_not_judge_where_the_drone_is() {
     assert!(detour_max <= req.limits.pdop_max, "{detour_max}");
     assert!(p.predicted_max_pdop <= req.limits.pdop_max);
     // The detail view flags q_781 and shows the plan.
-    let text = ganpd::replan::detail(&after);
+    let text = ganpd::tools::replan::detail(&after);
     assert!(
         text.contains("q_781") && text.contains("2.036 ") && text.contains("*"),
         "{text}"
@@ -490,26 +491,26 @@ fn worst_pdop_around_sites(req: &PlanRequest, outcome: &PlanOutcome, radius: f64
 fn a_range_margin_keeps_four_anchors_around_the_flown_drop_sites() {
     let log =
         Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/data/tunnel-sites-at-range-limit.jsonl");
-    let recs = ganpd::replan::read(&log).unwrap();
+    let recs = ganpd::tools::replan::read(&log).unwrap();
     assert_eq!(recs.iter().map(|r| r.id).collect::<Vec<_>>(), [20, 23]);
     let mut flown_worst: f64 = 0.0;
     for rec in &recs {
         let req = &rec.request;
         assert_eq!(req.limits.range_margin_m, 0.0, "recorded before the margin");
-        let flown = ganpd::replan::replay(rec, &Default::default());
+        let flown = ganpd::tools::replan::replay(rec, &Default::default());
         assert_eq!(flown.same, Some(true), "{:?}", flown.outcome);
         flown_worst = flown_worst.max(worst_pdop_around_sites(req, &flown.outcome, 0.5));
-        let what_if = ganpd::replan::WhatIf {
+        let what_if = ganpd::tools::replan::WhatIf {
             range_margin_m: Some(1.0),
             ..Default::default()
         };
-        let margined = ganpd::replan::replay(rec, &what_if);
+        let margined = ganpd::tools::replan::replay(rec, &what_if);
         let PlanOutcome::Plan(p) = &margined.outcome else {
             panic!("{:?}", margined.outcome)
         };
         assert_eq!(
             p.manoeuvre.anchor_count(),
-            ganpd::replan::sites(&flown.outcome).len(),
+            ganpd::tools::replan::sites(&flown.outcome).len(),
             "request {}: the margin costs no anchor here",
             rec.id
         );

@@ -1,7 +1,7 @@
 //! `ganpd review` of SITL flight records: a whole flight, the same record cut short in the
 //! middle of a line (a SIGKILL mid-write), and a flight with a fault.
 
-use ganpd::scenario::Scenario;
+use ganpd::mission::scenario::Scenario;
 use ganpd::sitl::faults;
 use ganpd::sitl::run::{SitlOptions, SitlReport, run_sitl};
 use std::path::PathBuf;
@@ -27,7 +27,7 @@ fn reviews_a_whole_flight_a_cut_one_and_one_with_a_fault() {
     let (r, dir) = fly("whole", None);
     assert!(r.sim.metrics.completed, "{:?}", r.sim.reason);
     let log = PathBuf::from(&r.daemon.flight_log);
-    let rev = ganpd::review::review(&log).unwrap();
+    let rev = ganpd::tools::review::review(&log).unwrap();
     let s = &rev.summary;
     assert_eq!(s.anchors_dropped, r.sim.metrics.anchors_deployed);
     assert!(s.finished && s.bad_lines == 0 && s.restarts == 0);
@@ -89,10 +89,10 @@ fn reviews_a_whole_flight_a_cut_one_and_one_with_a_fault() {
     );
     // Every planning call of the flight replays from its record to the flown outcome and
     // sites, bit for bit (`ganpd replan`).
-    let calls = ganpd::replan::read(&log).unwrap();
+    let calls = ganpd::tools::replan::read(&log).unwrap();
     assert_eq!(calls.len(), requests);
     for c in &calls {
-        let again = ganpd::replan::replay(c, &Default::default());
+        let again = ganpd::tools::replan::replay(c, &Default::default());
         assert_eq!(again.same, Some(true), "plan {}: {:?}", c.id, again.outcome);
     }
     let last_map = recs.iter().rfind(|r| r["kind"] == "anchors").unwrap();
@@ -105,7 +105,7 @@ fn reviews_a_whole_flight_a_cut_one_and_one_with_a_fault() {
     assert!(rev.html.contains(&format!("<td>{}</td>", first.id)));
     assert!(rev.html.contains("<h2>Link health</h2>") && rev.html.contains("setpoints sent"));
     let out = dir.join("review");
-    ganpd::review::write(&rev, &out).unwrap();
+    ganpd::tools::review::write(&rev, &out).unwrap();
     let js: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(out.join("summary.json")).unwrap()).unwrap();
     assert_eq!(
@@ -114,7 +114,7 @@ fn reviews_a_whole_flight_a_cut_one_and_one_with_a_fault() {
     );
 
     // The time series as CSV.
-    let n = ganpd::review::export_csv(&log, &dir.join("csv")).unwrap();
+    let n = ganpd::tools::review::export_csv(&log, &dir.join("csv")).unwrap();
     assert_eq!(n[0], s.fixes);
     let fixes = std::fs::read_to_string(dir.join("csv/fixes.csv")).unwrap();
     assert_eq!(fixes.lines().count(), s.fixes + 1);
@@ -126,7 +126,7 @@ fn reviews_a_whole_flight_a_cut_one_and_one_with_a_fault() {
     let text = std::fs::read(&log).unwrap();
     let cut = dir.join("cut.jsonl");
     std::fs::write(&cut, &text[..text.len() * 2 / 3 + 5]).unwrap();
-    let c = ganpd::review::review(&cut).unwrap();
+    let c = ganpd::tools::review::review(&cut).unwrap();
     assert!(c.summary.bad_lines <= 1);
     assert!(c.summary.fixes < s.fixes && c.summary.fixes > s.fixes / 2);
     assert!(!c.summary.finished);
@@ -138,13 +138,13 @@ fn reviews_a_whole_flight_a_cut_one_and_one_with_a_fault() {
     // Not a flight record at all.
     let junk = dir.join("junk.jsonl");
     std::fs::write(&junk, b"{\"kind\":\"fix\"}\nnot json\n").unwrap();
-    let e = ganpd::review::review(&junk).unwrap_err();
+    let e = ganpd::tools::review::review(&junk).unwrap_err();
     assert!(e.contains("junk.jsonl") && e.contains("start"), "{e}");
     let _ = std::fs::remove_dir_all(&dir);
 
     // A fault: the UWB dropout shows as a failsafe and a gap in the fixes.
     let (r, dir) = fly("fault", Some("uwb-dropout.toml"));
-    let f = ganpd::review::review(&PathBuf::from(&r.daemon.flight_log)).unwrap();
+    let f = ganpd::tools::review::review(&PathBuf::from(&r.daemon.flight_log)).unwrap();
     assert!(
         f.summary.failsafes.iter().any(|x| x.contains("UwbLost")),
         "{:?}",

@@ -36,14 +36,14 @@ fn the_report_renders_in_headless_chromium() {
     let r = ganpd::sitl::run::run_sitl(&ganpd::sitl::run::SitlOptions {
         seed: 4,
         ..ganpd::sitl::run::SitlOptions::new(
-            ganpd::scenario::Scenario::load(&scen).unwrap(),
+            ganpd::mission::scenario::Scenario::load(&scen).unwrap(),
             Some(scen),
             dir.join("logs"),
         )
     })
     .unwrap();
-    let rev = ganpd::review::review(Path::new(&r.daemon.flight_log)).unwrap();
-    ganpd::review::write(&rev, &dir.join("review")).unwrap();
+    let rev = ganpd::tools::review::review(Path::new(&r.daemon.flight_log)).unwrap();
+    ganpd::tools::review::write(&rev, &dir.join("review")).unwrap();
     let html = dir.join("review/report.html");
     let png = dir.join("shot.png");
     let out = Command::new(&browser)

@@ -4,9 +4,9 @@
 
 use ganpd::config::{DEFAULT_TOML, DaemonConfig};
 use ganpd::daemon::core::Core;
-use ganpd::daemon::link::Address;
 use ganpd::daemon::run::{self, DriverSettings, SerialIo, SerialOpener, Sinks};
-use ganpd::scenario::Scenario;
+use ganpd::mav::link::Address;
+use ganpd::mission::scenario::Scenario;
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 use tokio::io::{AsyncReadExt, AsyncWriteExt, DuplexStream};
@@ -58,7 +58,7 @@ async fn unplug_replug_reconnects_with_backoff_and_reports_the_gap() {
         mavlink: Address::UdpOut(sink.local_addr().unwrap()),
         reconnect_initial_s: 0.2,
         reconnect_max_s: 2.0,
-        clock: std::sync::Arc::new(ganpd::clock::Clock::wall()),
+        clock: std::sync::Arc::new(ganpd::daemon::clock::Clock::wall()),
     };
     let log = dir.join("flight.jsonl");
     let sinks = Sinks {

@@ -7,7 +7,7 @@
 
 use ganpd::config::Autopilot;
 use ganpd::dwm::Interface;
-use ganpd::scenario::Scenario;
+use ganpd::mission::scenario::Scenario;
 use ganpd::sitl::faults::{self, FaultKind};
 use ganpd::sitl::run::{SitlOptions, SitlReport, run_sitl};
 use std::path::{Path, PathBuf};
@@ -203,7 +203,7 @@ fn every_shipped_fault_file() {
                         .daemon
                         .events
                         .iter()
-                        .filter(|e| e["event"] == "drop_lost")
+                        .filter(|e| matches!(e, ganpd::mission::Event::DropLost { .. }))
                         .count();
                     assert_eq!(lost, 1, "{tag}: one anchor lost");
                 }

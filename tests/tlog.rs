@@ -4,7 +4,7 @@
 //! skips the timestamps as QGroundControl and MAVProxy do). A copy cut in the middle of a
 //! record (a SIGKILL mid-write) still yields every complete record.
 
-use ganpd::scenario::Scenario;
+use ganpd::mission::scenario::Scenario;
 use ganpd::sitl::run::{SitlOptions, run_sitl};
 use mavlink::dialects::common::MavMessage;
 use mavlink::{MavlinkReader, Message};

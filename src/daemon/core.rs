@@ -14,27 +14,27 @@
 //! - only frames from the latched autopilot (and the configured GCS) are acted on;
 //! - every change of the anchor map or of the mission progress yields a snapshot to persist.
 
-use crate::anchors::{AnchorMap, OffsetStatus, fmt_id, parse_id};
-use crate::config::{DaemonConfig, EndChoice, FailsafeAction, StartMode, VisionMessage};
-use crate::dwm::shell::{SessionTiming, ShellDecoder, ShellEvent, ShellSession};
-use crate::dwm::tlv::{TlvDecoder, TlvEvent};
-use crate::dwm::{Interface, LocationFrame};
-use crate::fusion::{FusionSettings, RangeSample};
-use crate::geometry::Vec2;
-use crate::mav::autopilot::{
-    Autopilot, LinkEvent, LinkOutput, LinkSettings, Phase, Purpose, pose_covariance,
-};
+use crate::addr::ShortAddr;
+use crate::config::{DaemonConfig, EndChoice, FailsafeAction, StartMode};
+use crate::dwm::LocationFrame;
+use crate::dwm::session::{Session, SessionEvent, SessionSettings};
+use crate::dwm::shell::SessionTiming;
+use crate::math::geometry::Vec2;
+use crate::math::pdop::selected_pdop;
+use crate::mav::autopilot::{Autopilot, LinkEvent, LinkOutput, LinkSettings, Phase, Purpose};
 use crate::mav::codec::{self, Decoded, Decoder};
 use crate::mav::frame::NedFromMap;
-use crate::mission::{self, EndAction, Mission, MissionConfig, Output as MOut, State};
-use crate::pdop::selected_pdop;
+use crate::mav::vision::{pose_covariance, vision_message};
+use crate::mission::scenario::Scenario;
+use crate::mission::{self, Mission, Output as MOut, State};
+use crate::nav::anchors::{OffsetStatus, parse_id};
+use crate::nav::fusion::RangeSample;
 use crate::planner::{PlanOutcome, PlanRequest};
-use crate::scenario::Scenario;
-use crate::sim;
+use crate::record::{self, AnchorRow, AnchorSource, FailsafeKind, Record};
 use mavlink::dialects::common::*;
-use serde::Serialize;
 use std::collections::VecDeque;
 
+use super::failsafe::{FailsafeOutput, FailsafeSettings, Failsafes, Severity};
 use super::state::Snapshot;
 use crate::mav::signing::Signing;
 use mavlink::Message;
@@ -42,121 +42,6 @@ use mavlink::Message;
 /// The persisted signing timestamp runs 20 s (in 10 us units) ahead of the one in use, and is
 /// moved every 10 s: a restart never reuses a timestamp.
 const SIGNING_PERSIST_MARGIN: u64 = 20 * 100_000;
-
-/// A record for the flight log (JSON lines) and the console.
-#[derive(Debug, Clone, PartialEq, Serialize)]
-#[serde(tag = "kind", rename_all = "snake_case")]
-pub enum Record {
-    /// The flight's set-up, first in every log: the mission (as scenario TOML), the path points
-    /// in use, the effective configuration and the seed.
-    Start {
-        scenario_toml: String,
-        path: Vec<[f64; 2]>,
-        config: serde_json::Value,
-        seed: u64,
-        resumed: bool,
-    },
-    /// A mission event.
-    Mission { event: mission::Event },
-    /// One epoch of DWM1001 ranges as fused: anchor short address and metres.
-    Ranges { t: f64, ranges: Vec<(String, f64)> },
-    /// A fused fix (map frame). `pdop` is the fix's own geometry (the anchors ranged this
-    /// epoch); `map_pdop` is the anchor map's at the estimate for the subset the tag uses:
-    /// what the planner and the PDoP failsafe judge.
-    Fix {
-        t: f64,
-        x: f64,
-        y: f64,
-        sigma_x: f64,
-        sigma_y: f64,
-        /// The off-diagonal of the fix's covariance, m^2.
-        cov_xy: f64,
-        pdop: f64,
-        map_pdop: f64,
-        anchors: usize,
-        rejected: usize,
-    },
-    /// A position setpoint sent to the autopilot, map frame and height above the anchors.
-    Setpoint { t: f64, x: f64, y: f64, z: f64 },
-    /// The anchor map after a change (first in the record, then after every drop, correction
-    /// or loss): what the estimators use.
-    Anchors { t: f64, anchors: Vec<AnchorRow> },
-    /// A fix could not be made from an epoch of ranges.
-    NoFix { t: f64, reason: String },
-    /// Serial input that could not be used, with its stream offset.
-    SerialInput { t: f64, what: String },
-    /// The serial port connected or dropped; `gap_s` is the time without it.
-    Serial {
-        t: f64,
-        connected: bool,
-        gap_s: Option<f64>,
-    },
-    /// MAVLink input that could not be used, with its byte offset.
-    MavlinkInput { t: f64, what: String },
-    /// Autopilot link events (latch, phases, commands, heartbeat).
-    Link { t: f64, what: String },
-    /// A failsafe began, escalated or ended.
-    Failsafe { t: f64, what: String },
-    /// A planning request sent to the worker pool: every input but the path (which is in the
-    /// `start` record), so `ganpd replan` can repeat it bit for bit.
-    PlanRequest {
-        t: f64,
-        id: u64,
-        planner: String,
-        /// Path index the drone is at, and the path's length in points.
-        index: usize,
-        path_points: usize,
-        budget: usize,
-        seed: u64,
-        pdop_max: f64,
-        margin: f64,
-        detour_factor: f64,
-        range_max_m: f64,
-        /// The planner counted anchors within range_max_m - range_margin_m.
-        range_margin_m: f64,
-        /// The tag's anchor selection the planner models.
-        selection: crate::pdop::Selection,
-        /// Last path index an earlier plan verified (held to p^m rather than the margin).
-        verified_until: Option<usize>,
-        /// First anchor of the latest trivial pattern set (trivial rule only).
-        pattern_start: usize,
-        /// The planner and its settings (GANP's r, n, w, GA sizes ...).
-        settings: Box<crate::planner::PlannerKind>,
-        /// Believed anchor positions the plan starts from.
-        anchors: Vec<[f64; 2]>,
-    },
-    /// A planning request finished: outcome, chosen placements, search statistics, latency
-    /// (core time, so simulated milliseconds in SITL).
-    PlanResult {
-        t: f64,
-        id: u64,
-        latency_ms: f64,
-        outcome: String,
-        /// Drop sites in drop order (empty unless a plan).
-        sites: Vec<[f64; 2]>,
-        manoeuvre: Option<String>,
-        predicted_max_pdop: Option<f64>,
-        horizon_end: Option<usize>,
-        stats: Option<crate::planner::PlanStats>,
-    },
-    /// The onboard DWM1001 was switched to anchor mode after landing.
-    BecameAnchor {
-        t: f64,
-        id: Option<String>,
-        x: f64,
-        y: f64,
-    },
-}
-
-/// One anchor of the map as logged.
-#[derive(Debug, Clone, PartialEq, Serialize)]
-pub struct AnchorRow {
-    pub id: String,
-    pub x: f64,
-    pub y: f64,
-    /// "surveyed", "dropped" (drop estimate in use) or "corrected".
-    pub source: &'static str,
-}
 
 /// What the core wants done.
 #[derive(Debug, Clone)]
@@ -176,39 +61,6 @@ pub enum Output {
     Record(Record),
 }
 
-#[derive(Debug)]
-enum Uwb {
-    Shell {
-        dec: ShellDecoder,
-        session: ShellSession,
-    },
-    Tlv {
-        dec: TlvDecoder,
-        next_poll: f64,
-        last_byte: Option<f64>,
-        last_ranges: Vec<(u16, u32)>,
-        last_change: f64,
-        /// Requests waiting for the answer to the previous one.
-        queue: VecDeque<Vec<u8>>,
-    },
-}
-
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
-#[serde(rename_all = "snake_case")]
-enum FailsafeKind {
-    UwbLost,
-    PdopHigh,
-    NoPlacement,
-}
-
-#[derive(Debug, Clone)]
-struct Failsafe {
-    kind: FailsafeKind,
-    since: f64,
-    hold: Vec2,
-    acted: bool,
-}
-
 /// The core.
 #[derive(Debug)]
 pub struct Core {
@@ -217,7 +69,7 @@ pub struct Core {
     mission: Mission,
     link: Autopilot,
     ned: NedFromMap,
-    uwb: Uwb,
+    uwb: Session,
     serial_up: bool,
     serial_down_since: Option<f64>,
     mav_in: Decoder,
@@ -227,22 +79,16 @@ pub struct Core {
     next_setpoint: f64,
     next_second: f64,
     last_fix_t: Option<f64>,
-    last_good: Option<Vec2>,
     /// Take-off point, start time and starting height of the climb.
     takeoff_from: Option<(Vec2, f64, f64)>,
-    failsafe: Option<Failsafe>,
     pending_plan: Option<(u64, f64)>,
     plan_ids: u64,
     lost: Vec<u16>,
     added: Vec<u16>,
     last_snapshot: Option<Snapshot>,
-    flown: Vec<Vec2>,
-    returning: Option<Vec<Vec2>>,
     ended: bool,
-    pdop_bad_since: Option<f64>,
-    pdop_good_since: Option<f64>,
-    last_cleared: Option<(FailsafeKind, f64, f64)>,
-    battery_low: bool,
+    /// The failsafes: holds, hysteresis, escalation, the return route.
+    fs: Failsafes,
     became_anchor: bool,
     status_id: u16,
     now: f64,
@@ -255,59 +101,6 @@ pub struct Core {
     height_default_warned: bool,
 }
 
-/// Ranges older than this at a TLV poll are the module repeating its last answer.
-fn tlv_ranges(f: &LocationFrame) -> Vec<(u16, u32)> {
-    f.ranges
-        .iter()
-        .map(|r| (r.id, (r.dist_m * 1000.0).round() as u32))
-        .collect()
-}
-
-/// The mission configuration a daemon config and scenario give.
-pub fn mission_config(
-    cfg: &DaemonConfig,
-    s: &Scenario,
-    next_path: Option<Vec<[f64; 2]>>,
-) -> MissionConfig {
-    let end = match cfg.mission.end_action {
-        EndChoice::Land => EndAction::Land,
-        EndChoice::Return => EndAction::ReturnToStart,
-        EndChoice::Continue => EndAction::Continue {
-            path: next_path.unwrap_or_default(),
-        },
-    };
-    let mut m = sim::mission_config(
-        s,
-        sim::planner_for(s, sim::PlannerChoice::Ganp),
-        cfg.mission.seed,
-        end,
-    );
-    m.acceptance_radius_m = cfg.mission.acceptance_radius_m;
-    m.drop_settle_fixes = cfg.mission.drop_settle_fixes;
-    m.limits.selection = cfg.ranging.selection;
-    m.limits.range_margin_m = cfg.mission.range_margin_m;
-    m.offset.enabled = cfg.ranging.offset_correction;
-    m.fusion = FusionSettings {
-        calibration: cfg.ranging.calibration,
-        height_tolerance_m: cfg.ranging.height_tolerance_m,
-        residual_gate: cfg.ranging.residual_gate,
-        range_max_m: s.range_max_m,
-        refine: true,
-    };
-    m
-}
-
-/// The anchor map of a scenario with the per-anchor calibrations of the config.
-pub fn anchor_map(cfg: &DaemonConfig, s: &Scenario) -> AnchorMap {
-    let mut map = sim::anchor_map(s);
-    for (id, cal) in &cfg.ranging.anchor_calibration {
-        if let Some(k) = parse_id(id).and_then(|i| map.index_of(i)) {
-            map.set_calibration(k, *cal);
-        }
-    }
-    map
-}
-
 impl Core {
     /// A core for `cfg` flying `scenario`, resumed from `restored` if given.
     pub fn new(
@@ -316,8 +109,8 @@ impl Core {
         next_path: Option<Vec<[f64; 2]>>,
         restored: Option<&Snapshot>,
     ) -> Result<Self, String> {
-        let mcfg = mission_config(&cfg, scenario, next_path);
-        let mut map = anchor_map(&cfg, scenario);
+        let mcfg = cfg.mission_config(scenario, next_path);
+        let mut map = cfg.anchor_map(scenario);
         let mut lost = Vec::new();
         let mut added = Vec::new();
         let mission = match restored {
@@ -354,20 +147,12 @@ impl Core {
             },
             cfg.frame.plane_down_m,
         );
-        let uwb = match cfg.serial.interface {
-            Interface::Shell => Uwb::Shell {
-                dec: ShellDecoder::new(),
-                session: ShellSession::new(SessionTiming::default()),
-            },
-            Interface::Tlv => Uwb::Tlv {
-                dec: TlvDecoder::new(),
-                next_poll: f64::INFINITY,
-                last_byte: None,
-                last_ranges: Vec::new(),
-                last_change: 0.0,
-                queue: VecDeque::new(),
-            },
-        };
+        let uwb = Session::new(&SessionSettings {
+            interface: cfg.serial.interface,
+            update_rate_hz: cfg.serial.update_rate_hz,
+            stale_after_s: cfg.serial.stale_after_s,
+            shell_timing: SessionTiming::default(),
+        });
         let period = 1.0 / cfg.mavlink.setpoint_rate_hz;
         let mut core = Self {
             scenario_name: scenario.name.clone(),
@@ -384,21 +169,26 @@ impl Core {
             next_setpoint: 0.0,
             next_second: 0.0,
             last_fix_t: None,
-            last_good: None,
             takeoff_from: None,
-            failsafe: None,
             pending_plan: None,
             plan_ids: 0,
             lost,
             added,
             last_snapshot: None,
-            flown: Vec::new(),
-            returning: None,
             ended: false,
-            pdop_bad_since: None,
-            pdop_good_since: None,
-            last_cleared: None,
-            battery_low: false,
+            fs: Failsafes::new(FailsafeSettings {
+                pdop_hold_s: cfg.failsafe.pdop_hold_s,
+                action_after_s: cfg.failsafe.action_after_s,
+                action: cfg.failsafe.action,
+                // No placement: the configured end action (continue is impossible: land).
+                no_placement_action: match cfg.mission.end_action {
+                    EndChoice::Return => FailsafeAction::Return,
+                    _ => FailsafeAction::Land,
+                },
+                uwb_timeout_s: cfg.failsafe.uwb_timeout_s,
+                acceptance_radius_m: cfg.mission.acceptance_radius_m,
+                battery_land_percent: cfg.mission.battery_land_percent,
+            }),
             became_anchor: false,
             status_id: 0,
             now: 0.0,
@@ -411,9 +201,10 @@ impl Core {
             cfg,
         };
         let start = Record::Start {
+            version: record::VERSION,
             scenario_toml: scenario.to_toml(),
             path: core.mission.path().iter().map(|p| [p.x, p.y]).collect(),
-            config: serde_json::to_value(&core.cfg).unwrap_or(serde_json::Value::Null),
+            config: Some(Box::new(core.cfg.clone())),
             seed: core.cfg.mission.seed,
             resumed: restored.is_some(),
         };
@@ -494,26 +285,8 @@ impl Core {
             connected: true,
             gap_s: gap,
         });
-        match &mut self.uwb {
-            Uwb::Shell { dec, session } => {
-                *dec = ShellDecoder::new();
-                session.connected(now);
-            }
-            Uwb::Tlv {
-                dec,
-                next_poll,
-                last_byte,
-                ..
-            } => {
-                *dec = TlvDecoder::new();
-                *last_byte = None;
-                // A module left in shell mode leaves it on `quit`; in TLV mode the bytes are a
-                // broken frame, answered with an error and otherwise harmless.
-                self.out.push_back(Output::Serial(b"quit\r".to_vec()));
-                *next_poll = now + 0.3;
-            }
-        }
-        self.flush_serial();
+        self.uwb.connected(now);
+        self.flush_serial(now);
     }
 
     /// The serial port closed or failed at `now`.
@@ -527,116 +300,37 @@ impl Core {
                 connected: false,
                 gap_s: None,
             });
-            if let Uwb::Tlv { next_poll, .. } = &mut self.uwb {
-                *next_poll = f64::INFINITY;
-            }
+            self.uwb.disconnected();
         }
     }
 
-    fn flush_serial(&mut self) {
-        if let Uwb::Shell { session, .. } = &mut self.uwb {
-            if let Some(b) = session.poll_transmit() {
-                self.out.push_back(Output::Serial(b));
+    /// Hand on what the DWM1001 session wants written, then what it decoded: unusable input
+    /// to the record, then each location to fusion.
+    fn flush_serial(&mut self, now: f64) {
+        while let Some(b) = self.uwb.poll_transmit() {
+            self.out.push_back(Output::Serial(b));
+        }
+        let mut frames = Vec::new();
+        while let Some(ev) = self.uwb.poll_event() {
+            match ev {
+                SessionEvent::Location(f) => frames.push(f),
+                SessionEvent::Unusable(what) => self.record(Record::SerialInput { t: now, what }),
             }
+        }
+        for f in frames {
+            self.handle_location(now, &f);
         }
     }
 
     /// Bytes read from the serial port at `now`.
     pub fn handle_serial(&mut self, now: f64, data: &[u8]) {
         self.now = now;
-        let mut frames = Vec::new();
-        let mut notes = Vec::new();
-        match &mut self.uwb {
-            Uwb::Shell { dec, session } => {
-                dec.push(data);
-                while let Some(ev) = dec.next_event() {
-                    session.handle_event(now, &ev);
-                    match ev {
-                        ShellEvent::Location(f) => frames.push(f),
-                        ShellEvent::Malformed {
-                            offset,
-                            line,
-                            reason,
-                        } => notes.push(format!(
-                            "malformed lec line at byte {offset}: {reason}: {line:?}"
-                        )),
-                        ShellEvent::Overflow { offset, dropped } => notes.push(format!(
-                            "{dropped} bytes without a newline dropped at byte {offset}"
-                        )),
-                        _ => {}
-                    }
-                }
-            }
-            Uwb::Tlv {
-                dec,
-                last_byte,
-                queue,
-                ..
-            } => {
-                dec.push(data);
-                *last_byte = Some(now);
-                if Self::drain_tlv(dec, false, &mut frames, &mut notes) {
-                    if let Some(next) = queue.pop_front() {
-                        self.out.push_back(Output::Serial(next));
-                    }
-                }
-            }
-        }
-        for what in notes {
-            self.record(Record::SerialInput { t: now, what });
-        }
-        self.flush_serial();
-        for f in frames {
-            self.handle_location(now, &f);
-        }
-    }
-
-    fn drain_tlv(
-        dec: &mut TlvDecoder,
-        end_of_burst: bool,
-        frames: &mut Vec<LocationFrame>,
-        notes: &mut Vec<String>,
-    ) -> bool {
-        let mut answered = false;
-        while let Some(ev) = dec.next_event(end_of_burst) {
-            match ev {
-                TlvEvent::Location(f) => frames.push(f),
-                TlvEvent::Error { code, offset } => {
-                    answered = true;
-                    notes.push(format!(
-                        "TLV error {code} ({}) at byte {offset}",
-                        crate::dwm::tlv::status_text(code)
-                    ))
-                }
-                TlvEvent::Skipped { offset, count } => {
-                    notes.push(format!("{count} TLV bytes skipped at byte {offset}"))
-                }
-                TlvEvent::Ok { .. } => answered = true,
-            }
-        }
-        answered
+        self.uwb.handle_bytes(now, data);
+        self.flush_serial(now);
     }
 
     /// One location update from the DWM1001.
     fn handle_location(&mut self, now: f64, f: &LocationFrame) {
-        if let Uwb::Tlv {
-            last_ranges,
-            last_change,
-            ..
-        } = &mut self.uwb
-        {
-            // dwm_loc_get repeats the last ranges when nothing new was measured: repeated
-            // ranges are stale once older than the configured age.
-            let r = tlv_ranges(f);
-            if r == *last_ranges {
-                if now - *last_change > self.cfg.serial.stale_after_s {
-                    return;
-                }
-            } else {
-                *last_ranges = r;
-                *last_change = now;
-            }
-        }
         let samples: Vec<RangeSample> = f
             .ranges
             .iter()
@@ -647,16 +341,19 @@ impl Core {
             .collect();
         self.record(Record::Ranges {
             t: now,
-            ranges: samples.iter().map(|r| (fmt_id(r.id), r.range_m)).collect(),
+            ranges: samples
+                .iter()
+                .map(|r| (ShortAddr(r.id), r.range_m))
+                .collect(),
         });
         let height = match self.link.height_m() {
             Some(h) => h,
             None => {
                 if !self.height_default_warned {
                     self.height_default_warned = true;
-                    self.record(Record::Link {
+                    self.record(Record::HeightAssumed {
                         t: now,
-                        what: "no height from the autopilot yet: ranges projected with the flight height".into(),
+                        height_m: self.cfg.mission.altitude_m,
                     });
                 }
                 if self.link.flying() {
@@ -666,7 +363,7 @@ impl Core {
                 }
             }
         };
-        let steering = self.link.flying() && self.failsafe.is_none() && self.returning.is_none();
+        let steering = self.link.flying() && !self.fs.in_control();
         let res = if steering {
             self.mission.handle_ranges(now, &samples, height)
         } else {
@@ -695,52 +392,19 @@ impl Core {
                     sigma_y: fx.fix.covariance[(1, 1)].sqrt(),
                     cov_xy: fx.fix.covariance[(0, 1)],
                     pdop: fx.pdop,
-                    map_pdop,
+                    map_pdop: Some(map_pdop),
                     anchors: fx.used.len(),
                     rejected: fx.rejected.len(),
                 });
                 self.send_vision(now, p, &fx.fix.covariance);
-                let hold = self.cfg.failsafe.pdop_hold_s;
                 let good = map_pdop <= self.cfg_pdop_max();
-                if good {
-                    self.pdop_bad_since = None;
-                    self.pdop_good_since.get_or_insert(now);
-                } else {
-                    self.pdop_good_since = None;
-                    self.pdop_bad_since.get_or_insert(now);
-                }
-                let good_long = self.pdop_good_since.is_some_and(|t| now - t >= hold);
-                let bad_long = self.pdop_bad_since.is_some_and(|t| now - t >= hold);
-                if good {
-                    self.last_good = Some(p);
-                    if self.link.flying() && self.flown.last().is_none_or(|q| (q - p).norm() >= 1.0)
-                    {
-                        self.flown.push(p);
-                    }
-                    if let Some(fs) = &self.failsafe {
-                        let clears = match fs.kind {
-                            FailsafeKind::UwbLost => true,
-                            FailsafeKind::PdopHigh => good_long,
-                            FailsafeKind::NoPlacement => false,
-                        };
-                        if !fs.acted && clears {
-                            let what = format!("{:?} cleared", fs.kind);
-                            self.last_cleared = Some((fs.kind, fs.since, now));
-                            self.failsafe = None;
-                            self.record(Record::Failsafe {
-                                t: now,
-                                what: what.clone(),
-                            });
-                            self.status(
-                                MavSeverity::MAV_SEVERITY_NOTICE,
-                                &format!("ganpd: {what}"),
-                            );
-                        }
-                    }
-                } else if self.link.flying() && bad_long {
+                if self.fs.on_fix(now, p, good, self.link.flying()) {
                     self.begin_failsafe(now, FailsafeKind::PdopHigh);
                 }
-                self.step_return(now, p);
+                if self.fs.step_return(p) {
+                    self.ended = true;
+                }
+                self.drain_failsafes(now);
                 self.step_takeoff(now);
             }
             Err(e) => self.record(Record::NoFix {
@@ -764,46 +428,13 @@ impl Core {
         // The height is the autopilot's own (baro / range finder); UWB gives none: a large
         // variance keeps EKF2/EKF3 from fusing it should vertical fusion be enabled.
         let c = pose_covariance(&ncov, 100.0);
-        let usec = (now * 1e6) as u64;
-        let msg = match self.cfg.mavlink.vision_message {
-            VisionMessage::VisionPositionEstimate => {
-                MavMessage::VISION_POSITION_ESTIMATE(VISION_POSITION_ESTIMATE_DATA {
-                    usec,
-                    x: ned[0] as f32,
-                    y: ned[1] as f32,
-                    z: ned[2] as f32,
-                    roll: 0.0,
-                    pitch: 0.0,
-                    yaw: 0.0,
-                    covariance: c,
-                    reset_counter: self.vision_resets,
-                })
-            }
-            VisionMessage::Odometry => MavMessage::ODOMETRY(ODOMETRY_DATA {
-                time_usec: usec,
-                x: ned[0] as f32,
-                y: ned[1] as f32,
-                z: ned[2] as f32,
-                q: [f32::NAN, 0.0, 0.0, 0.0],
-                vx: f32::NAN,
-                vy: f32::NAN,
-                vz: f32::NAN,
-                rollspeed: f32::NAN,
-                pitchspeed: f32::NAN,
-                yawspeed: f32::NAN,
-                pose_covariance: c,
-                velocity_covariance: {
-                    let mut v = [0f32; 21];
-                    v[0] = f32::NAN;
-                    v
-                },
-                frame_id: MavFrame::MAV_FRAME_LOCAL_NED,
-                child_frame_id: MavFrame::MAV_FRAME_BODY_FRD,
-                reset_counter: self.vision_resets,
-                estimator_type: MavEstimatorType::MAV_ESTIMATOR_TYPE_VISION,
-                quality: -1,
-            }),
-        };
+        let msg = vision_message(
+            self.cfg.mavlink.vision_message,
+            (now * 1e6) as u64,
+            ned,
+            c,
+            self.vision_resets,
+        );
         self.send(&msg);
     }
 
@@ -857,16 +488,8 @@ impl Core {
                 return;
             }
             LinkEvent::Battery { percent } => {
-                if *percent < self.cfg.mission.battery_land_percent && !self.battery_low {
-                    self.battery_low = true;
-                    let text = format!("ganpd: battery {percent:.0} %: landing");
-                    self.record(Record::Failsafe {
-                        t: now,
-                        what: text.clone(),
-                    });
-                    self.status(MavSeverity::MAV_SEVERITY_WARNING, &text);
-                    self.link.land(now);
-                }
+                self.fs.battery(*percent);
+                self.drain_failsafes(now);
                 return;
             }
             LinkEvent::CommandDone {
@@ -876,9 +499,10 @@ impl Core {
             } => {
                 let (id, ok) = (*id, *accepted);
                 if !ok {
-                    self.record(Record::Link {
+                    self.record(Record::DropFailed {
                         t: now,
-                        what: format!("drop of {} failed: {detail}", fmt_id(id)),
+                        id: ShortAddr(id),
+                        detail: detail.clone(),
                     });
                 }
                 self.mission.handle_drop_ack(now, id, ok);
@@ -907,6 +531,7 @@ impl Core {
         self.record(Record::Link {
             t: now,
             what: format!("{e:?}"),
+            event: Some(e),
         });
     }
 
@@ -927,7 +552,7 @@ impl Core {
             PlanOutcome::NotNeeded => (Vec::new(), None, None, None, None),
             PlanOutcome::Plan(p) => (
                 p.manoeuvre.sites().map(|q| [q.x, q.y]).collect(),
-                Some(format!("{:?}", p.manoeuvre.kind)),
+                Some(p.manoeuvre.kind),
                 Some(p.predicted_max_pdop),
                 Some(p.horizon_end),
                 Some(p.stats.clone()),
@@ -969,20 +594,8 @@ impl Core {
                             crate::planner::PlannerKind::Offline { .. } => "offline",
                         }
                         .into(),
-                        index: req.index,
                         path_points: req.path.len(),
-                        budget: req.budget,
-                        seed: req.seed,
-                        pdop_max: req.limits.pdop_max,
-                        margin: req.limits.margin,
-                        detour_factor: req.limits.detour_factor,
-                        range_max_m: req.limits.range_max_m,
-                        range_margin_m: req.limits.range_margin_m,
-                        selection: req.limits.selection,
-                        verified_until: req.verified_until,
-                        pattern_start: req.pattern_start,
-                        settings: Box::new(req.planner.clone()),
-                        anchors: req.anchors.iter().map(|a| [a.x, a.y]).collect(),
+                        request: req.clone(),
                     });
                     self.out.push_back(Output::Plan { id, request: req });
                 }
@@ -1039,7 +652,7 @@ impl Core {
     // ----- failsafes and end of mission -----
 
     fn begin_failsafe(&mut self, now: f64, kind: FailsafeKind) {
-        if self.failsafe.as_ref().is_some_and(|f| f.kind == kind) || self.ended {
+        if self.fs.is_active(kind) || self.ended {
             return;
         }
         let retreat = if kind == FailsafeKind::PdopHigh {
@@ -1048,30 +661,11 @@ impl Core {
             None
         };
         let hold = retreat
-            .or(self.last_good)
+            .or(self.fs.last_good())
             .or_else(|| self.mission.fix().map(|f| f.fix.position))
             .unwrap_or_else(|| self.mission.path()[0]);
-        // Back in the same failsafe within 10 s of clearing it: the clock keeps running, so a
-        // hold that keeps flapping still reaches its configured action.
-        let since = match self.last_cleared {
-            Some((k, since, cleared)) if k == kind && now - cleared < 10.0 => since,
-            _ => now,
-        };
-        self.failsafe = Some(Failsafe {
-            kind,
-            since,
-            hold,
-            acted: false,
-        });
-        let what = format!("{kind:?}: holding at {:.2},{:.2}", hold.x, hold.y);
-        self.record(Record::Failsafe {
-            t: now,
-            what: what.clone(),
-        });
-        self.status(
-            MavSeverity::MAV_SEVERITY_CRITICAL,
-            &format!("ganpd failsafe {what}"),
-        );
+        self.fs.begin(now, kind, hold);
+        self.drain_failsafes(now);
     }
 
     /// Where a PdopHigh hold goes: the latest point flown (the last good fix, then the track
@@ -1081,66 +675,35 @@ impl Core {
     fn retreat_point(&self) -> Option<Vec2> {
         let lim = self.mission.limits();
         let anchors = self.mission.map().positions();
-        self.last_good
-            .iter()
-            .chain(self.flown.iter().rev())
-            .copied()
+        self.fs
+            .retreat_candidates()
             .find(|&q| lim.pdop(&anchors, q) <= lim.path_limit())
     }
 
-    fn escalate_failsafe(&mut self, now: f64) {
-        let Some(fs) = self.failsafe.clone() else {
-            return;
-        };
-        if fs.acted || now < fs.since + self.cfg.failsafe.action_after_s {
-            return;
-        }
-        let action = if fs.kind == FailsafeKind::NoPlacement {
-            // No placement: the configured end action (continue is impossible: land).
-            match self.cfg.mission.end_action {
-                EndChoice::Return => FailsafeAction::Return,
-                _ => FailsafeAction::Land,
-            }
-        } else {
-            self.cfg.failsafe.action
-        };
-        if let Some(f) = self.failsafe.as_mut() {
-            f.acted = true;
-        }
-        let what = format!("{:?} after {:.0} s: {action:?}", fs.kind, now - fs.since);
-        self.record(Record::Failsafe {
-            t: now,
-            what: what.clone(),
-        });
-        self.status(
-            MavSeverity::MAV_SEVERITY_CRITICAL,
-            &format!("ganpd failsafe {what}"),
-        );
-        match action {
-            FailsafeAction::Wait => {}
-            FailsafeAction::Land => self.link.land(now),
-            FailsafeAction::Return => {
-                let mut route = self.flown.clone();
-                route.reverse();
-                self.returning = Some(route);
-            }
-        }
-    }
-
-    fn step_return(&mut self, now: f64, p: Vec2) {
-        let r = self.cfg.mission.acceptance_radius_m;
-        if let Some(route) = self.returning.as_mut() {
-            while route.first().is_some_and(|q| (q - p).norm() <= r.max(0.5)) {
-                route.remove(0);
-            }
-            if route.is_empty() {
-                self.returning = None;
-                self.record(Record::Failsafe {
-                    t: now,
-                    what: "returned along the flown path: landing".into(),
-                });
-                self.link.land(now);
-                self.ended = true;
+    /// Carry out what the failsafes want: records, STATUSTEXT, landings.
+    fn drain_failsafes(&mut self, now: f64) {
+        while let Some(o) = self.fs.poll_output() {
+            match o {
+                FailsafeOutput::Event {
+                    event,
+                    what,
+                    status,
+                } => {
+                    self.record(Record::Failsafe {
+                        t: now,
+                        what,
+                        event: Some(event),
+                    });
+                    if let Some((sev, text)) = status {
+                        let sev = match sev {
+                            Severity::Notice => MavSeverity::MAV_SEVERITY_NOTICE,
+                            Severity::Warning => MavSeverity::MAV_SEVERITY_WARNING,
+                            Severity::Critical => MavSeverity::MAV_SEVERITY_CRITICAL,
+                        };
+                        self.status(sev, &text);
+                    }
+                }
+                FailsafeOutput::Land => self.link.land(now),
             }
         }
     }
@@ -1159,9 +722,9 @@ impl Core {
             };
             if reached {
                 self.link.airborne();
-                self.record(Record::Link {
+                self.record(Record::Airborne {
                     t: now,
-                    what: format!("airborne at {target:.2} m"),
+                    height_m: target,
                 });
                 self.drain_link(now);
             }
@@ -1186,26 +749,13 @@ impl Core {
         }
         // Land and become part of the infrastructure: the onboard DWM1001 turns into an
         // anchor at the landed position.
-        let Some(p) = self.last_good else { return };
+        let Some(p) = self.fs.last_good() else { return };
         self.became_anchor = true;
         let mm = |v: f64| (v * 1000.0).round() as i32;
         let pos = [mm(p.x), mm(p.y), 0];
-        match &mut self.uwb {
-            Uwb::Shell { .. } => self
-                .out
-                .push_back(Output::Serial(crate::dwm::shell::encode_become_anchor(pos))),
-            Uwb::Tlv {
-                next_poll, queue, ..
-            } => {
-                // No more polling: the module is about to reset into anchor mode.
-                *next_poll = f64::INFINITY;
-                let mut reqs: VecDeque<Vec<u8>> = crate::dwm::tlv::encode_become_anchor(pos).into();
-                if let Some(first) = reqs.pop_front() {
-                    self.out.push_back(Output::Serial(first));
-                }
-                *queue = reqs;
-            }
-        }
+        // No more polling (TLV): the module is about to reset into anchor mode.
+        self.uwb.become_anchor(pos);
+        self.flush_serial(now);
         let id = self.cfg.serial.tag_id.clone();
         if let Some(i) = id.as_deref().and_then(parse_id) {
             self.mission.add_surveyed(i, p, 0.0);
@@ -1213,7 +763,7 @@ impl Core {
         }
         self.record(Record::BecameAnchor {
             t: now,
-            id,
+            id: id.as_deref().and_then(parse_id).map(ShortAddr),
             x: p.x,
             y: p.y,
         });
@@ -1232,65 +782,16 @@ impl Core {
             .next_setpoint
             .min(self.next_second)
             .min(self.link.poll_timeout());
-        match &self.uwb {
-            Uwb::Shell { session, .. } if self.serial_up => t = t.min(session.poll_timeout()),
-            Uwb::Tlv {
-                next_poll,
-                last_byte,
-                ..
-            } => {
-                t = t.min(*next_poll);
-                if let Some(b) = last_byte {
-                    t = t.min(b + 0.02);
-                }
-            }
-            _ => {}
-        }
-        if let Some(fs) = &self.failsafe {
-            if !fs.acted {
-                t = t.min(fs.since + self.cfg.failsafe.action_after_s);
-            }
-        }
-        if let Some(f) = self.last_fix_t {
-            if self.failsafe.is_none() {
-                t = t.min(f + self.cfg.failsafe.uwb_timeout_s);
-            }
-        }
-        t
+        t = t.min(self.uwb.poll_timeout());
+        t.min(self.fs.poll_timeout(self.last_fix_t))
     }
 
     /// Advance every timer to `now`.
     pub fn handle_timeout(&mut self, now: f64) {
         self.now = now;
         // Serial session.
-        let mut frames = Vec::new();
-        let mut notes = Vec::new();
-        match &mut self.uwb {
-            Uwb::Shell { session, .. } if self.serial_up => session.handle_timeout(now),
-            Uwb::Tlv {
-                dec,
-                next_poll,
-                last_byte,
-                ..
-            } => {
-                if last_byte.is_some_and(|b| now >= b + 0.02) {
-                    *last_byte = None;
-                    Self::drain_tlv(dec, true, &mut frames, &mut notes);
-                }
-                if now >= *next_poll {
-                    self.out.push_back(Output::Serial(vec![0x0C, 0x00]));
-                    *next_poll = now + 1.0 / self.cfg.serial.update_rate_hz;
-                }
-            }
-            _ => {}
-        }
-        for what in notes {
-            self.record(Record::SerialInput { t: now, what });
-        }
-        self.flush_serial();
-        for f in frames {
-            self.handle_location(now, &f);
-        }
+        self.uwb.handle_timeout(now);
+        self.flush_serial(now);
         // Autopilot link.
         self.link.handle_timeout(now);
         self.drain_link(now);
@@ -1304,25 +805,24 @@ impl Core {
             if self.takeoff_from.is_none_or(|(_, t, _)| t < since) {
                 // Climb from where the vehicle is: on the ground, or already in the air when
                 // the operator hands over (or after a restart).
-                let p = self.last_good.unwrap_or_else(|| self.mission.path()[0]);
+                let p = self
+                    .fs
+                    .last_good()
+                    .unwrap_or_else(|| self.mission.path()[0]);
                 let h0 = self.link.height_m().unwrap_or(0.0).max(0.0);
                 self.takeoff_from = Some((p, since, h0));
             }
             self.step_takeoff(now);
         }
         // UWB failsafe.
-        if let Some(f) = self.last_fix_t {
-            if now >= f + self.cfg.failsafe.uwb_timeout_s
-                && self.link.flying()
-                && self
-                    .failsafe
-                    .as_ref()
-                    .is_none_or(|x| x.kind != FailsafeKind::UwbLost)
-            {
-                self.begin_failsafe(now, FailsafeKind::UwbLost);
-            }
+        if self
+            .fs
+            .uwb_lost_due(now, self.last_fix_t, self.link.flying())
+        {
+            self.begin_failsafe(now, FailsafeKind::UwbLost);
         }
-        self.escalate_failsafe(now);
+        self.fs.handle_timeout(now);
+        self.drain_failsafes(now);
         // Setpoint stream.
         if now >= self.next_setpoint {
             self.stream_setpoint(now);
@@ -1349,7 +849,8 @@ impl Core {
                 // armed (in the air after a restart or with a pilot), so that the switch to
                 // OFFBOARD does not pull it down.
                 let p = self
-                    .last_good
+                    .fs
+                    .last_good()
                     .or_else(|| self.mission.fix().map(|f| f.fix.position))?;
                 let h = if self.link.armed() {
                     self.link.height_m().unwrap_or(0.0).max(0.0)
@@ -1368,16 +869,14 @@ impl Core {
             }
             Phase::Paused { .. } => {
                 let p = self
-                    .last_good
+                    .fs
+                    .last_good()
                     .or_else(|| self.mission.fix().map(|f| f.fix.position))?;
                 Some((p, self.link.height_m().unwrap_or(alt)))
             }
             Phase::Flying => {
-                if let Some(fs) = &self.failsafe {
-                    return Some((fs.hold, alt));
-                }
-                if let Some(r) = &self.returning {
-                    return r.first().map(|q| (*q, alt));
+                if self.fs.in_control() {
+                    return self.fs.target().map(|q| (q, alt));
                 }
                 self.mission.target().map(|q| (q, alt))
             }
@@ -1408,7 +907,7 @@ impl Core {
             self.next_signing_persist = now + 10.0;
             self.signing_persisted = self.signing_checkpoint();
         }
-        let state = if self.failsafe.is_some() {
+        let state = if self.fs.active().is_some() {
             MavState::MAV_STATE_CRITICAL
         } else if self.link.flying() {
             MavState::MAV_STATE_ACTIVE
@@ -1429,7 +928,7 @@ impl Core {
             .iter()
             .filter(|a| a.dropped.is_some())
             .count();
-        let code = state_code(self.mission.state());
+        let code = f64::from(self.mission.state().code());
         for (name, v) in [("PDOP", pdop), ("ANCHORS", dropped as f64), ("STATE", code)] {
             let m = Autopilot::named_value(ms, name, v);
             self.send(&m);
@@ -1451,13 +950,15 @@ impl Core {
             .anchors()
             .iter()
             .map(|a| AnchorRow {
-                id: fmt_id(a.id),
+                id: ShortAddr(a.id),
                 x: a.position.x,
                 y: a.position.y,
                 source: match &a.dropped {
-                    None => "surveyed",
-                    Some(d) if matches!(d.status, OffsetStatus::Corrected { .. }) => "corrected",
-                    Some(_) => "dropped",
+                    None => AnchorSource::Surveyed,
+                    Some(d) if matches!(d.status, OffsetStatus::Corrected { .. }) => {
+                        AnchorSource::Corrected
+                    }
+                    Some(_) => AnchorSource::Dropped,
                 },
             })
             .collect();
@@ -1472,19 +973,5 @@ impl Core {
             self.last_snapshot = Some(snap.clone());
             self.out.push_back(Output::Persist(Box::new(snap)));
         }
-    }
-}
-
-/// The STATE value sent as NAMED_VALUE_FLOAT: 0 mission, 1 planning, 2 deployment, 3 placed,
-/// 4 returning, 5 finished, 6 failed.
-pub fn state_code(s: State) -> f64 {
-    match s {
-        State::Mission => 0.0,
-        State::Planning => 1.0,
-        State::Deployment => 2.0,
-        State::Placed => 3.0,
-        State::Returning => 4.0,
-        State::Finished => 5.0,
-        State::Failed => 6.0,
     }
 }

@@ -1,16 +1,15 @@
 //! The onboard daemon (`ganpd run`).
 //!
 //! - [`core`]: the sans-IO autonomy core (fusion, mission, autopilot link, failsafes);
+//! - [`failsafe`]: the failsafes (holds, hysteresis, escalation, the return route);
 //! - [`run`]: the tokio drivers that move bytes between endpoints and the core;
 //! - [`service`]: start-up checks, logging, signals, exit codes;
 //! - [`state`]: the persisted anchor map and mission progress;
-//! - [`link`]: MAVLink endpoint addresses;
-//! - [`mcap`], [`foxglove`]: the flight record as MCAP, with Foxglove's well-known schemas.
+//! - [`clock`]: the core's clock as the drivers read it (wall, or SITL's pausing clock).
 
+pub mod clock;
 pub mod core;
-pub mod foxglove;
-pub mod link;
-pub mod mcap;
+pub mod failsafe;
 pub mod run;
 pub mod service;
 pub mod state;

@@ -11,11 +11,12 @@
 //! - flight log: one JSON line per core record;
 //! - systemd: READY once the endpoints are open, WATCHDOG from the main loop only.
 
-use super::core::{Core, Output, Record};
-use super::link::Address;
+use super::core::{Core, Output};
 use super::state::{self, Snapshot};
-use crate::clock::Clock;
+use crate::daemon::clock::Clock;
+use crate::mav::link::Address;
 use crate::planner;
+use crate::record::Record;
 use std::future::Future;
 use std::io;
 use std::path::PathBuf;
@@ -245,6 +246,12 @@ fn log_record(r: &Record) {
             connected, gap_s, ..
         } => tracing::info!(connected, gap_s = ?gap_s, "serial"),
         Record::Link { what, .. } => tracing::info!(link = %what),
+        Record::HeightAssumed { height_m, .. } => tracing::warn!(
+            height_m,
+            "no height from the autopilot yet: ranges projected with the flight height"
+        ),
+        Record::Airborne { height_m, .. } => tracing::info!(height_m, "airborne"),
+        Record::DropFailed { id, detail, .. } => tracing::warn!(%id, %detail, "drop failed"),
         Record::BecameAnchor { id, x, y, .. } => tracing::info!(?id, x, y, "became an anchor"),
         Record::Start { seed, resumed, .. } => {
             tracing::info!(seed, resumed, "flight record started")
@@ -430,7 +437,9 @@ impl LogWriter {
         let mut jsonl = sinks.flight_log.as_deref().map(open_append).transpose()?;
         let mut tlog = sinks.tlog.as_deref().map(open_append).transpose()?;
         let mut mcap = match &sinks.mcap {
-            Some(p) => Some(super::mcap::McapWriter::new(open_append(&fresh_path(p))?)?),
+            Some(p) => Some(crate::record::mcap::McapWriter::new(open_append(
+                &fresh_path(p),
+            )?)?),
             None => None,
         };
         let (tx, rx) = std::sync::mpsc::channel::<LogItem>();
@@ -441,15 +450,14 @@ impl LogWriter {
                 for item in rx {
                     match item {
                         LogItem::Record(r, ns) => {
-                            let Ok(v) = serde_json::to_value(&*r) else {
+                            let Ok(line) = serde_json::to_string(&*r) else {
                                 continue;
                             };
-                            let line = v.to_string();
                             if let Some(w) = jsonl.as_mut() {
                                 writeln!(w, "{line}")?;
                             }
                             if let Some(m) = mcap.as_mut() {
-                                m.flight_record(&v, &line, ns)?;
+                                m.flight_record(&r, &line, ns)?;
                             }
                         }
                         LogItem::Tlog(frame, us) => {

@@ -5,12 +5,11 @@
 //! copied aside and start-up refused with exit 65 unless `--fresh`), then the endpoints.
 
 use super::core::Core;
-use super::link::Address;
 use super::run::{self, DriverSettings, Sinks};
 use super::state::{self, Loaded};
 use crate::config::{self, DaemonConfig, EX_CONFIG, EndChoice, LogFormat};
 use crate::mav::signing;
-use crate::scenario::Scenario;
+use crate::mission::scenario::Scenario;
 use std::path::{Path, PathBuf};
 
 /// `sysexits.h` EX_DATAERR: the state file is corrupt.
@@ -204,8 +203,7 @@ pub fn main(config_file: Option<PathBuf>, fresh: bool) -> Result<(), Stop> {
             base,
         );
     }
-    let mavlink = Address::parse(&cfg.mavlink.address)
-        .map_err(|e| stop(EX_CONFIG, format!("key `mavlink.address`: {e}")))?;
+    let mavlink = cfg.mavlink.address.clone();
     let unix = std::time::SystemTime::now()
         .duration_since(std::time::UNIX_EPOCH)
         .map(|d| d.as_secs())
@@ -221,7 +219,7 @@ pub fn main(config_file: Option<PathBuf>, fresh: bool) -> Result<(), Stop> {
         mavlink,
         reconnect_initial_s: cfg.serial.reconnect_initial_s,
         reconnect_max_s: cfg.serial.reconnect_max_s,
-        clock: std::sync::Arc::new(crate::clock::Clock::wall()),
+        clock: std::sync::Arc::new(crate::daemon::clock::Clock::wall()),
     };
     let serial = run::serial_port_opener(cfg.serial.port.clone(), cfg.serial.baud);
     let rt = tokio::runtime::Builder::new_current_thread()

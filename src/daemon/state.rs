@@ -6,9 +6,9 @@
 //! mission over it unless told to (`--fresh`), since it may list anchors already in the field.
 //! (Copied, not moved: a service manager restarting the daemon must meet the same refusal.)
 
-use crate::anchors::{AnchorMap, Dropped, OffsetStatus};
-use crate::geometry::Vec2;
+use crate::math::geometry::Vec2;
 use crate::mission::Progress;
+use crate::nav::anchors::{AnchorMap, Dropped, OffsetStatus};
 use nalgebra::Matrix2;
 use serde::{Deserialize, Serialize};
 use std::io::Write;
@@ -84,7 +84,7 @@ impl Snapshot {
             if let Some(d) = &a.dropped {
                 let c = d.covariance;
                 dropped.push(DroppedRecord {
-                    id: crate::anchors::fmt_id(a.id),
+                    id: crate::nav::anchors::fmt_id(a.id),
                     t: d.t,
                     estimate: [d.estimate.x, d.estimate.y],
                     covariance: [c[(0, 0)], c[(0, 1)], c[(1, 0)], c[(1, 1)]],
@@ -94,7 +94,7 @@ impl Snapshot {
                 });
             } else if added_ids.contains(&a.id) {
                 added.push(SurveyedRecord {
-                    id: crate::anchors::fmt_id(a.id),
+                    id: crate::nav::anchors::fmt_id(a.id),
                     position: [a.position.x, a.position.y],
                     z: a.z,
                 });
@@ -106,7 +106,10 @@ impl Snapshot {
             progress,
             dropped,
             added,
-            lost: lost.iter().map(|&i| crate::anchors::fmt_id(i)).collect(),
+            lost: lost
+                .iter()
+                .map(|&i| crate::nav::anchors::fmt_id(i))
+                .collect(),
             signing_timestamp: None,
         }
     }
@@ -114,7 +117,7 @@ impl Snapshot {
     /// Put the persisted anchors into `map` (which holds the surveyed ones).
     pub fn restore_into(&self, map: &mut AnchorMap) -> Result<(), String> {
         for r in &self.dropped {
-            let id = crate::anchors::parse_id(&r.id).ok_or_else(|| {
+            let id = crate::nav::anchors::parse_id(&r.id).ok_or_else(|| {
                 format!("dropped anchor `{}`: not a 4-hex-digit short address", r.id)
             })?;
             let c = Matrix2::new(
@@ -132,7 +135,7 @@ impl Snapshot {
             map.restore_dropped(id, d, Vec2::new(r.position[0], r.position[1]), r.z);
         }
         for r in &self.added {
-            let id = crate::anchors::parse_id(&r.id).ok_or_else(|| {
+            let id = crate::nav::anchors::parse_id(&r.id).ok_or_else(|| {
                 format!("added anchor `{}`: not a 4-hex-digit short address", r.id)
             })?;
             map.add_surveyed(id, Vec2::new(r.position[0], r.position[1]), r.z);

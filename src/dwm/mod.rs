@@ -4,11 +4,14 @@
 //!   that enters the shell and starts the stream without tripping its toggles.
 //! - [`tlv`]: the generic (TLV) mode's `dwm_loc_get` request and response (decoder and
 //!   encoder).
+//! - [`session`]: the TLV polling session, and either interface's session behind one
+//!   interface (bytes and times in; bytes, locations and notes out).
 //!
 //! Decoders never panic and resynchronise within one line (shell) or one frame (TLV); what
 //! they cannot use is reported with its byte offset, never silently dropped. The simulator
 //! writes the same bytes through the encoders here.
 
+pub mod session;
 pub mod shell;
 pub mod tlv;
 

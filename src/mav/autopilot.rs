@@ -18,15 +18,53 @@
 //! - the mode is never re-requested after the autopilot left OFFBOARD/GUIDED on its own: the
 //!   link pauses and resumes only when the vehicle is back in that mode (the operator's call).
 
-use crate::config::{Autopilot as Flavour, DropMechanism, DropSection};
 use mavlink::MavHeader;
 use mavlink::dialects::common::*;
+use serde::{Deserialize, Serialize};
 use std::collections::VecDeque;
 
 /// PX4 custom main mode OFFBOARD.
 pub const PX4_MAIN_MODE_OFFBOARD: u32 = 6;
 /// ArduPilot Copter GUIDED.
 pub const ARDUPILOT_MODE_GUIDED: u32 = 4;
+
+/// Which autopilot firmware the daemon talks to.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Flavour {
+    /// PX4: OFFBOARD (custom main mode 6), setpoints streaming before the switch.
+    Px4,
+    /// ArduPilot Copter: GUIDED (mode 4), NAV_TAKEOFF.
+    Ardupilot,
+}
+
+/// The release mechanism of the anchor payload.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum DropMechanism {
+    /// MAV_CMD_DO_GRIPPER (211), release.
+    Gripper,
+    /// MAV_CMD_DO_SET_SERVO (183) to the release PWM.
+    Servo,
+    /// MAV_CMD_DO_SET_ACTUATOR (187) to the release value.
+    Actuator,
+}
+
+/// How the anchor payload is released (config section `[drop]`).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct DropSettings {
+    /// Release mechanism.
+    pub mechanism: DropMechanism,
+    /// Gripper instance (MAV_CMD_DO_GRIPPER param1).
+    pub gripper_instance: u8,
+    /// Servo output number and release PWM, microseconds.
+    pub servo_number: u8,
+    pub servo_release_pwm: u16,
+    /// Actuator index (1..=6) and release value (-1..=1).
+    pub actuator_index: u8,
+    pub actuator_release_value: f64,
+}
 
 /// Link settings.
 #[derive(Debug, Clone, PartialEq)]
@@ -53,14 +91,15 @@ pub struct LinkSettings {
     /// Take-off height above the anchors' plane, metres.
     pub takeoff_height_m: f64,
     /// Drop mechanism and its parameters.
-    pub drop: DropSection,
+    pub drop: DropSettings,
     /// ArduPilot: the EKF origin to set on latching (latitude, longitude degrees, altitude
     /// metres AMSL).
     pub ekf_origin: Option<[f64; 3]>,
 }
 
 /// Where the flight stands.
-#[derive(Debug, Clone, PartialEq)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(tag = "phase", rename_all = "snake_case")]
 pub enum Phase {
     /// No autopilot heard yet.
     NoAutopilot,
@@ -85,7 +124,8 @@ pub enum Phase {
 }
 
 /// What a command was for.
-#[derive(Clone, Copy, PartialEq, Eq)]
+#[derive(Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(tag = "purpose", rename_all = "snake_case")]
 pub enum Purpose {
     /// Mode switch to OFFBOARD/GUIDED.
     SetMode,
@@ -108,13 +148,16 @@ impl std::fmt::Debug for Purpose {
             Purpose::Arm => f.write_str("Arm"),
             Purpose::Takeoff => f.write_str("Takeoff"),
             Purpose::Land => f.write_str("Land"),
-            Purpose::Drop { id } => write!(f, "Drop {{ id: {} }}", crate::anchors::fmt_id(*id)),
+            Purpose::Drop { id } => {
+                write!(f, "Drop {{ id: {} }}", crate::addr::ShortAddr(*id))
+            }
         }
     }
 }
 
-/// Something the core must know.
-#[derive(Debug, Clone, PartialEq)]
+/// Something the core must know (recorded as the `event` of a `link` record).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(tag = "event", rename_all = "snake_case")]
 pub enum LinkEvent {
     /// Latched onto the autopilot.
     Latched { system_id: u8, component_id: u8 },
@@ -404,10 +447,20 @@ impl Autopilot {
         let f = self.in_flight.take().expect("checked above");
         let accepted = ack.result == MavResult::MAV_RESULT_ACCEPTED;
         let detail = format!("{:?}", ack.result);
-        self.command_done(now, f.purpose, accepted, detail);
+        let retry = ack.result == MavResult::MAV_RESULT_TEMPORARILY_REJECTED;
+        self.command_done(now, f.purpose, accepted, retry, detail);
     }
 
-    fn command_done(&mut self, now: f64, purpose: Purpose, accepted: bool, detail: String) {
+    /// A command finished: `accepted`, or refused (`temporarily`: the autopilot said it may
+    /// accept it later), with the reason as text for the record.
+    fn command_done(
+        &mut self,
+        now: f64,
+        purpose: Purpose,
+        accepted: bool,
+        temporarily: bool,
+        detail: String,
+    ) {
         self.event(LinkEvent::CommandDone {
             purpose,
             accepted,
@@ -429,9 +482,7 @@ impl Autopilot {
                     );
                 }
             }
-            (Purpose::SetMode, false)
-                if detail == "MAV_RESULT_TEMPORARILY_REJECTED" && !self.mode_retried =>
-            {
+            (Purpose::SetMode, false) if temporarily && !self.mode_retried => {
                 // "Temporarily": PX4 says so when the stream has not run long enough. One more
                 // lead period, once; a second refusal stands.
                 self.mode_retried = true;
@@ -592,7 +643,7 @@ impl Autopilot {
             }
             // Commands to a silent autopilot are abandoned, not queued up.
             if let Some(f) = self.in_flight.take() {
-                self.command_done(now, f.purpose, false, "heartbeat lost".into());
+                self.command_done(now, f.purpose, false, false, "heartbeat lost".into());
             }
             self.queue.clear();
         }
@@ -608,7 +659,7 @@ impl Autopilot {
             } else {
                 let f = self.in_flight.take().expect("checked");
                 let detail = format!("no COMMAND_ACK after {} sends", f.sends);
-                self.command_done(now, f.purpose, false, detail);
+                self.command_done(now, f.purpose, false, false, detail);
             }
         }
         if let Phase::Lead { since } = self.phase {
@@ -704,21 +755,6 @@ impl Autopilot {
     }
 }
 
-/// The upper triangle (21 entries, row-major) of a 6x6 pose covariance with x, y, z variances
-/// and cross terms from `ned_cov` (north, east), `var_down`, and angles unknown.
-pub fn pose_covariance(ned_cov: &nalgebra::Matrix2<f64>, var_down: f64) -> [f32; 21] {
-    let mut c = [0f32; 21];
-    c[0] = ned_cov[(0, 0)] as f32;
-    c[1] = ned_cov[(0, 1)] as f32;
-    c[6] = ned_cov[(1, 1)] as f32;
-    c[11] = var_down as f32;
-    // Roll, pitch, yaw not estimated: a large variance keeps any consumer from trusting them.
-    c[15] = 1e3;
-    c[18] = 1e3;
-    c[20] = 1e3;
-    c
-}
-
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -736,7 +772,7 @@ mod tests {
             auto_start,
             takeoff_height_m: 1.5,
             ekf_origin: Some([46.07, 11.12, 200.0]),
-            drop: DropSection {
+            drop: DropSettings {
                 mechanism: DropMechanism::Gripper,
                 gripper_instance: 1,
                 servo_number: 9,

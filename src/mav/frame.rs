@@ -5,7 +5,7 @@
 //! MAVLink boundary goes through [`NedFromMap`], written once, so a frame mistake reads wrong
 //! on the page (`ned_from_map` applied to a map point gives a NED point).
 
-use crate::geometry::Vec2;
+use crate::math::geometry::Vec2;
 use nalgebra::Matrix2;
 
 /// Map frame to local NED.
@@ -19,17 +19,6 @@ pub struct NedFromMap {
     pub origin_east_m: f64,
     /// The anchors' plane in local NED (down, metres): height 0 in the map.
     pub plane_down_m: f64,
-}
-
-impl From<&crate::config::FrameSection> for NedFromMap {
-    fn from(f: &crate::config::FrameSection) -> Self {
-        Self {
-            map_x_heading_deg: f.map_x_heading_deg,
-            origin_north_m: f.origin_north_m,
-            origin_east_m: f.origin_east_m,
-            plane_down_m: f.plane_down_m,
-        }
-    }
 }
 
 impl NedFromMap {

@@ -1,8 +1,11 @@
 //! MAVLink for a companion computer, without I/O: frames ([`codec`]), the autopilot link state
 //! machine ([`autopilot`]), the map-to-NED transform ([`frame`]) and message signing
-//! ([`signing`]).
+//! ([`signing`]), the endpoint addresses ([`link`]) and the
+//! vision position messages ([`vision`]).
 
 pub mod autopilot;
 pub mod codec;
 pub mod frame;
+pub mod link;
 pub mod signing;
+pub mod vision;

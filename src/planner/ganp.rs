@@ -30,11 +30,53 @@
 
 use super::manoeuvre::{Manoeuvre, Timeline, TimelineCheck, choose};
 use super::{Plan, PlanOutcome, PlanRequest, PlanStats};
-use crate::geometry::{Vec2, left_normal};
-use crate::scenario::GanpSettings;
+use crate::math::geometry::{Vec2, left_normal};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use rayon::prelude::*;
+use serde::{Deserialize, Serialize};
+
+/// GANP tuning (paper section III); every field has a default.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct GanpSettings {
+    /// Horizon r, in path points.
+    pub horizon_points: usize,
+    /// Number of sub-areas n along the horizon.
+    pub sub_areas: usize,
+    /// Width w of the search region, metres (w/2 each side of the chord).
+    pub width_m: f64,
+    /// Fraction of p^m the predicted PDoP must stay under (the paper's 95 % margin for anchor
+    /// offsets).
+    pub margin: f64,
+    /// p* / p^m on the deployment detours (the paper's tighter threshold, p* < p^m).
+    pub detour_factor: f64,
+    /// GA population size.
+    pub population: usize,
+    /// GA generations.
+    pub generations: usize,
+    /// Generations without improvement after which the GA stops early.
+    pub stall_generations: usize,
+    /// Spacing of the samples the constraint checks along detours and path, metres.
+    pub check_spacing_m: f64,
+}
+
+impl Default for GanpSettings {
+    fn default() -> Self {
+        // r, n, w from the paper's Table FactorComb "average" row (27 m rounded to 30 m).
+        Self {
+            horizon_points: 30,
+            sub_areas: 3,
+            width_m: 30.0,
+            margin: 0.95,
+            detour_factor: 0.95,
+            population: 16,
+            generations: 25,
+            stall_generations: 6,
+            check_spacing_m: 0.5,
+        }
+    }
+}
 
 /// Largest number of sub-areas (and so of anchors per plan).
 pub const MAX_SUB_AREAS: usize = 6;
@@ -553,7 +595,7 @@ mod tests {
 
     #[test]
     fn the_present_point_does_not_trigger_a_plan() {
-        use crate::geometry::v2;
+        use crate::math::geometry::v2;
         use crate::planner::{Limits, PlannerKind};
         let settings = GanpSettings::default();
         let anchors = vec![

@@ -11,17 +11,20 @@
 //! detour limit p* on detour samples: the paper's OEPP, not only its OPP.
 
 use super::Limits;
-use crate::geometry::Vec2;
-use crate::pdop::{PdopScratch, Selection, subset_with};
+use crate::math::geometry::Vec2;
+use crate::math::pdop::{PdopScratch, Selection, subset_with};
 use serde::Serialize;
 
 /// Which shape a manoeuvre has.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
+/// (Records of version 1 spelt them `BackAndForth` and `Sequential`.)
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, serde::Deserialize)]
 #[serde(rename_all = "snake_case")]
 pub enum ManoeuvreKind {
     /// One out-and-back detour per anchor, each from its own junction.
+    #[serde(alias = "BackAndForth")]
     BackAndForth,
     /// One tour over every site from the first junction and back to it.
+    #[serde(alias = "Sequential")]
     Sequential,
 }
 
@@ -351,7 +354,7 @@ fn record(p: f64, limit: f64, acc: &mut TimelineCheck) {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::geometry::v2;
+    use crate::math::geometry::v2;
 
     fn line(n: usize) -> Vec<Vec2> {
         (0..n).map(|k| v2(k as f64, 0.0)).collect()
@@ -391,7 +394,7 @@ mod tests {
         let base = [v2(0.0, -5.0), v2(0.0, 5.0), v2(10.0, -5.0), v2(10.0, 5.0)];
         let path: Vec<Vec2> = (0..31).map(|k| v2(k as f64, 0.0)).collect();
         let limits = Limits {
-            selection: crate::pdop::Selection::Best,
+            selection: crate::math::pdop::Selection::Best,
             pdop_max: 1e9,
             range_max_m: 60.0,
             range_margin_m: 0.0,

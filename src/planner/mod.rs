@@ -13,8 +13,8 @@ pub mod manoeuvre;
 pub mod offline;
 pub mod trivial;
 
-use crate::geometry::Vec2;
-use crate::scenario::GanpSettings;
+use crate::math::geometry::Vec2;
+pub use ganp::GanpSettings;
 use serde::Serialize;
 use std::sync::Arc;
 
@@ -24,7 +24,7 @@ pub use manoeuvre::{Leg, Manoeuvre, ManoeuvreKind};
 pub const RANGE_MARGIN_MAX_M: f64 = 10.0;
 
 /// The PDoP limits a plan must respect.
-#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, serde::Deserialize)]
 pub struct Limits {
     /// p^m.
     pub pdop_max: f64,
@@ -33,14 +33,15 @@ pub struct Limits {
     /// How far inside rho^m the planner counts an anchor as in range (metres; 0 in the paper).
     /// A drop site or path point whose 4th anchor sits at rho^m - 2 cm in the map is lost
     /// by a hover 0.3 m off the site, or by the map's own distortion: the daemon plans with
-    /// a margin (`mission.range_margin_m`).
+    /// a margin (`mission.range_margin_m`). Records before it existed planned with none.
+    #[serde(default)]
     pub range_margin_m: f64,
     /// Fraction of p^m the path points must stay under (offset margin, 0.95 in the paper).
     pub margin: f64,
     /// p* / p^m on the deployment detours.
     pub detour_factor: f64,
     /// Which 4 anchors the tag uses (the paper: the best 4; a DWM1001: the nearest 4).
-    pub selection: crate::pdop::Selection,
+    pub selection: crate::math::pdop::Selection,
 }
 
 impl Limits {
@@ -52,7 +53,7 @@ impl Limits {
             range_margin_m: 0.0,
             margin: g.margin,
             detour_factor: g.detour_factor,
-            selection: crate::pdop::Selection::Best,
+            selection: crate::math::pdop::Selection::Best,
         }
     }
 
@@ -64,7 +65,7 @@ impl Limits {
     /// The PDoP the planner judges at `q` with `anchors`: the tag's selection of those within
     /// the planning range.
     pub fn pdop(&self, anchors: &[Vec2], q: Vec2) -> f64 {
-        crate::pdop::selected_pdop(anchors, q, self.planning_range_m(), self.selection)
+        crate::math::pdop::selected_pdop(anchors, q, self.planning_range_m(), self.selection)
     }
 
     /// The limit on path points: margin * p^m.
@@ -91,26 +92,35 @@ pub enum PlannerKind {
 }
 
 /// One planning problem, owned so it can cross to a worker thread.
-#[derive(Debug, Clone)]
+///
+/// Serialised (in the flight record's `plan_request`) without its path, which the record's
+/// `start` holds once: a deserialised request has an empty path until the reader sets it.
+/// The limits are flattened and the planner is `settings`, as records have always had them.
+#[derive(Debug, Clone, PartialEq, Serialize, serde::Deserialize)]
 pub struct PlanRequest {
     /// Believed positions of every anchor in the map (surveyed and dropped).
     pub anchors: Vec<Vec2>,
     /// The path points q_1..q_h, map frame.
+    #[serde(skip)]
     pub path: Arc<[Vec2]>,
     /// Index i of the path point the drone is at.
     pub index: usize,
     /// Anchors still carried.
     pub budget: usize,
     /// Limits.
+    #[serde(flatten)]
     pub limits: Limits,
     /// Seed of the planner's random source for this call.
     pub seed: u64,
     /// Which planner and how.
+    #[serde(rename = "settings")]
     pub planner: PlannerKind,
     /// Index of the first anchor of the latest trivial pattern set (trivial rule only).
+    #[serde(default)]
     pub pattern_start: usize,
     /// Last path index an earlier plan verified, if any: points up to it are held to p^m
     /// rather than the margin.
+    #[serde(default)]
     pub verified_until: Option<usize>,
 }
 
@@ -182,7 +192,8 @@ impl Plan {
 }
 
 /// Search statistics of one planning call.
-#[derive(Debug, Clone, Default, PartialEq, Serialize)]
+#[derive(Debug, Clone, Default, PartialEq, Serialize, serde::Deserialize)]
+#[serde(default)]
 pub struct PlanStats {
     /// Fitness and constraint evaluations.
     pub evaluations: u64,

@@ -15,7 +15,7 @@
 
 use super::manoeuvre::{Leg, Manoeuvre, ManoeuvreKind, Timeline, junction_for};
 use super::{Limits, Plan, PlanOutcome, PlanRequest, PlanStats};
-use crate::geometry::{Vec2, left_normal};
+use crate::math::geometry::{Vec2, left_normal};
 
 /// How the offline search ran.
 #[derive(Debug, Clone, PartialEq)]

@@ -6,7 +6,7 @@
 
 use super::manoeuvre::{Leg, Manoeuvre, ManoeuvreKind};
 use super::{Plan, PlanOutcome, PlanRequest, PlanStats};
-use crate::geometry::{Vec2, v2};
+use crate::math::geometry::{Vec2, v2};
 
 /// True when the rule fires at `req.index`: judged at the next path point.
 pub fn triggered(req: &PlanRequest) -> bool {

@@ -18,7 +18,7 @@
 use crate::dwm::shell::encode_lec;
 use crate::dwm::tlv::encode_loc_get_response;
 use crate::dwm::{AnchorRange, LocationFrame};
-use crate::ranging::RangeCalibration;
+use crate::math::ranging::RangeCalibration;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use std::collections::HashMap;

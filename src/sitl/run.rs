@@ -5,18 +5,20 @@
 use super::dwm::{DwmConfig, DwmEmulator};
 use super::faults::{Fault, FaultKind};
 use super::vehicle::{SimVehicle, VehicleConfig};
-use crate::anchors::{fmt_id, parse_id};
-use crate::clock::Clock;
+use crate::addr::ShortAddr;
 use crate::config::{Autopilot as Flavour, DEFAULT_TOML, DaemonConfig, StartMode};
+use crate::daemon::clock::Clock;
 use crate::daemon::core::Core;
-use crate::daemon::link::Address;
 use crate::daemon::run::{self, DriverSettings, SerialIo, SerialOpener, Sinks};
 use crate::daemon::state::{self, Loaded, Snapshot};
-use crate::geometry::{Polyline, Vec2};
+use crate::math::geometry::{Polyline, Vec2};
+use crate::math::pdop::best_pdop;
 use crate::mav::codec::{Decoded, Decoder, encode};
 use crate::mav::frame::NedFromMap;
-use crate::pdop::best_pdop;
-use crate::scenario::Scenario;
+use crate::mav::link::Address;
+use crate::mission::scenario::Scenario;
+use crate::nav::anchors::{fmt_id, parse_id};
+use crate::record::{Record, TruthRecord};
 use crate::sim::{AnchorReport, Metrics, SimReport};
 use mavlink::MavHeader;
 use serde::Serialize;
@@ -112,7 +114,7 @@ pub struct DaemonFigures {
     /// 10 ms (simulated time stops with them; 0 with an external daemon).
     pub paused_wall_s: f64,
     /// Mission events from the flight log.
-    pub events: Vec<serde_json::Value>,
+    pub events: Vec<crate::mission::Event>,
 }
 
 /// The `--json` contract: `ganpd simulate`'s, plus `daemon`.
@@ -152,7 +154,7 @@ fn daemon_config(o: &SitlOptions, scenario_path: &Path, vehicle_port: u16) -> Da
     let mut c: DaemonConfig = toml::from_str(DEFAULT_TOML).expect("built-in defaults");
     c.mission.scenario = scenario_path.to_path_buf();
     c.mission.altitude_m = o.scenario.altitude_m;
-    c.mavlink.address = format!("udpout:127.0.0.1:{vehicle_port}");
+    c.mavlink.address = Address::UdpOut(std::net::SocketAddr::from(([127, 0, 0, 1], vehicle_port)));
     c.mavlink.autopilot = o.autopilot;
     c.mavlink.start = StartMode::Auto;
     c.ranging.calibration = o.scenario.ranging;
@@ -545,7 +547,7 @@ async fn fly(o: &SitlOptions, scen_path: &Path) -> Result<SitlReport, String> {
             let mut near: Vec<Vec2> = pts.clone();
             near.sort_by(|a, b| (a - xy).norm().total_cmp(&(b - xy).norm()));
             near.truncate(4);
-            let p_near = crate::pdop::pdop(&near, xy);
+            let p_near = crate::math::pdop::pdop(&near, xy);
             if airborne {
                 max_pdop = max_pdop.max(p_true);
                 max_near = max_near.max(p_near);
@@ -562,7 +564,7 @@ async fn fly(o: &SitlOptions, scen_path: &Path) -> Result<SitlReport, String> {
         }
         if tty && Instant::now() >= next_status {
             next_status = Instant::now() + Duration::from_millis(500);
-            let st = state.map_or("-".to_string(), |c| state_name(c).to_string());
+            let st = state.map_or("-".to_string(), |c| c.name().to_string());
             let w = world.lock().expect("world");
             eprint!(
                 "\r  t {:7.1} s  state {:<10} PDoP(true) {:5.2}  anchors {:2}  progress {:3.0} %  ",
@@ -573,7 +575,13 @@ async fn fly(o: &SitlOptions, scen_path: &Path) -> Result<SitlReport, String> {
                 100.0 * progress as f64 / (path_pts.len().max(2) - 1) as f64
             );
         }
-        let done = flew && landed && !armed && matches!(state, Some(c) if c >= 5.0);
+        let done = flew
+            && landed
+            && !armed
+            && matches!(
+                state,
+                Some(crate::mission::State::Finished | crate::mission::State::Failed)
+            );
         if done {
             end_t = now;
             break;
@@ -616,11 +624,11 @@ async fn fly(o: &SitlOptions, scen_path: &Path) -> Result<SitlReport, String> {
     });
     let w = world.lock().expect("world");
     let v = &w.vehicle;
-    let completed = reason.is_none() && v.companion_state == Some(5.0);
+    let completed = reason.is_none() && v.companion_state == Some(crate::mission::State::Finished);
     if reason.is_none() && !completed {
         reason = Some(format!(
             "the daemon ended in state {}",
-            v.companion_state.map_or("-", state_name)
+            v.companion_state.map_or("-", |s| s.name())
         ));
     }
     // The daemon's belief about every anchor, from its state file.
@@ -633,7 +641,10 @@ async fn fly(o: &SitlOptions, scen_path: &Path) -> Result<SitlReport, String> {
     for (id, a) in &w.truth {
         let rec = dropped.iter().find(|r| parse_id(&r.id) == Some(*id));
         if let Some(r) = rec {
-            let corr = matches!(r.offset, crate::anchors::OffsetStatus::Corrected { .. });
+            let corr = matches!(
+                r.offset,
+                crate::nav::anchors::OffsetStatus::Corrected { .. }
+            );
             corrected += usize::from(corr);
             drop_e2 += (r.estimate[0] - a[0]).powi(2) + (r.estimate[1] - a[1]).powi(2);
             map_e2 += (r.position[0] - a[0]).powi(2) + (r.position[1] - a[1]).powi(2);
@@ -660,22 +671,27 @@ async fn fly(o: &SitlOptions, scen_path: &Path) -> Result<SitlReport, String> {
         .all(|r| dropped.iter().any(|d| parse_id(&d.id) == Some(r.id)));
     let n_drop = dropped.len();
     let rms = |s2: f64, n: usize| if n == 0 { 0.0 } else { (s2 / n as f64).sqrt() };
-    let log_text = std::fs::read_to_string(&flight_log).unwrap_or_default();
-    let records: Vec<serde_json::Value> = log_text
-        .lines()
-        .filter_map(|l| serde_json::from_str(l).ok())
-        .collect();
-    let lat: Vec<f64> = records
+    let log = crate::record::read_file(&flight_log).unwrap_or_else(|_| crate::record::Log {
+        records: Vec::new(),
+        unread: Vec::new(),
+    });
+    let lat: Vec<f64> = log
         .iter()
-        .filter(|r| r["kind"] == "plan_result")
-        .filter_map(|r| r["latency_ms"].as_f64())
-        .map(|ms| ms / clock.speedup())
+        .filter_map(|r| match r {
+            Record::PlanResult { latency_ms, .. } => Some(latency_ms / clock.speedup()),
+            _ => None,
+        })
         .collect();
-    let fix_failures = records.iter().filter(|r| r["kind"] == "no_fix").count();
-    let events: Vec<serde_json::Value> = records
+    let fix_failures = log
         .iter()
-        .filter(|r| r["kind"] == "mission")
-        .map(|r| r["event"].clone())
+        .filter(|r| matches!(r, Record::NoFix { .. }))
+        .count();
+    let events: Vec<crate::mission::Event> = log
+        .iter()
+        .filter_map(|r| match r {
+            Record::Mission { event } => Some(event.clone()),
+            _ => None,
+        })
         .collect();
     // Setpoint gaps while the daemon ran and the link was up: the faults' windows excluded.
     let excluded: Vec<(f64, f64)> = o
@@ -796,16 +812,30 @@ fn write_truth(
     use std::io::Write;
     let err = |e: std::io::Error| format!("{}: {e}", path.display());
     let mut w = std::io::BufWriter::new(std::fs::File::create(path).map_err(err)?);
+    let put = |w: &mut std::io::BufWriter<std::fs::File>, r: &TruthRecord| {
+        let line = serde_json::to_string(r).map_err(std::io::Error::other);
+        line.and_then(|l| writeln!(w, "{l}")).map_err(err)
+    };
     for (id, a) in anchors {
         let t = released.iter().find(|r| r.id == *id).map(|r| r.t);
-        let line = serde_json::json!({"kind": "truth_anchor", "id": fmt_id(*id), "x": a[0], "y": a[1],
-            "released_at": t});
-        writeln!(w, "{line}").map_err(err)?;
+        let line = TruthRecord::TruthAnchor {
+            id: ShortAddr(*id),
+            x: a[0],
+            y: a[1],
+            released_at: t,
+        };
+        put(&mut w, &line)?;
     }
     for ((p, d), z) in trajectory.iter().zip(pdop_rows).zip(heights) {
-        let line = serde_json::json!({"kind": "truth", "t": p[0], "x": p[1], "y": p[2], "z": z,
-            "pdop": d[1], "pdop_nearest4": d[2]});
-        writeln!(w, "{line}").map_err(err)?;
+        let line = TruthRecord::Truth {
+            t: p[0],
+            x: p[1],
+            y: p[2],
+            z: *z,
+            pdop: d[1],
+            pdop_nearest: d[2],
+        };
+        put(&mut w, &line)?;
     }
     w.flush().map_err(err)
 }
@@ -821,7 +851,7 @@ fn vision_error_in_own_map(
     dropped: &[crate::daemon::state::DroppedRecord],
     range_max: f64,
 ) -> Vec<f64> {
-    use crate::multilateration::{RangeObs, RefineOptions, refine};
+    use crate::math::multilateration::{RangeObs, RefineOptions, refine};
     let anchors: Vec<(Option<f64>, Vec2, Vec2)> = truth
         .iter()
         .map(|(id, a)| {
@@ -871,19 +901,6 @@ fn stop_is_open(s: &tokio::sync::oneshot::Sender<()>) -> bool {
 
 fn cap(v: f64) -> f64 {
     if v.is_finite() { v.min(99.0) } else { 99.0 }
-}
-
-fn state_name(c: f64) -> &'static str {
-    match c as i64 {
-        0 => "mission",
-        1 => "planning",
-        2 => "deployment",
-        3 => "placed",
-        4 => "returning",
-        5 => "finished",
-        6 => "failed",
-        _ => "?",
-    }
 }
 
 /// A summary of a SITL run.

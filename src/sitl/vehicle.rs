@@ -12,8 +12,8 @@
 //! The truth is kept in the map frame; MAVLink positions go through the same [`NedFromMap`] the
 //! daemon uses.
 
-use crate::config::Autopilot as Flavour;
-use crate::geometry::Vec2;
+use crate::math::geometry::Vec2;
+use crate::mav::autopilot::Flavour;
 use crate::mav::frame::NedFromMap;
 use mavlink::MavHeader;
 use mavlink::dialects::common::*;
@@ -85,7 +85,7 @@ pub struct SimVehicle {
     /// Setpoints received: their times.
     pub setpoint_times: Vec<f64>,
     /// NAMED_VALUE_FLOAT STATE from the companion, latest.
-    pub companion_state: Option<f64>,
+    pub companion_state: Option<crate::mission::State>,
     /// STATUSTEXT lines received.
     pub statustext: Vec<(f64, String)>,
     /// Refuse this many releases from now on (fault injection).
@@ -264,7 +264,7 @@ impl SimVehicle {
                 }));
             }
             MavMessage::NAMED_VALUE_FLOAT(n) if n.name.to_str().ok() == Some("STATE") => {
-                self.companion_state = Some(f64::from(n.value));
+                self.companion_state = crate::mission::State::from_code(n.value);
             }
             MavMessage::STATUSTEXT(s) => {
                 self.statustext

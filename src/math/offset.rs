@@ -12,7 +12,7 @@
 //! least squares that drops the |delta|^2 term ([`estimate_offset_ls`]), i.e. one Gauss-Newton
 //! step from delta = 0. Both report how they ended.
 
-use crate::geometry::{Vec2, is_finite};
+use crate::math::geometry::{Vec2, is_finite};
 use nalgebra::{Matrix2, Vector2};
 use serde::Serialize;
 
@@ -282,7 +282,7 @@ pub fn estimate_offset_lm(
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::geometry::v2;
+    use crate::math::geometry::v2;
 
     fn observe(truth: Vec2, ps: &[Vec2]) -> Vec<OffsetObservation> {
         ps.iter()

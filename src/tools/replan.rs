@@ -8,13 +8,19 @@
 //! determinism and of a planner change against flown data); with it, one request is shown in
 //! full: its outcome and the PDoP of every horizon point with the anchors before and after.
 
-use crate::geometry::Vec2;
-use crate::pdop::Selection;
-use crate::planner::{self, Limits, PlanOutcome, PlanRequest, PlannerKind};
-use serde_json::Value;
+use crate::math::geometry::Vec2;
+use crate::planner::{self, PlanOutcome, PlanRequest, PlannerKind};
+use crate::record::{self, Record};
 use std::fmt::Write as _;
 use std::path::Path;
 use std::sync::Arc;
+
+/// What the flight recorded as a request's result: its outcome label and its sites.
+#[derive(Debug, Clone, PartialEq)]
+pub struct RecordedResult {
+    pub outcome: String,
+    pub sites: Vec<Vec2>,
+}
 
 /// One recorded request, rebuilt.
 #[derive(Debug, Clone)]
@@ -23,7 +29,7 @@ pub struct Recorded {
     pub t: f64,
     pub request: PlanRequest,
     /// The `plan_result` record of the same id, if the flight got that far.
-    pub result: Option<Value>,
+    pub result: Option<RecordedResult>,
 }
 
 /// A replayed request.
@@ -38,95 +44,58 @@ pub struct Replayed {
     pub same: Option<bool>,
 }
 
-fn num(v: &Value, k: &str, name: &str, line: usize) -> Result<f64, String> {
-    v[k].as_f64().ok_or_else(|| {
-        format!(
-            "{name}:{line}: `{}` record without numeric `{k}`",
-            v["kind"]
-        )
-    })
-}
-
-fn points(v: &Value) -> Option<Vec<Vec2>> {
-    v.as_array()?
-        .iter()
-        .map(|p| Some(Vec2::new(p[0].as_f64()?, p[1].as_f64()?)))
-        .collect()
-}
-
-/// Read every `plan_request` of the record at `log` (and its `plan_result`).
+/// Read every `plan_request` of the record at `log` (and its `plan_result`). A
+/// `plan_request` line that does not read (a record of an older ganpd without the planner's
+/// settings, say) is an error naming the line; other unreadable lines (one cut by a kill) are
+/// skipped, as `review` does.
 pub fn read(log: &Path) -> Result<Vec<Recorded>, String> {
     let name = log.display().to_string();
-    let text = std::fs::read_to_string(log).map_err(|e| format!("{name}: {e}"))?;
+    let file = record::read_file(log)?;
+    if let Some(u) = file
+        .unread
+        .iter()
+        .find(|u| u.kind.as_deref() == Some("plan_request"))
+    {
+        return Err(format!(
+            "{name}:{}: `plan_request` cannot be replayed ({}); records before ganpd 0.1 of 2026-12-12 have no planner `settings`",
+            u.line, u.error
+        ));
+    }
     let mut path: Option<Arc<[Vec2]>> = None;
     let mut out: Vec<Recorded> = Vec::new();
-    for (k, l) in text.lines().enumerate() {
-        let line = k + 1;
-        // A line cut by a kill mid-write is skipped, as `review` does.
-        let Ok(v) = serde_json::from_str::<Value>(l) else {
-            continue;
-        };
-        match v["kind"].as_str() {
-            Some("start") => {
-                let p = points(&v["path"])
-                    .ok_or_else(|| format!("{name}:{line}: `start` record without `path`"))?;
-                path = Some(p.into());
+    for (line, r) in file.records {
+        match r {
+            Record::Start { path: p, .. } => {
+                path = Some(p.iter().map(|q| Vec2::new(q[0], q[1])).collect());
             }
-            Some("plan_request") => {
+            Record::PlanRequest { t, id, request, .. } => {
                 let path = path.clone().ok_or_else(|| {
                     format!("{name}:{line}: `plan_request` before any `start` record")
                 })?;
-                let id = v["id"]
-                    .as_u64()
-                    .ok_or_else(|| format!("{name}:{line}: `plan_request` without `id`"))?;
-                let planner: PlannerKind = serde_json::from_value(v["settings"].clone())
-                    .map_err(|e| {
-                        format!(
-                            "{name}:{line}: `plan_request` {id} has no usable `settings` ({e}); records before ganpd 0.1 of 2026-12-12 cannot be replayed"
-                        )
-                    })?;
-                let selection: Selection = serde_json::from_value(v["selection"].clone())
-                    .map_err(|e| format!("{name}:{line}: `selection`: {e}"))?;
-                let anchors = points(&v["anchors"]).ok_or_else(|| {
-                    format!("{name}:{line}: `plan_request` {id} without `anchors`")
-                })?;
-                let index = v["index"].as_u64().unwrap_or(u64::MAX) as usize;
-                if index >= path.len() {
+                let mut request = *request;
+                if request.index >= path.len() {
                     return Err(format!(
-                        "{name}:{line}: `plan_request` {id} at path index {index}, but the path has {} points",
+                        "{name}:{line}: `plan_request` {id} at path index {}, but the path has {} points",
+                        request.index,
                         path.len()
                     ));
                 }
-                let request = PlanRequest {
-                    anchors,
-                    path,
-                    index,
-                    budget: v["budget"].as_u64().unwrap_or(0) as usize,
-                    limits: Limits {
-                        pdop_max: num(&v, "pdop_max", &name, line)?,
-                        range_max_m: num(&v, "range_max_m", &name, line)?,
-                        // Records before the range margin existed planned with none.
-                        range_margin_m: v["range_margin_m"].as_f64().unwrap_or(0.0),
-                        margin: num(&v, "margin", &name, line)?,
-                        detour_factor: num(&v, "detour_factor", &name, line)?,
-                        selection,
-                    },
-                    seed: v["seed"].as_u64().unwrap_or(0),
-                    planner,
-                    pattern_start: v["pattern_start"].as_u64().unwrap_or(0) as usize,
-                    verified_until: v["verified_until"].as_u64().map(|u| u as usize),
-                };
+                request.path = path;
                 out.push(Recorded {
                     id,
-                    t: num(&v, "t", &name, line)?,
+                    t,
                     request,
                     result: None,
                 });
             }
-            Some("plan_result") => {
-                let id = v["id"].as_u64();
-                if let Some(r) = out.iter_mut().rev().find(|r| Some(r.id) == id) {
-                    r.result = Some(v);
+            Record::PlanResult {
+                id, outcome, sites, ..
+            } => {
+                if let Some(r) = out.iter_mut().rev().find(|r| r.id == id) {
+                    r.result = Some(RecordedResult {
+                        outcome,
+                        sites: sites.iter().map(|q| Vec2::new(q[0], q[1])).collect(),
+                    });
                 }
             }
             _ => {}
@@ -166,14 +135,10 @@ pub fn replay(rec: &Recorded, what_if: &WhatIf) -> Replayed {
     }
     let outcome = planner::plan(&req);
     let same = rec.result.as_ref().map(|r| {
-        let recorded_sites = points(&r["sites"]).unwrap_or_default();
         let now = sites(&outcome);
-        r["outcome"].as_str() == Some(outcome.label().as_str())
-            && recorded_sites.len() == now.len()
-            && recorded_sites
-                .iter()
-                .zip(&now)
-                .all(|(a, b)| (a - b).norm() < 1e-9)
+        r.outcome == outcome.label()
+            && r.sites.len() == now.len()
+            && r.sites.iter().zip(&now).all(|(a, b)| (a - b).norm() < 1e-9)
     });
     Replayed {
         recorded: rec.clone(),
@@ -191,8 +156,7 @@ pub fn summary_table(all: &[Replayed]) -> String {
             .recorded
             .result
             .as_ref()
-            .and_then(|v| v["outcome"].as_str())
-            .unwrap_or("(no result recorded)");
+            .map_or("(no result recorded)", |r| r.outcome.as_str());
         let now = r.outcome.label();
         let mark = match r.same {
             Some(true) => "same",
@@ -247,7 +211,7 @@ pub fn detail(r: &Replayed) -> String {
             .map_or("-".to_string(), |v| format!("q_{v}"))
     );
     if let Some(v) = &r.recorded.result {
-        let _ = writeln!(s, "recorded: {}", v["outcome"].as_str().unwrap_or("?"));
+        let _ = writeln!(s, "recorded: {}", v.outcome);
     }
     let _ = writeln!(s, "replayed: {}", r.outcome.label());
     if let PlanOutcome::Plan(p) = &r.outcome {

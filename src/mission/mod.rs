@@ -19,11 +19,14 @@
 //! (observations need positions spread around it, which hovering cannot give); planning does
 //! not wait for it, since the planner's margin covers uncorrected offsets.
 
-use crate::anchors::{AnchorMap, OffsetSettings, OffsetUpdate, fmt_id};
-use crate::fusion::{FusedFix, FusionError, FusionSettings, RangeSample, fuse};
-use crate::geometry::{Polyline, Vec2};
+pub mod scenario;
+pub mod setup;
+
+use crate::math::geometry::{Polyline, Vec2};
+use crate::math::ranging::project_slant_range;
+use crate::nav::anchors::{AnchorMap, OffsetSettings, OffsetUpdate, fmt_id};
+use crate::nav::fusion::{FusedFix, FusionError, FusionSettings, RangeSample, fuse};
 use crate::planner::{self, Leg, Limits, PlanOutcome, PlanRequest, PlannerKind};
-use crate::ranging::project_slant_range;
 use nalgebra::Matrix2;
 use serde::Serialize;
 use std::collections::VecDeque;
@@ -99,8 +102,50 @@ pub enum State {
     Failed,
 }
 
+/// The states in the order of their telemetry codes (NAMED_VALUE_FLOAT `STATE`).
+const STATE_CODES: [State; 7] = [
+    State::Mission,
+    State::Planning,
+    State::Deployment,
+    State::Placed,
+    State::Returning,
+    State::Finished,
+    State::Failed,
+];
+
+impl State {
+    /// The telemetry code the daemon sends as NAMED_VALUE_FLOAT `STATE` (README "Flying it"):
+    /// 0 mission, 1 planning, 2 deployment, 3 placed, 4 returning, 5 finished, 6 failed.
+    pub fn code(&self) -> u8 {
+        STATE_CODES
+            .iter()
+            .position(|s| s == self)
+            .expect("every state has a code") as u8
+    }
+
+    /// The state a telemetry value names (the value is a float on the wire).
+    pub fn from_code(v: f32) -> Option<State> {
+        (v >= 0.0 && v.fract() == 0.0)
+            .then(|| STATE_CODES.get(v as usize).copied())
+            .flatten()
+    }
+
+    /// The state's name as the record writes it (`mission`, `planning`, ...).
+    pub fn name(&self) -> &'static str {
+        match self {
+            State::Mission => "mission",
+            State::Planning => "planning",
+            State::Deployment => "deployment",
+            State::Placed => "placed",
+            State::Returning => "returning",
+            State::Finished => "finished",
+            State::Failed => "failed",
+        }
+    }
+}
+
 /// Something worth logging or reporting.
-#[derive(Debug, Clone, PartialEq, Serialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, serde::Deserialize)]
 #[serde(tag = "event", rename_all = "snake_case")]
 pub enum Event {
     StateChanged {
@@ -156,6 +201,24 @@ pub enum Event {
         t: f64,
         action: String,
     },
+}
+
+impl Event {
+    /// When it happened, mission seconds.
+    pub fn t(&self) -> f64 {
+        match self {
+            Event::StateChanged { t, .. }
+            | Event::PlanRequested { t, .. }
+            | Event::PlanReady { t, .. }
+            | Event::Dropped { t, .. }
+            | Event::DropRetry { t, .. }
+            | Event::DropLost { t, .. }
+            | Event::OffsetCorrected { t, .. }
+            | Event::OffsetRejected { t, .. }
+            | Event::Infeasible { t, .. }
+            | Event::Finished { t, .. } => *t,
+        }
+    }
 }
 
 /// Mission progress, as persisted by the daemon.
@@ -808,7 +871,7 @@ fn resample(w: &[Vec2], spacing: f64) -> Arc<[Vec2]> {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::geometry::v2;
+    use crate::math::geometry::v2;
 
     #[test]
     fn a_drop_waits_for_the_vehicle_to_settle_and_uses_the_mean() {
@@ -834,5 +897,19 @@ mod tests {
         // Too few fixes yet; and n = 1 is the paper's drop at the first fix.
         assert!(settled(&hover[..4], 5).is_none());
         assert_eq!(settled(&hover[..1], 1).map(|s| s.0), Some(v2(10.02, 5.0)));
+    }
+
+    #[test]
+    fn state_names_are_the_recorded_spelling() {
+        for st in STATE_CODES {
+            assert_eq!(
+                serde_json::to_string(&st).unwrap(),
+                format!("\"{}\"", st.name())
+            );
+            assert_eq!(State::from_code(f32::from(st.code())), Some(st));
+        }
+        for bad in [-1.0, 0.5, 7.0, f32::NAN] {
+            assert_eq!(State::from_code(bad), None, "{bad}");
+        }
     }
 }

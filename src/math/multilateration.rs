@@ -19,7 +19,7 @@
 //! Per-anchor sigma lets the caller inflate a dropped anchor's noise (eq. deltaRV) or carry the
 //! inflation of a slant-to-plane projection.
 
-use crate::geometry::{Vec2, is_finite};
+use crate::math::geometry::{Vec2, is_finite};
 use nalgebra::{Matrix2, Vector2};
 
 /// One horizontal range to an anchor of known (or believed) position, map frame.
@@ -265,7 +265,7 @@ pub fn refine(
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::geometry::v2;
+    use crate::math::geometry::v2;
 
     fn exact(anchors: &[Vec2], s: Vec2, sigma: f64) -> Vec<RangeObs> {
         anchors

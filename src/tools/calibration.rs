@@ -5,7 +5,7 @@
 //! line, blank lines and `#` comments are skipped. Without an anchor column every sample
 //! belongs to the anchor `all`. Errors name the source, line and column.
 
-use crate::ranging::RangeCalibration;
+use crate::math::ranging::RangeCalibration;
 use serde::Serialize;
 use std::collections::BTreeMap;
 use std::fmt::Write as _;

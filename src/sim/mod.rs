@@ -7,40 +7,18 @@
 //! here on the true sites. The flight controller is a point mass that flies its *estimated*
 //! position to the setpoint at the cruise speed.
 
-use crate::anchors::{AnchorMap, OffsetSettings, OffsetStatus, fmt_id, parse_id};
-use crate::fusion::{FusionSettings, RangeSample};
-use crate::geometry::Vec2;
-use crate::mission::{EndAction, Event, Mission, MissionConfig, Output, State};
-use crate::pdop::best_pdop;
-use crate::planner::{self, Limits, PlanOutcome, PlannerKind, offline};
-use crate::scenario::Scenario;
+use crate::math::geometry::Vec2;
+use crate::math::pdop::best_pdop;
+use crate::mission::scenario::Scenario;
+use crate::mission::setup::{PlannerChoice, anchor_map, mission_config, planner_for};
+use crate::mission::{EndAction, Event, Mission, Output, State};
+use crate::nav::anchors::{OffsetStatus, fmt_id, parse_id};
+use crate::nav::fusion::RangeSample;
+use crate::planner::{self, PlanOutcome};
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 use serde::Serialize;
 use std::time::Instant;
-
-/// Which planner to fly.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, clap::ValueEnum)]
-#[serde(rename_all = "snake_case")]
-pub enum PlannerChoice {
-    /// The paper's GANP.
-    Ganp,
-    /// The paper's trivial baseline.
-    Trivial,
-    /// The offline yardstick (path known before take-off).
-    Offline,
-}
-
-impl PlannerChoice {
-    /// Lower-case name.
-    pub fn name(&self) -> &'static str {
-        match self {
-            PlannerChoice::Ganp => "ganp",
-            PlannerChoice::Trivial => "trivial",
-            PlannerChoice::Offline => "offline",
-        }
-    }
-}
 
 /// Simulation options.
 #[derive(Debug, Clone)]
@@ -191,71 +169,6 @@ impl SimReport {
     }
 }
 
-/// The planner configuration for a scenario (solving the offline placement if asked).
-pub fn planner_for(s: &Scenario, choice: PlannerChoice) -> PlannerKind {
-    match choice {
-        PlannerChoice::Ganp => PlannerKind::Ganp(s.ganp),
-        PlannerChoice::Trivial => {
-            let start = s.waypoints[0];
-            PlannerKind::Trivial {
-                pattern: s
-                    .anchors
-                    .iter()
-                    .map(|a| [a.position.x - start.x, a.position.y - start.y])
-                    .collect(),
-            }
-        }
-        PlannerChoice::Offline => {
-            let limits = Limits::new(s.pdop_max, s.range_max_m, &s.ganp);
-            let path: Vec<Vec2> = s.path_points().points().to_vec();
-            let sol = offline::solve(&s.anchor_positions(), &path, &limits, s.ganp.width_m, 2.0);
-            PlannerKind::Offline {
-                sites: sol.sites.iter().map(|p| [p.x, p.y]).collect(),
-            }
-        }
-    }
-}
-
-/// The mission configuration for a scenario.
-pub fn mission_config(
-    s: &Scenario,
-    planner: PlannerKind,
-    seed: u64,
-    end_action: EndAction,
-) -> MissionConfig {
-    MissionConfig {
-        waypoints: s.waypoints.clone(),
-        path_spacing_m: s.path_spacing_m,
-        limits: Limits::new(s.pdop_max, s.range_max_m, &s.ganp),
-        planner,
-        spare_ids: s
-            .spare_ids
-            .iter()
-            .map(|i| parse_id(i).expect("validated id"))
-            .collect(),
-        acceptance_radius_m: 0.3,
-        offset: OffsetSettings::default(),
-        fusion: FusionSettings {
-            calibration: s.ranging,
-            range_max_m: s.range_max_m,
-            ..FusionSettings::default()
-        },
-        end_action,
-        seed,
-        drop_retries: 1,
-        drop_settle_fixes: 1,
-    }
-}
-
-/// The surveyed anchor map of a scenario.
-pub fn anchor_map(s: &Scenario) -> AnchorMap {
-    AnchorMap::surveyed(
-        s.anchors
-            .iter()
-            .map(|a| (parse_id(&a.id).expect("validated id"), a.position, a.z)),
-    )
-}
-
 struct TrueAnchor {
     id: u16,
     pos: Vec2,
@@ -307,7 +220,7 @@ pub fn simulate_with(
     };
     let (mut distance, mut max_pdop, mut violations) = (0.0, 0.0f64, 0usize);
     let (mut err2, mut err_n, mut fix_failures) = (0.0, 0usize, 0usize);
-    let path_len = crate::geometry::Polyline::new(mission.path().to_vec())
+    let path_len = crate::math::geometry::Polyline::new(mission.path().to_vec())
         .expect("path")
         .length();
     // Generous: the path twice over at cruise speed, plus detours and planning holds.

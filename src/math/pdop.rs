@@ -16,7 +16,7 @@
 //! count for itself); anchors at exactly `range_max` are in range. A singular geometry (all
 //! bearings collinear) has PDoP = +infinity.
 
-use crate::geometry::Vec2;
+use crate::math::geometry::Vec2;
 use nalgebra::Matrix2;
 use std::cell::RefCell;
 
@@ -357,7 +357,7 @@ pub fn best_subset_brute_force(anchors: &[Vec2], s: Vec2, range_max: f64) -> Opt
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::geometry::v2;
+    use crate::math::geometry::v2;
 
     #[test]
     fn square_centre_is_optimal() {

@@ -15,6 +15,31 @@ pub enum Address {
     Serial { device: String, baud: u32 },
 }
 
+impl std::fmt::Display for Address {
+    /// The spelling [`Address::parse`] reads.
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match self {
+            Address::UdpIn(a) => write!(f, "udpin:{a}"),
+            Address::UdpOut(a) => write!(f, "udpout:{a}"),
+            Address::TcpOut(h) => write!(f, "tcpout:{h}"),
+            Address::Serial { device, baud } => write!(f, "serial:{device}:{baud}"),
+        }
+    }
+}
+
+impl serde::Serialize for Address {
+    fn serialize<S: serde::Serializer>(&self, s: S) -> Result<S::Ok, S::Error> {
+        s.collect_str(self)
+    }
+}
+
+impl<'de> serde::Deserialize<'de> for Address {
+    fn deserialize<D: serde::Deserializer<'de>>(d: D) -> Result<Self, D::Error> {
+        let s = String::deserialize(d)?;
+        Address::parse(&s).map_err(serde::de::Error::custom)
+    }
+}
+
 impl Address {
     /// Parse `udpin:HOST:PORT`, `udpout:HOST:PORT`, `tcpout:HOST:PORT` or `serial:DEV:BAUD`.
     pub fn parse(s: &str) -> Result<Self, String> {

@@ -2,9 +2,9 @@
 //! with the believed position the estimators use and, for dropped anchors, the estimation of
 //! their constant offset from later positions (paper section IV-B).
 
-use crate::geometry::Vec2;
-use crate::offset::{LmOptions, OffsetError, OffsetObservation, estimate_offset_lm};
-use crate::ranging::RangeCalibration;
+use crate::math::geometry::Vec2;
+use crate::math::offset::{LmOptions, OffsetError, OffsetObservation, estimate_offset_lm};
+use crate::math::ranging::RangeCalibration;
 use nalgebra::Matrix2;
 use serde::{Deserialize, Serialize};
 
@@ -413,7 +413,7 @@ fn bearing_spread(anchor: Vec2, obs: &[OffsetObservation]) -> f64 {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::geometry::v2;
+    use crate::math::geometry::v2;
 
     #[test]
     fn ids_round_trip() {

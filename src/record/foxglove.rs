@@ -5,6 +5,7 @@
 //! `{sec, nsec}`, `Log.level` 1 debug .. 5 fatal). Everything is in the map frame (`map`), the
 //! anchors' plane at z = 0.
 
+use super::{AnchorRow, AnchorSource, Record};
 use serde_json::{Value, json};
 use std::sync::OnceLock;
 
@@ -167,16 +168,12 @@ fn pose(x: f64, y: f64, z: f64) -> Value {
     json!({"position": {"x": x, "y": y, "z": z}, "orientation": {"x": 0.0, "y": 0.0, "z": 0.0, "w": 1.0}})
 }
 
-fn num(v: &Value, k: &str) -> f64 {
-    v[k].as_f64().unwrap_or(0.0)
-}
-
 /// Log levels of `foxglove.Log`.
 const INFO: u8 = 2;
 const WARNING: u8 = 3;
 
-/// The Foxglove messages a flight record `r` (as logged) implies, stamped `ns`.
-pub fn derive(r: &Value, ns: u64) -> Vec<Derived> {
+/// The Foxglove messages a flight record `r` implies, stamped `ns`.
+pub fn derive(r: &Record, ns: u64) -> Vec<Derived> {
     let mut out = Vec::new();
     let log = |level: u8, message: String| Derived {
         topic: "/log",
@@ -186,27 +183,24 @@ pub fn derive(r: &Value, ns: u64) -> Vec<Derived> {
             "name": "ganpd", "file": "", "line": 0
         }),
     };
-    match r["kind"].as_str().unwrap_or("") {
-        "fix" => out.push(Derived {
+    match r {
+        Record::Fix { x, y, .. } => out.push(Derived {
             topic: "/pose",
             schema: Schema::PoseInFrame,
-            json: json!({"timestamp": stamp(ns), "frame_id": "map", "pose": pose(num(r, "x"), num(r, "y"), 0.0)}),
+            json: json!({"timestamp": stamp(ns), "frame_id": "map", "pose": pose(*x, *y, 0.0)}),
         }),
-        "setpoint" => out.push(Derived {
+        Record::Setpoint { x, y, z, .. } => out.push(Derived {
             topic: "/setpoint",
             schema: Schema::PoseInFrame,
-            json: json!({"timestamp": stamp(ns), "frame_id": "map",
-                "pose": pose(num(r, "x"), num(r, "y"), num(r, "z"))}),
+            json: json!({"timestamp": stamp(ns), "frame_id": "map", "pose": pose(*x, *y, *z)}),
         }),
-        "start" => {
-            let poses: Vec<Value> = r["path"]
-                .as_array()
-                .map(|a| {
-                    a.iter()
-                        .map(|p| pose(p[0].as_f64().unwrap_or(0.0), p[1].as_f64().unwrap_or(0.0), 0.0))
-                        .collect()
-                })
-                .unwrap_or_default();
+        Record::Start {
+            path,
+            seed,
+            resumed,
+            ..
+        } => {
+            let poses: Vec<Value> = path.iter().map(|p| pose(p[0], p[1], 0.0)).collect();
             out.push(Derived {
                 topic: "/path",
                 schema: Schema::PosesInFrame,
@@ -214,46 +208,47 @@ pub fn derive(r: &Value, ns: u64) -> Vec<Derived> {
             });
             out.push(log(
                 INFO,
-                format!(
-                    "flight record started (seed {}, resumed {})",
-                    r["seed"], r["resumed"]
-                ),
+                format!("flight record started (seed {seed}, resumed {resumed})"),
             ));
         }
-        "anchors" => {
-            let entities: Vec<Value> = r["anchors"]
-                .as_array()
-                .map(|a| a.iter().map(|x| anchor_entity(x, ns)).collect())
-                .unwrap_or_default();
+        Record::Anchors { anchors, .. } => {
+            let entities: Vec<Value> = anchors.iter().map(|a| anchor_entity(a, ns)).collect();
             out.push(Derived {
                 topic: "/anchors",
                 schema: Schema::SceneUpdate,
                 json: json!({"deletions": [], "entities": entities}),
             });
         }
-        "mission" => out.push(log(INFO, format!("mission: {}", r["event"]))),
-        "failsafe" => out.push(log(
-            WARNING,
-            format!("failsafe: {}", r["what"].as_str().unwrap_or("")),
-        )),
-        "link" => out.push(log(
+        Record::Mission { event } => out.push(log(
             INFO,
-            format!("link: {}", r["what"].as_str().unwrap_or("")),
+            format!(
+                "mission: {}",
+                serde_json::to_string(event).unwrap_or_default()
+            ),
         )),
+        Record::Failsafe { what, .. } => out.push(log(WARNING, format!("failsafe: {what}"))),
+        Record::Link { what, .. } => out.push(log(INFO, format!("link: {what}"))),
+        Record::DropFailed { id, detail, .. } => {
+            out.push(log(WARNING, format!("drop of {id} failed: {detail}")))
+        }
         _ => {}
     }
     out
 }
 
-fn anchor_entity(a: &Value, ns: u64) -> Value {
-    let (x, y) = (num(a, "x"), num(a, "y"));
-    let source = a["source"].as_str().unwrap_or("");
-    let color = match source {
-        "surveyed" => json!({"r": 0.1, "g": 0.45, "b": 0.91, "a": 1.0}),
-        "corrected" => json!({"r": 0.2, "g": 0.66, "b": 0.33, "a": 1.0}),
-        _ => json!({"r": 0.85, "g": 0.19, "b": 0.15, "a": 1.0}),
+fn anchor_entity(a: &AnchorRow, ns: u64) -> Value {
+    let (x, y) = (a.x, a.y);
+    let source = match a.source {
+        AnchorSource::Surveyed => "surveyed",
+        AnchorSource::Dropped => "dropped",
+        AnchorSource::Corrected => "corrected",
     };
-    let id = a["id"].as_str().unwrap_or("?");
+    let color = match a.source {
+        AnchorSource::Surveyed => json!({"r": 0.1, "g": 0.45, "b": 0.91, "a": 1.0}),
+        AnchorSource::Corrected => json!({"r": 0.2, "g": 0.66, "b": 0.33, "a": 1.0}),
+        AnchorSource::Dropped => json!({"r": 0.85, "g": 0.19, "b": 0.15, "a": 1.0}),
+    };
+    let id = a.id;
     json!({
         "timestamp": stamp(ns),
         "frame_id": "map",
@@ -276,7 +271,11 @@ mod tests {
     #[test]
     fn a_fix_becomes_a_pose_and_anchors_a_scene_update() {
         let ns = 1_700_000_000_250_000_000u64;
-        let fix = json!({"kind": "fix", "t": 1.0, "x": 3.5, "y": -2.0, "pdop": 1.2});
+        let rec = |v: Value| -> Record { serde_json::from_value(v).unwrap() };
+        let fix = rec(
+            json!({"kind": "fix", "t": 1.0, "x": 3.5, "y": -2.0, "sigma_x": 0.1,
+            "sigma_y": 0.1, "pdop": 1.2, "anchors": 4, "rejected": 0}),
+        );
         let d = derive(&fix, ns);
         assert_eq!(d.len(), 1);
         assert_eq!(d[0].topic, "/pose");
@@ -285,18 +284,18 @@ mod tests {
             json!({"sec": 1_700_000_000u64, "nsec": 250_000_000u64})
         );
         assert_eq!(d[0].json["pose"]["position"]["x"], 3.5);
-        let anchors = json!({"kind": "anchors", "t": 0.0, "anchors": [
+        let anchors = rec(json!({"kind": "anchors", "t": 0.0, "anchors": [
             {"id": "1001", "x": 0.0, "y": 0.0, "source": "surveyed"},
-            {"id": "D00E", "x": 30.0, "y": 1.0, "source": "dropped"}]});
+            {"id": "D00E", "x": 30.0, "y": 1.0, "source": "dropped"}]}));
         let d = derive(&anchors, ns);
         assert_eq!(d[0].schema, Schema::SceneUpdate);
         let e = d[0].json["entities"].as_array().unwrap();
         assert_eq!(e.len(), 2);
         assert_eq!(e[1]["id"], "anchor-D00E");
         assert_eq!(e[1]["spheres"][0]["pose"]["position"]["x"], 30.0);
-        assert!(derive(&json!({"kind": "ranges"}), ns).is_empty());
+        assert!(derive(&rec(json!({"kind": "ranges", "t": 0.0, "ranges": []})), ns).is_empty());
         let f = derive(
-            &json!({"kind": "failsafe", "t": 2.0, "what": "uwb lost"}),
+            &rec(json!({"kind": "failsafe", "t": 2.0, "what": "uwb lost"})),
             ns,
         );
         assert_eq!(f[0].json["level"], 3);

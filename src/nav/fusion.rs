@@ -6,11 +6,11 @@
 //! F Xi F^T (the paper's eq. deltaRV), F the bearing from the anchor to the prior position and
 //! Xi the drop covariance; once corrected they count as surveyed.
 
-use crate::anchors::AnchorMap;
-use crate::geometry::Vec2;
-use crate::multilateration::{Fix, PositionError, RangeObs, RefineOptions, refine, wls};
-use crate::pdop::{best_subset, pdop};
-use crate::ranging::{RangeCalibration, project_slant_range};
+use crate::math::geometry::Vec2;
+use crate::math::multilateration::{Fix, PositionError, RangeObs, RefineOptions, refine, wls};
+use crate::math::pdop::{best_subset, pdop};
+use crate::math::ranging::{RangeCalibration, project_slant_range};
+use crate::nav::anchors::AnchorMap;
 
 /// One range from the DWM1001: short address and measured slant range, metres.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -207,13 +207,13 @@ pub fn fuse(
     })
 }
 
-fn residual(anchors: &[crate::anchors::Anchor], u: &Usable, s: Vec2) -> f64 {
+fn residual(anchors: &[crate::nav::anchors::Anchor], u: &Usable, s: Vec2) -> f64 {
     ((s - anchors[u.index].position).norm() - u.range_m) / u.sigma_m
 }
 
 /// WLS on the best 4 of the usable ranges (all of them if 3); indices into `usable`.
 fn solve(
-    anchors: &[crate::anchors::Anchor],
+    anchors: &[crate::nav::anchors::Anchor],
     usable: &[Usable],
     prior: Option<Vec2>,
     refine_fix: bool,
@@ -274,7 +274,7 @@ fn solve(
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::geometry::v2;
+    use crate::math::geometry::v2;
 
     fn map() -> AnchorMap {
         AnchorMap::surveyed([

@@ -2,10 +2,11 @@
 //! Taguchi L9 tuning of Table DoE / Table FactorComb, and the PDoP maps of Figs. HeatmapGANP,
 //! HeatmapTrivial and PDoPComparison.
 
-use crate::pdop::best_pdop;
-use crate::plot::{Frame, LineChart, Series, Svg, iso_segments, palette, pdop_band_color};
-use crate::scenario::Scenario;
-use crate::sim::{Metrics, PlannerChoice, SimOptions, SimReport, simulate};
+use crate::math::pdop::best_pdop;
+use crate::mission::scenario::Scenario;
+use crate::mission::setup::PlannerChoice;
+use crate::sim::{Metrics, SimOptions, SimReport, simulate};
+use crate::tools::plot::{Frame, LineChart, Series, Svg, iso_segments, palette, pdop_band_color};
 use serde::Serialize;
 use std::fmt::Write as _;
 
@@ -347,10 +348,10 @@ pub fn map_figure_with(s: &Scenario, r: &SimReport, width: f64, extra: &MapExtra
         ),
     );
     // PDoP grid of the final true anchor set.
-    let anchors: Vec<crate::geometry::Vec2> = r
+    let anchors: Vec<crate::math::geometry::Vec2> = r
         .anchors
         .iter()
-        .map(|a| crate::geometry::v2(a.x, a.y))
+        .map(|a| crate::math::geometry::v2(a.x, a.y))
         .collect();
     let cell = ((x1 - x0).max(y1 - y0) / 180.0).max(0.25);
     let nx = ((x1 - x0) / cell).ceil() as usize;
@@ -358,7 +359,10 @@ pub fn map_figure_with(s: &Scenario, r: &SimReport, width: f64, extra: &MapExtra
     let mut grid = vec![0.0; nx * ny];
     for j in 0..ny {
         for i in 0..nx {
-            let p = crate::geometry::v2(x0 + (i as f64 + 0.5) * cell, y0 + (j as f64 + 0.5) * cell);
+            let p = crate::math::geometry::v2(
+                x0 + (i as f64 + 0.5) * cell,
+                y0 + (j as f64 + 0.5) * cell,
+            );
             grid[j * nx + i] = best_pdop(&anchors, p, s.range_max_m);
         }
     }

@@ -4,9 +4,10 @@
 //! Every error names the file and the key (`anchor[2].x`, `path.waypoints[0]`, ...). See
 //! `sitl/scenarios/` for the shipped files and `sitl/README.md` for the format.
 
-use crate::geometry::{Polyline, Vec2, v2};
-use crate::pdop::best_pdop;
-use crate::ranging::RangeCalibration;
+use crate::math::geometry::{Polyline, Vec2, v2};
+use crate::math::pdop::best_pdop;
+use crate::math::ranging::RangeCalibration;
+pub use crate::planner::ganp::GanpSettings;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
@@ -22,48 +23,6 @@ pub struct AnchorSpec {
     pub position: Vec2,
     /// Height of the anchor above the anchors' plane, metres (0 for the plane itself).
     pub z: f64,
-}
-
-/// GANP tuning (paper section III); every field has a default.
-#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
-#[serde(deny_unknown_fields, default)]
-pub struct GanpSettings {
-    /// Horizon r, in path points.
-    pub horizon_points: usize,
-    /// Number of sub-areas n along the horizon.
-    pub sub_areas: usize,
-    /// Width w of the search region, metres (w/2 each side of the chord).
-    pub width_m: f64,
-    /// Fraction of p^m the predicted PDoP must stay under (the paper's 95 % margin for anchor
-    /// offsets).
-    pub margin: f64,
-    /// p* / p^m on the deployment detours (the paper's tighter threshold, p* < p^m).
-    pub detour_factor: f64,
-    /// GA population size.
-    pub population: usize,
-    /// GA generations.
-    pub generations: usize,
-    /// Generations without improvement after which the GA stops early.
-    pub stall_generations: usize,
-    /// Spacing of the samples the constraint checks along detours and path, metres.
-    pub check_spacing_m: f64,
-}
-
-impl Default for GanpSettings {
-    fn default() -> Self {
-        // r, n, w from the paper's Table FactorComb "average" row (27 m rounded to 30 m).
-        Self {
-            horizon_points: 30,
-            sub_areas: 3,
-            width_m: 30.0,
-            margin: 0.95,
-            detour_factor: 0.95,
-            population: 16,
-            generations: 25,
-            stall_generations: 6,
-            check_spacing_m: 0.5,
-        }
-    }
 }
 
 /// A validated scenario.
@@ -176,7 +135,7 @@ struct ScenarioToml {
     path_spacing_m: f64,
     speed_m_s: f64,
     ganp: GanpSettings,
-    ranging: crate::ranging::RangeCalibration,
+    ranging: crate::math::ranging::RangeCalibration,
     anchor: Vec<AnchorToml>,
     path: PathToml,
 }

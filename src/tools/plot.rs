@@ -342,10 +342,22 @@ pub enum RasterError {
     Size,
     #[error("PNG encoding: {0}")]
     Encode(String),
+    /// Built without the `png` feature (the lean onboard build).
+    #[error(
+        "PNG output needs the `png` cargo feature, left out of this build; write .svg, or build with `cargo build --release` (the feature is on by default)"
+    )]
+    NoPng,
+}
+
+/// Without the `png` feature (the lean onboard build) there is no rasteriser.
+#[cfg(not(feature = "png"))]
+pub fn svg_to_png(_svg: &str) -> Result<Vec<u8>, RasterError> {
+    Err(RasterError::NoPng)
 }
 
 /// Rasterise an SVG produced here to PNG bytes (resvg; text in the system's sans-serif font,
-/// left out where the machine has no fonts).
+/// left out where the machine has no fonts). Needs the `png` feature (on by default).
+#[cfg(feature = "png")]
 pub fn svg_to_png(svg: &str) -> Result<Vec<u8>, RasterError> {
     let mut opt = resvg::usvg::Options::default();
     let db = opt.fontdb_mut();
@@ -487,6 +499,7 @@ mod tests {
         );
     }
 
+    #[cfg(feature = "png")]
     #[test]
     fn rasterises_to_a_png_that_is_not_blank() {
         let mut svg = Svg::new(40.0, 30.0);

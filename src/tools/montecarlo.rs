@@ -21,11 +21,11 @@
 //! Every deployment has its own ChaCha8 stream of the one seed, so the result does not depend
 //! on the thread count.
 
-use crate::geometry::{Vec2, v2};
-use crate::multilateration::{Fix, PositionError, RangeObs, wls};
-use crate::offset::{LmOptions, OffsetObservation, estimate_offset_lm, estimate_offset_ls};
-use crate::pdop::{best_pdop, best_subset};
-use crate::ranging::RangeCalibration;
+use crate::math::geometry::{Vec2, v2};
+use crate::math::multilateration::{Fix, PositionError, RangeObs, wls};
+use crate::math::offset::{LmOptions, OffsetObservation, estimate_offset_lm, estimate_offset_ls};
+use crate::math::pdop::{best_pdop, best_subset};
+use crate::math::ranging::RangeCalibration;
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 use rayon::prelude::*;

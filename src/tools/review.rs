@@ -5,13 +5,16 @@
 //! SIGKILL mid-write) is counted and skipped, never fatal. The first record must be `start`
 //! (the mission, the path points, the effective config and the seed).
 
-use crate::experiments::{MapExtras, map_figure_with};
-use crate::geometry::Vec2;
-use crate::plot::{Band, LineChart, Series};
-use crate::scenario::Scenario;
+use crate::math::geometry::Vec2;
+use crate::mav::autopilot::LinkEvent;
+use crate::mission::Event;
+use crate::mission::scenario::Scenario;
+use crate::planner::{ManoeuvreKind, PlanStats};
+use crate::record::{self, Record, TruthRecord};
 use crate::sim::{AnchorReport, Metrics, SimReport};
+use crate::tools::experiments::{MapExtras, map_figure_with};
+use crate::tools::plot::{Band, LineChart, Series};
 use serde::Serialize;
-use serde_json::Value;
 use std::fmt::Write as _;
 use std::path::Path;
 
@@ -78,30 +81,22 @@ struct Truth {
 }
 
 fn load_truth(log: &Path) -> Option<Truth> {
-    let p = log.with_extension("truth.jsonl");
-    let text = std::fs::read_to_string(p).ok()?;
+    let file = record::read_truth(&log.with_extension("truth.jsonl"))?;
     let mut t = Truth {
         rows: Vec::new(),
         anchors: Vec::new(),
     };
-    for v in text
-        .lines()
-        .filter_map(|l| serde_json::from_str::<Value>(l).ok())
-    {
-        match v["kind"].as_str() {
-            Some("truth") => t.rows.push([
-                f(&v, "t"),
-                f(&v, "x"),
-                f(&v, "y"),
-                f(&v, "z"),
-                f(&v, "pdop"),
-            ]),
-            Some("truth_anchor") => t.anchors.push((
-                v["id"].as_str().unwrap_or("?").to_string(),
-                f(&v, "x"),
-                f(&v, "y"),
-            )),
-            _ => {}
+    for r in file.iter() {
+        match r {
+            TruthRecord::Truth {
+                t: tt,
+                x,
+                y,
+                z,
+                pdop,
+                ..
+            } => t.rows.push([*tt, *x, *y, *z, *pdop]),
+            TruthRecord::TruthAnchor { id, x, y, .. } => t.anchors.push((id.to_string(), *x, *y)),
         }
     }
     Some(t)
@@ -114,61 +109,107 @@ pub struct Review {
     pub html: String,
 }
 
-fn f(v: &Value, k: &str) -> f64 {
-    v[k].as_f64().unwrap_or(f64::NAN)
+/// A fix as the review uses it.
+struct FixRow {
+    t: f64,
+    p: Vec2,
+    /// The fix's own PDoP.
+    pdop: f64,
+    /// The map's PDoP at the estimate (the fix's own in records without it).
+    map_pdop: f64,
+}
+
+/// A planning result as the review shows it.
+struct PlanRow<'a> {
+    t: f64,
+    latency_ms: f64,
+    outcome: &'a str,
+    manoeuvre: Option<ManoeuvreKind>,
+    sites: &'a [[f64; 2]],
+    predicted_max_pdop: Option<f64>,
+    stats: Option<&'a PlanStats>,
+}
+
+/// The text of a link-health event (link records, serial connections, and the link notes
+/// that version-1 records kept as link text).
+fn link_text(r: &Record) -> Option<(f64, String)> {
+    let text = match r {
+        Record::Link { what, .. } => what.clone(),
+        Record::Serial {
+            connected, gap_s, ..
+        } => format!(
+            "serial {}{}",
+            if *connected { "connected" } else { "lost" },
+            gap_s
+                .map(|g| format!(" after {g:.1} s without it"))
+                .unwrap_or_default()
+        ),
+        Record::Airborne { height_m, .. } => format!("airborne at {height_m:.2} m"),
+        Record::HeightAssumed { .. } => {
+            "no height from the autopilot yet: ranges projected with the flight height".into()
+        }
+        Record::DropFailed { id, detail, .. } => format!("drop of {id} failed: {detail}"),
+        _ => return None,
+    };
+    Some((r.t().unwrap_or(0.0), text))
 }
 
 /// Review the flight record at `path`.
 pub fn review(path: &Path) -> Result<Review, String> {
     let name = path.display().to_string();
-    let text = std::fs::read_to_string(path).map_err(|e| format!("{name}: {e}"))?;
-    let mut bad_lines = 0usize;
-    let recs: Vec<Value> = text
-        .lines()
-        .filter(|l| !l.trim().is_empty())
-        .filter_map(|l| match serde_json::from_str::<Value>(l) {
-            Ok(v) => Some(v),
-            Err(_) => {
-                bad_lines += 1;
-                None
-            }
-        })
-        .collect();
-    let start = recs
+    let log = record::read_file(path)?;
+    let bad_lines = log.unread.len();
+    let recs: Vec<&Record> = log.iter().collect();
+    let (stoml, seed, path_pts) = recs
         .iter()
-        .find(|r| r["kind"] == "start")
+        .find_map(|r| match r {
+            Record::Start {
+                scenario_toml,
+                seed,
+                path,
+                ..
+            } => Some((scenario_toml, *seed, path.clone())),
+            _ => None,
+        })
         .ok_or_else(|| format!("{name}: no `start` record: not a ganpd flight record"))?;
-    let stoml = start["scenario_toml"]
-        .as_str()
-        .ok_or_else(|| format!("{name}: `start` record without `scenario_toml`"))?;
+    if stoml.is_empty() {
+        return Err(format!("{name}: `start` record without `scenario_toml`"));
+    }
     let scen =
         Scenario::parse(&format!("{name} (start record)"), stoml).map_err(|e| e.to_string())?;
-    let seed = start["seed"].as_u64().unwrap_or(0);
-    let path_pts: Vec<[f64; 2]> = start["path"]
-        .as_array()
-        .map(|a| {
-            a.iter()
-                .filter_map(|p| Some([p[0].as_f64()?, p[1].as_f64()?]))
-                .collect()
-        })
-        .unwrap_or_default();
     let restarts = recs
         .iter()
-        .filter(|r| r["kind"] == "start")
+        .filter(|r| matches!(r, Record::Start { .. }))
         .count()
         .saturating_sub(1);
 
     // Time series.
-    let fixes: Vec<&Value> = recs.iter().filter(|r| r["kind"] == "fix").collect();
+    let fixes: Vec<FixRow> = recs
+        .iter()
+        .filter_map(|r| match r {
+            Record::Fix {
+                t,
+                x,
+                y,
+                pdop,
+                map_pdop,
+                ..
+            } => Some(FixRow {
+                t: *t,
+                p: Vec2::new(*x, *y),
+                pdop: *pdop,
+                map_pdop: map_pdop.unwrap_or(*pdop),
+            }),
+            _ => None,
+        })
+        .collect();
     let mut trajectory = Vec::with_capacity(fixes.len());
     let mut pdop_rows = Vec::with_capacity(fixes.len());
     let (mut distance, mut max_pdop, mut max_fix_pdop) = (0.0, 0.0f64, 0.0f64);
     let (mut above_s, mut max_gap) = (0.0, 0.0f64);
     let mut last: Option<(f64, Vec2)> = None;
     for x in &fixes {
-        let (t, p, pd) = (f(x, "t"), Vec2::new(f(x, "x"), f(x, "y")), f(x, "pdop"));
-        // Records before the map PDoP was logged: the fix's own.
-        let mp = x["map_pdop"].as_f64().unwrap_or(pd);
+        let (t, p, pd, mp) = (x.t, x.p, x.pdop, x.map_pdop);
         if let Some((t0, p0)) = last {
             // A restart begins its clock at 0 again: only forward steps count.
             if t > t0 {
@@ -187,8 +228,10 @@ pub fn review(path: &Path) -> Result<Review, String> {
     }
     let setpoint_t: Vec<f64> = recs
         .iter()
-        .filter(|r| r["kind"] == "setpoint")
-        .map(|r| f(r, "t"))
+        .filter_map(|r| match r {
+            Record::Setpoint { t, .. } => Some(*t),
+            _ => None,
+        })
         .collect();
     let setpoint_max_gap = setpoint_t
         .windows(2)
@@ -196,14 +239,14 @@ pub fn review(path: &Path) -> Result<Review, String> {
         .filter(|d| *d > 0.0)
         .fold(0.0f64, f64::max);
     let truth = load_truth(path);
-    let duration =
-        fixes.last().map_or(0.0, |x| f(x, "t")) - fixes.first().map_or(0.0, |x| f(x, "t"));
-    let events: Vec<&Value> = recs
+    let duration = fixes.last().map_or(0.0, |x| x.t) - fixes.first().map_or(0.0, |x| x.t);
+    let events: Vec<&Event> = recs
         .iter()
-        .filter(|r| r["kind"] == "mission")
-        .map(|r| &r["event"])
+        .filter_map(|r| match r {
+            Record::Mission { event } => Some(event),
+            _ => None,
+        })
         .collect();
-    let of = |e: &'static str| events.iter().filter(move |x| x["event"] == e).copied();
     // Anchors: surveyed, then dropped with their drop estimate and any correction.
     let mut anchors: Vec<AnchorReport> = scen
         .anchors
@@ -211,47 +254,70 @@ pub fn review(path: &Path) -> Result<Review, String> {
         .map(|a| AnchorReport::surveyed(a.id.clone(), a.position.x, a.position.y))
         .collect();
     let mut corrected = 0usize;
-    for d in of("dropped") {
-        let id = d["id"].as_str().unwrap_or("?").to_string();
-        let (ex, ey) = (
-            d["estimate"][0].as_f64().unwrap_or(0.0),
-            d["estimate"][1].as_f64().unwrap_or(0.0),
-        );
-        let corr = of("offset_corrected")
-            .find(|c| c["id"] == d["id"])
-            .map(|c| {
-                (
-                    ex - c["delta"][0].as_f64().unwrap_or(0.0),
-                    ey - c["delta"][1].as_f64().unwrap_or(0.0),
-                )
-            });
+    let mut dropped = 0usize;
+    for e in &events {
+        let Event::Dropped { t, id, estimate } = e else {
+            continue;
+        };
+        dropped += 1;
+        let (ex, ey) = (estimate[0], estimate[1]);
+        let corr = events.iter().find_map(|c| match c {
+            Event::OffsetCorrected { id: cid, delta, .. } if cid == id => {
+                Some((ex - delta[0], ey - delta[1]))
+            }
+            _ => None,
+        });
         corrected += usize::from(corr.is_some());
         anchors.push(AnchorReport::dropped(
-            id,
+            id.clone(),
             corr.unwrap_or((ex, ey)),
             (ex, ey),
             corr,
-            d["t"].as_f64(),
+            Some(*t),
         ));
     }
-    let dropped = of("dropped").count();
-    let lost = of("drop_lost").count();
-    let mut lat: Vec<f64> = recs
+    let lost = events
         .iter()
-        .filter(|r| r["kind"] == "plan_result")
-        .filter_map(|r| r["latency_ms"].as_f64())
+        .filter(|e| matches!(e, Event::DropLost { .. }))
+        .count();
+    let plans: Vec<PlanRow> = recs
+        .iter()
+        .filter_map(|r| match r {
+            Record::PlanResult {
+                t,
+                latency_ms,
+                outcome,
+                sites,
+                manoeuvre,
+                predicted_max_pdop,
+                stats,
+                ..
+            } => Some(PlanRow {
+                t: *t,
+                latency_ms: *latency_ms,
+                outcome,
+                manoeuvre: *manoeuvre,
+                sites,
+                predicted_max_pdop: *predicted_max_pdop,
+                stats: stats.as_ref(),
+            }),
+            _ => None,
+        })
         .collect();
+    let mut lat: Vec<f64> = plans.iter().map(|p| p.latency_ms).collect();
     lat.sort_by(f64::total_cmp);
     let failsafes: Vec<String> = recs
         .iter()
-        .filter(|r| r["kind"] == "failsafe")
-        .map(|r| format!("{:.1} s: {}", f(r, "t"), r["what"].as_str().unwrap_or("")))
+        .filter_map(|r| match r {
+            Record::Failsafe { t, what, .. } => Some(format!("{t:.1} s: {what}")),
+            _ => None,
+        })
         .collect();
     let heartbeat_losses = recs
         .iter()
-        .filter(|r| r["kind"] == "link" && r["what"] == "HeartbeatLost")
+        .filter(|r| r.link_event() == Some(LinkEvent::HeartbeatLost))
         .count();
-    let finished = of("finished").next().is_some();
+    let finished = events.iter().any(|e| matches!(e, Event::Finished { .. }));
     // The truth: airborne rows (above 0.3 m, as the SITL runner judges) against p^m, the
     // anchors in use against their true positions, the estimate against the true trajectory.
     let truth_summary = truth.as_ref().map(|tr| {
@@ -358,7 +424,10 @@ pub fn review(path: &Path) -> Result<Review, String> {
             anchor_error_rms_m: 0.0,
             drop_error_rms_m: 0.0,
             offsets_corrected: corrected,
-            fix_failures: recs.iter().filter(|r| r["kind"] == "no_fix").count(),
+            fix_failures: recs
+                .iter()
+                .filter(|r| matches!(r, Record::NoFix { .. }))
+                .count(),
         },
         reason: None,
         events: Vec::new(),
@@ -390,8 +459,12 @@ pub fn review(path: &Path) -> Result<Review, String> {
         ("failed", "#fcd0d0"),
     ];
     let mut bands = Vec::new();
-    let changes: Vec<(f64, String)> = of("state_changed")
-        .map(|e| (f(e, "t"), e["to"].as_str().unwrap_or("").to_string()))
+    let changes: Vec<(f64, String)> = events
+        .iter()
+        .filter_map(|e| match e {
+            Event::StateChanged { t, to, .. } => Some((*t, to.name().to_string())),
+            _ => None,
+        })
         .collect();
     for (k, (t, to)) in changes.iter().enumerate() {
         let t1 = changes.get(k + 1).map_or(duration.max(*t), |c| c.0);
@@ -445,29 +518,7 @@ pub fn review(path: &Path) -> Result<Review, String> {
     }
     .render(900.0, 320.0);
     let rates = rates_chart(&fixes, &setpoint_t, duration, &recs);
-    let plans: Vec<&Value> = recs.iter().filter(|r| r["kind"] == "plan_result").collect();
-    let links: Vec<(f64, String)> = recs
-        .iter()
-        .filter(|r| r["kind"] == "link" || r["kind"] == "serial")
-        .map(|r| {
-            let what = match r["what"].as_str() {
-                Some(w) => w.to_string(),
-                None => format!(
-                    "serial {}{}",
-                    if r["connected"] == true {
-                        "connected"
-                    } else {
-                        "lost"
-                    },
-                    r["gap_s"]
-                        .as_f64()
-                        .map(|g| format!(" after {g:.1} s without it"))
-                        .unwrap_or_default()
-                ),
-            };
-            (f(r, "t"), what)
-        })
-        .collect();
+    let links: Vec<(f64, String)> = recs.iter().filter_map(|r| link_text(r)).collect();
     let html = render_html(&Page {
         s: &summary,
         r: &sim,
@@ -490,8 +541,8 @@ fn esc(s: &str) -> String {
 
 /// UWB fixes and setpoints per second of mission time, with heartbeat-loss intervals as
 /// bands: the link health at a glance.
-fn rates_chart(fixes: &[&Value], setpoints: &[f64], duration: f64, recs: &[Value]) -> String {
-    let t0 = fixes.first().map_or(0.0, |x| f(x, "t"));
+fn rates_chart(fixes: &[FixRow], setpoints: &[f64], duration: f64, recs: &[&Record]) -> String {
+    let t0 = fixes.first().map_or(0.0, |x| x.t);
     let bins = (duration.max(1.0).ceil() as usize).min(100_000);
     let per_second = |ts: &mut dyn Iterator<Item = f64>| {
         let mut n = vec![0.0; bins + 1];
@@ -508,14 +559,15 @@ fn rates_chart(fixes: &[&Value], setpoints: &[f64], duration: f64, recs: &[Value
     };
     let mut bands = Vec::new();
     let mut lost_at: Option<f64> = None;
-    for r in recs.iter().filter(|r| r["kind"] == "link") {
-        match r["what"].as_str() {
-            Some("HeartbeatLost") => lost_at = Some(f(r, "t")),
-            Some("HeartbeatBack") => {
+    for r in recs {
+        let t = r.t().unwrap_or(0.0);
+        match r.link_event() {
+            Some(LinkEvent::HeartbeatLost) => lost_at = Some(t),
+            Some(LinkEvent::HeartbeatBack) => {
                 if let Some(a) = lost_at.take() {
                     bands.push(Band {
                         x0: a,
-                        x1: f(r, "t"),
+                        x1: t,
                         color: "#fcd0d0".into(),
                         name: "heartbeat lost".into(),
                     });
@@ -540,7 +592,7 @@ fn rates_chart(fixes: &[&Value], setpoints: &[f64], duration: f64, recs: &[Value
             Series {
                 name: "UWB fixes".into(),
                 color: "#1a73e8".into(),
-                points: per_second(&mut fixes.iter().map(|x| f(x, "t"))),
+                points: per_second(&mut fixes.iter().map(|x| x.t)),
             },
             Series {
                 name: "setpoints sent".into(),
@@ -563,7 +615,7 @@ struct Page<'a> {
     chart: &'a str,
     rates: &'a str,
     lat: &'a [f64],
-    plans: &'a [&'a Value],
+    plans: &'a [PlanRow<'a>],
     links: &'a [(f64, String)],
     truth_anchors: &'a [(String, f64, f64)],
 }
@@ -744,39 +796,28 @@ td.n{{text-align:right;font-variant-numeric:tabular-nums}}</style></head><body>"
         );
         h.push_str("<table><tr><th>t [s]</th><th>latency [ms]</th><th>outcome</th><th>manoeuvre</th><th>sites</th><th>predicted max PDoP</th><th>GA runs</th><th>generations</th><th>evaluations</th><th>fitness</th></tr>");
         for q in p.plans {
-            let st = &q["stats"];
-            let sites: Vec<String> = q["sites"]
-                .as_array()
-                .map(|a| {
-                    a.iter()
-                        .map(|x| {
-                            format!(
-                                "({:.1}, {:.1})",
-                                x[0].as_f64().unwrap_or(0.0),
-                                x[1].as_f64().unwrap_or(0.0)
-                            )
-                        })
-                        .collect()
-                })
-                .unwrap_or_default();
-            let num = |v: &Value, d: usize| {
-                v.as_f64()
-                    .map(|x| format!("{x:.d$}"))
-                    .unwrap_or_else(|| "-".into())
+            let sites: Vec<String> = q
+                .sites
+                .iter()
+                .map(|x| format!("({:.1}, {:.1})", x[0], x[1]))
+                .collect();
+            let num = |v: Option<f64>, d: usize| {
+                v.map(|x| format!("{x:.d$}")).unwrap_or_else(|| "-".into())
             };
+            let st = q.stats;
             let _ = write!(
                 h,
                 "<tr><td class=\"n\">{:.1}</td><td class=\"n\">{:.1}</td><td>{}</td><td>{}</td><td>{}</td><td class=\"n\">{}</td><td class=\"n\">{}</td><td class=\"n\">{}</td><td class=\"n\">{}</td><td class=\"n\">{}</td></tr>",
-                f(q, "t"),
-                f(q, "latency_ms"),
-                esc(q["outcome"].as_str().unwrap_or("")),
-                esc(q["manoeuvre"].as_str().unwrap_or("-")),
+                q.t,
+                q.latency_ms,
+                esc(q.outcome),
+                esc(&q.manoeuvre.map_or("-".to_string(), |m| format!("{m:?}"))),
                 esc(&sites.join(" ")),
-                num(&q["predicted_max_pdop"], 3),
-                num(&st["ga_runs"], 0),
-                num(&st["generations"], 0),
-                num(&st["evaluations"], 0),
-                num(&st["fitness"], 3),
+                num(q.predicted_max_pdop, 3),
+                num(st.map(|s| f64::from(s.ga_runs)), 0),
+                num(st.map(|s| f64::from(s.generations)), 0),
+                num(st.map(|s| s.evaluations as f64), 0),
+                num(st.map(|s| s.fitness), 3),
             );
         }
         h.push_str("</table>");
@@ -829,8 +870,7 @@ pub fn write(review: &Review, out: &Path) -> Result<(), String> {
 /// evaluations), `setpoints.csv` (t, x, y, z) and `ranges.csv` (t, id, range_m, one row per
 /// range). Returns the rows written per file, in that order.
 pub fn export_csv(log: &Path, dir: &Path) -> Result<[usize; 5], String> {
-    let name = log.display().to_string();
-    let text = std::fs::read_to_string(log).map_err(|e| format!("{name}: {e}"))?;
+    let file = record::read_file(log)?;
     std::fs::create_dir_all(dir).map_err(|e| format!("{}: {e}", dir.display()))?;
     let mut fixes = String::from("t,x,y,sigma_x,sigma_y,cov_xy,pdop,map_pdop,anchors,rejected\n");
     let mut events = String::from("t,kind,what\n");
@@ -839,80 +879,79 @@ pub fn export_csv(log: &Path, dir: &Path) -> Result<[usize; 5], String> {
     let mut ranges = String::from("t,id,range_m\n");
     let mut n = [0usize; 5];
     let q = |s: &str| format!("\"{}\"", s.replace('"', "\"\""));
-    for l in text.lines() {
-        let Ok(r) = serde_json::from_str::<Value>(l) else {
-            continue;
-        };
-        match r["kind"].as_str().unwrap_or("") {
-            "fix" => {
+    for r in file.iter() {
+        match r {
+            Record::Fix {
+                t,
+                x,
+                y,
+                sigma_x,
+                sigma_y,
+                cov_xy,
+                pdop,
+                map_pdop,
+                anchors,
+                rejected,
+            } => {
                 n[0] += 1;
                 let _ = writeln!(
                     fixes,
-                    "{},{},{},{},{},{},{},{},{},{}",
-                    f(&r, "t"),
-                    f(&r, "x"),
-                    f(&r, "y"),
-                    f(&r, "sigma_x"),
-                    f(&r, "sigma_y"),
-                    f(&r, "cov_xy"),
-                    f(&r, "pdop"),
-                    f(&r, "map_pdop"),
-                    r["anchors"].as_u64().unwrap_or(0),
-                    r["rejected"].as_u64().unwrap_or(0)
+                    "{t},{x},{y},{sigma_x},{sigma_y},{cov_xy},{pdop},{},{anchors},{rejected}",
+                    map_pdop.unwrap_or(f64::NAN)
                 );
             }
-            "plan_result" => {
+            Record::PlanResult {
+                t,
+                id,
+                latency_ms,
+                outcome,
+                sites,
+                predicted_max_pdop,
+                stats,
+                ..
+            } => {
                 n[2] += 1;
-                let sites = r["sites"].to_string();
+                let sites = serde_json::to_string(sites).unwrap_or_default();
                 let _ = writeln!(
                     plans,
-                    "{},{},{},{},{},{},{}",
-                    f(&r, "t"),
-                    r["id"].as_u64().unwrap_or(0),
-                    f(&r, "latency_ms"),
-                    q(r["outcome"].as_str().unwrap_or("")),
+                    "{t},{id},{latency_ms},{},{},{},{}",
+                    q(outcome),
                     q(&sites),
-                    f(&r, "predicted_max_pdop"),
-                    r["stats"]["evaluations"].as_u64().unwrap_or(0)
+                    predicted_max_pdop.unwrap_or(f64::NAN),
+                    stats.as_ref().map_or(0, |s| s.evaluations)
                 );
             }
-            "setpoint" => {
+            Record::Setpoint { t, x, y, z } => {
                 n[3] += 1;
-                let _ = writeln!(
-                    setpoints,
-                    "{},{},{},{}",
-                    f(&r, "t"),
-                    f(&r, "x"),
-                    f(&r, "y"),
-                    f(&r, "z")
-                );
+                let _ = writeln!(setpoints, "{t},{x},{y},{z}");
             }
-            "ranges" => {
-                for x in r["ranges"].as_array().map(Vec::as_slice).unwrap_or(&[]) {
+            Record::Ranges { t, ranges: rs } => {
+                for (id, range) in rs {
                     n[4] += 1;
-                    let _ = writeln!(
-                        ranges,
-                        "{},{},{}",
-                        f(&r, "t"),
-                        x[0].as_str().unwrap_or("?"),
-                        x[1].as_f64().unwrap_or(f64::NAN)
-                    );
+                    let _ = writeln!(ranges, "{t},{id},{range}");
                 }
             }
             // Inputs of a plan and the anchor map: in the record (and MCAP), not a time series.
-            "start" | "plan_request" | "anchors" => {}
-            kind => {
+            Record::Start { .. } | Record::PlanRequest { .. } | Record::Anchors { .. } => {}
+            Record::Mission { event } => {
                 n[1] += 1;
-                let (t, what) = if kind == "mission" {
-                    (f(&r["event"], "t"), r["event"].to_string())
-                } else {
-                    let w = r["what"]
-                        .as_str()
-                        .map(str::to_string)
-                        .unwrap_or_else(|| r.to_string());
-                    (f(&r, "t"), w)
+                let what = serde_json::to_string(event).unwrap_or_default();
+                let _ = writeln!(events, "{},mission,{}", event.t(), q(&what));
+            }
+            other => {
+                n[1] += 1;
+                let what = match other {
+                    Record::NoFix { reason: w, .. }
+                    | Record::SerialInput { what: w, .. }
+                    | Record::MavlinkInput { what: w, .. }
+                    | Record::Link { what: w, .. }
+                    | Record::Failsafe { what: w, .. } => w.clone(),
+                    _ => link_text(other)
+                        .map(|(_, w)| w)
+                        .unwrap_or_else(|| serde_json::to_string(other).unwrap_or_default()),
                 };
-                let _ = writeln!(events, "{t},{kind},{}", q(&what));
+                let t = other.t().unwrap_or(f64::NAN);
+                let _ = writeln!(events, "{t},{},{}", other.kind(), q(&what));
             }
         }
     }

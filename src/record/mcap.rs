@@ -11,7 +11,7 @@
 //! SIGKILL leaves a readable prefix (MCAP readers recover unindexed files by scanning); a clean
 //! stop writes the data-end record, the footer and the closing magic.
 
-use super::foxglove;
+use super::{Record, foxglove};
 use std::collections::HashMap;
 use std::io::{self, Write};
 
@@ -86,15 +86,10 @@ impl<W: Write> McapWriter<W> {
         Ok(id)
     }
 
-    /// Append a flight record `v` whose JSON text is `line` at Unix time `log_time_ns`: on
+    /// Append a flight record `r` whose JSON text is `line` at Unix time `log_time_ns`: on
     /// `/ganpd/<kind>` (its `kind`), and the Foxglove messages derived from it.
-    pub fn flight_record(
-        &mut self,
-        v: &serde_json::Value,
-        line: &str,
-        log_time_ns: u64,
-    ) -> io::Result<()> {
-        let kind = v["kind"].as_str().unwrap_or("record");
+    pub fn flight_record(&mut self, r: &Record, line: &str, log_time_ns: u64) -> io::Result<()> {
+        let kind = r.kind();
         let ch = self.channel(&format!("/ganpd/{kind}"), || {
             (
                 format!("ganpd.{kind}"),
@@ -104,7 +99,7 @@ impl<W: Write> McapWriter<W> {
             )
         })?;
         self.message(ch, log_time_ns, line.as_bytes())?;
-        for m in foxglove::derive(v, log_time_ns) {
+        for m in foxglove::derive(r, log_time_ns) {
             let ch = self.channel(m.topic, || {
                 (m.schema.name().to_string(), m.schema.json().to_string())
             })?;
@@ -171,9 +166,9 @@ mod tests {
         // Kinds with no Foxglove counterpart: one channel each.
         let mut w = McapWriter::new(Vec::new()).unwrap();
         for (ns, line) in [
-            (10, r#"{"kind":"ranges"}"#),
-            (20, r#"{"kind":"ranges"}"#),
-            (30, r#"{"kind":"no_fix"}"#),
+            (10, r#"{"kind":"ranges","t":1.0,"ranges":[]}"#),
+            (20, r#"{"kind":"ranges","t":1.1,"ranges":[]}"#),
+            (30, r#"{"kind":"no_fix","t":1.2,"reason":"3 ranges"}"#),
         ] {
             w.flight_record(&serde_json::from_str(line).unwrap(), line, ns)
                 .unwrap();
@@ -197,13 +192,13 @@ mod tests {
         );
     }
 
+    const FIX_1: &str = r#"{"kind":"fix","t":1.0,"x":1.0,"y":2.0,"sigma_x":0.1,"sigma_y":0.1,"pdop":1.2,"anchors":4,"rejected":0}"#;
+    const FIX_2: &str = r#"{"kind":"fix","t":1.1,"x":1.5,"y":2.0,"sigma_x":0.1,"sigma_y":0.1,"pdop":1.2,"anchors":4,"rejected":0}"#;
+
     #[test]
     fn a_fix_also_goes_to_the_foxglove_pose_topic() {
         let mut w = McapWriter::new(Vec::new()).unwrap();
-        for (ns, line) in [
-            (10, r#"{"kind":"fix","x":1.0,"y":2.0}"#),
-            (20, r#"{"kind":"fix","x":1.5,"y":2.0}"#),
-        ] {
+        for (ns, line) in [(10, FIX_1), (20, FIX_2)] {
             w.flight_record(&serde_json::from_str(line).unwrap(), line, ns)
                 .unwrap();
         }
