@@ -136,6 +136,19 @@ pub fn best_subset(anchors: &[Vec2], s: Vec2, range_max: f64) -> Option<BestSubs
     SCRATCH.with(|c| best_subset_with(&mut c.borrow_mut(), anchors, s, range_max))
 }
 
+/// The PDoP reports and figures write for "undefined or worse": JSON has no infinity, and a
+/// PDoP this large means no usable geometry anyway.
+pub const PDOP_CAP: f64 = 99.0;
+
+/// `p` for a report: at most [`PDOP_CAP`], which also stands for +inf and NaN.
+pub fn capped(p: f64) -> f64 {
+    if p.is_finite() {
+        p.min(PDOP_CAP)
+    } else {
+        PDOP_CAP
+    }
+}
+
 /// PDoP of the best subset at `s`, +infinity when there is none.
 pub fn best_pdop(anchors: &[Vec2], s: Vec2, range_max: f64) -> f64 {
     best_subset(anchors, s, range_max).map_or(f64::INFINITY, |b| b.pdop)

@@ -183,6 +183,165 @@ impl From<&Scenario> for ScenarioToml {
     }
 }
 
+/// The error-maker of one scenario file: key and message in, a [`ScenarioError`] out.
+type Bad<'a> = dyn Fn(&str, String) -> ScenarioError + 'a;
+
+/// The surveyed anchors, each id a 4-hex-digit address seen once.
+fn surveyed_anchors(
+    raw: &[RawAnchor],
+    seen: &mut HashSet<String>,
+    bad: &Bad,
+) -> Result<Vec<AnchorSpec>, ScenarioError> {
+    let mut anchors = Vec::with_capacity(raw.len());
+    for (k, a) in raw.iter().enumerate() {
+        let id = parse_short_id(&a.id).ok_or_else(|| {
+            bad(
+                &format!("anchor[{k}].id"),
+                format!("`{}` is not a 4-hex-digit short address", a.id),
+            )
+        })?;
+        if !seen.insert(id.clone()) {
+            return Err(bad(
+                &format!("anchor[{k}].id"),
+                format!("duplicate id {id}"),
+            ));
+        }
+        for (name, v) in [("x", a.x), ("y", a.y), ("z", a.z)] {
+            if !v.is_finite() {
+                return Err(bad(
+                    &format!("anchor[{k}].{name}"),
+                    format!("{v} is not finite"),
+                ));
+            }
+        }
+        anchors.push(AnchorSpec {
+            id,
+            position: v2(a.x, a.y),
+            z: a.z,
+        });
+    }
+    Ok(anchors)
+}
+
+/// The spare anchors' ids: the listed ones (one per spare, unseen), else D001... skipping
+/// the surveyed ids.
+fn spare_ids(
+    listed: Option<Vec<String>>,
+    count: usize,
+    seen: &mut HashSet<String>,
+    bad: &Bad,
+) -> Result<Vec<String>, ScenarioError> {
+    Ok(match listed {
+        Some(ids) => {
+            if ids.len() != count {
+                return Err(bad(
+                    "spare_ids",
+                    format!("{} ids given for spare_anchors = {}", ids.len(), count),
+                ));
+            }
+            let mut out = Vec::with_capacity(ids.len());
+            for (k, s) in ids.iter().enumerate() {
+                let id = parse_short_id(s).ok_or_else(|| {
+                    bad(
+                        &format!("spare_ids[{k}]"),
+                        format!("`{s}` is not a 4-hex-digit short address"),
+                    )
+                })?;
+                if !seen.insert(id.clone()) {
+                    return Err(bad(
+                        &format!("spare_ids[{k}]"),
+                        format!("duplicate id {id}"),
+                    ));
+                }
+                out.push(id);
+            }
+            out
+        }
+        None => {
+            let mut out = Vec::with_capacity(count);
+            let mut next = 0xD001u32;
+            while out.len() < count {
+                let id = format!("{next:04X}");
+                next += 1;
+                if seen.insert(id.clone()) {
+                    out.push(id);
+                }
+            }
+            out
+        }
+    })
+}
+
+/// The path's waypoints: given, or grown by the seeded RRT.
+fn waypoints(path: RawPath, bad: &Bad) -> Result<Vec<Vec2>, ScenarioError> {
+    Ok(match (path.waypoints, path.rrt) {
+        (Some(_), Some(_)) => {
+            return Err(bad(
+                "path",
+                "give either `waypoints` or `rrt`, not both".into(),
+            ));
+        }
+        (None, None) => return Err(bad("path", "needs `waypoints` or `rrt`".into())),
+        (Some(w), None) => {
+            if w.is_empty() {
+                return Err(bad("path.waypoints", "the path is empty".into()));
+            }
+            for (k, p) in w.iter().enumerate() {
+                if !(p[0].is_finite() && p[1].is_finite()) {
+                    return Err(bad(
+                        &format!("path.waypoints[{k}]"),
+                        format!("[{}, {}] is not finite", p[0], p[1]),
+                    ));
+                }
+            }
+            w.iter().map(|p| v2(p[0], p[1])).collect()
+        }
+        (None, Some(r)) => rrt_path(&r).map_err(|(key, m)| bad(&format!("path.rrt.{key}"), m))?,
+    })
+}
+
+/// GANP's settings within their ranges, and the margins above PDoP 1.
+fn check_ganp(g: &GanpSettings, pdop_max: f64, bad: &Bad) -> Result<(), ScenarioError> {
+    let checks: [(&str, bool); 9] = [
+        ("ganp.horizon_points", g.horizon_points >= 2),
+        ("ganp.sub_areas", (1..=6).contains(&g.sub_areas)),
+        ("ganp.width_m", g.width_m.is_finite() && g.width_m > 0.0),
+        ("ganp.margin", g.margin > 0.0 && g.margin <= 1.0),
+        (
+            "ganp.detour_factor",
+            g.detour_factor > 0.0 && g.detour_factor <= 1.0,
+        ),
+        ("ganp.population", g.population >= 4),
+        ("ganp.generations", g.generations >= 1),
+        ("ganp.stall_generations", g.stall_generations >= 1),
+        (
+            "ganp.check_spacing_m",
+            g.check_spacing_m.is_finite() && g.check_spacing_m > 0.0,
+        ),
+    ];
+    if let Some((key, _)) = checks.iter().find(|(_, ok)| !ok) {
+        let hint = match *key {
+            "ganp.horizon_points" => "must be >= 2",
+            "ganp.sub_areas" => "must be 1..=6",
+            "ganp.margin" | "ganp.detour_factor" => "must be in (0, 1]",
+            "ganp.population" => "must be >= 4",
+            _ => "must be a finite number > 0 (or >= 1 for counts)",
+        };
+        return Err(bad(key, hint.into()));
+    }
+    if g.margin * pdop_max <= 1.0 || g.detour_factor * pdop_max <= 1.0 {
+        return Err(bad(
+            "ganp.margin",
+            format!(
+                "margin and detour_factor times pdop_max must stay above 1.0 (got {:.3} and {:.3})",
+                g.margin * pdop_max,
+                g.detour_factor * pdop_max
+            ),
+        ));
+    }
+    Ok(())
+}
+
 impl Scenario {
     /// The scenario as TOML that [`Scenario::parse`] reads back to an equal scenario (the path
     /// as its vertices, RRT paths included).
@@ -256,141 +415,11 @@ impl Scenario {
             ));
         }
         let mut seen = HashSet::new();
-        let mut anchors = Vec::with_capacity(raw.anchor.len());
-        for (k, a) in raw.anchor.iter().enumerate() {
-            let id = parse_short_id(&a.id).ok_or_else(|| {
-                bad(
-                    &format!("anchor[{k}].id"),
-                    format!("`{}` is not a 4-hex-digit short address", a.id),
-                )
-            })?;
-            if !seen.insert(id.clone()) {
-                return Err(bad(
-                    &format!("anchor[{k}].id"),
-                    format!("duplicate id {id}"),
-                ));
-            }
-            for (name, v) in [("x", a.x), ("y", a.y), ("z", a.z)] {
-                if !v.is_finite() {
-                    return Err(bad(
-                        &format!("anchor[{k}].{name}"),
-                        format!("{v} is not finite"),
-                    ));
-                }
-            }
-            anchors.push(AnchorSpec {
-                id,
-                position: v2(a.x, a.y),
-                z: a.z,
-            });
-        }
-        let spare_ids = match raw.spare_ids {
-            Some(ids) => {
-                if ids.len() != raw.spare_anchors {
-                    return Err(bad(
-                        "spare_ids",
-                        format!(
-                            "{} ids given for spare_anchors = {}",
-                            ids.len(),
-                            raw.spare_anchors
-                        ),
-                    ));
-                }
-                let mut out = Vec::with_capacity(ids.len());
-                for (k, s) in ids.iter().enumerate() {
-                    let id = parse_short_id(s).ok_or_else(|| {
-                        bad(
-                            &format!("spare_ids[{k}]"),
-                            format!("`{s}` is not a 4-hex-digit short address"),
-                        )
-                    })?;
-                    if !seen.insert(id.clone()) {
-                        return Err(bad(
-                            &format!("spare_ids[{k}]"),
-                            format!("duplicate id {id}"),
-                        ));
-                    }
-                    out.push(id);
-                }
-                out
-            }
-            None => {
-                let mut out = Vec::with_capacity(raw.spare_anchors);
-                let mut next = 0xD001u32;
-                while out.len() < raw.spare_anchors {
-                    let id = format!("{next:04X}");
-                    next += 1;
-                    if seen.insert(id.clone()) {
-                        out.push(id);
-                    }
-                }
-                out
-            }
-        };
-        let waypoints: Vec<Vec2> = match (raw.path.waypoints, raw.path.rrt) {
-            (Some(_), Some(_)) => {
-                return Err(bad(
-                    "path",
-                    "give either `waypoints` or `rrt`, not both".into(),
-                ));
-            }
-            (None, None) => return Err(bad("path", "needs `waypoints` or `rrt`".into())),
-            (Some(w), None) => {
-                if w.is_empty() {
-                    return Err(bad("path.waypoints", "the path is empty".into()));
-                }
-                for (k, p) in w.iter().enumerate() {
-                    if !(p[0].is_finite() && p[1].is_finite()) {
-                        return Err(bad(
-                            &format!("path.waypoints[{k}]"),
-                            format!("[{}, {}] is not finite", p[0], p[1]),
-                        ));
-                    }
-                }
-                w.iter().map(|p| v2(p[0], p[1])).collect()
-            }
-            (None, Some(r)) => {
-                rrt_path(&r).map_err(|(key, m)| bad(&format!("path.rrt.{key}"), m))?
-            }
-        };
+        let anchors = surveyed_anchors(&raw.anchor, &mut seen, &bad)?;
+        let spare_ids = spare_ids(raw.spare_ids, raw.spare_anchors, &mut seen, &bad)?;
+        let waypoints = waypoints(raw.path, &bad)?;
         let g = raw.ganp;
-        let checks: [(&str, bool); 9] = [
-            ("ganp.horizon_points", g.horizon_points >= 2),
-            ("ganp.sub_areas", (1..=6).contains(&g.sub_areas)),
-            ("ganp.width_m", g.width_m.is_finite() && g.width_m > 0.0),
-            ("ganp.margin", g.margin > 0.0 && g.margin <= 1.0),
-            (
-                "ganp.detour_factor",
-                g.detour_factor > 0.0 && g.detour_factor <= 1.0,
-            ),
-            ("ganp.population", g.population >= 4),
-            ("ganp.generations", g.generations >= 1),
-            ("ganp.stall_generations", g.stall_generations >= 1),
-            (
-                "ganp.check_spacing_m",
-                g.check_spacing_m.is_finite() && g.check_spacing_m > 0.0,
-            ),
-        ];
-        if let Some((key, _)) = checks.iter().find(|(_, ok)| !ok) {
-            let hint = match *key {
-                "ganp.horizon_points" => "must be >= 2",
-                "ganp.sub_areas" => "must be 1..=6",
-                "ganp.margin" | "ganp.detour_factor" => "must be in (0, 1]",
-                "ganp.population" => "must be >= 4",
-                _ => "must be a finite number > 0 (or >= 1 for counts)",
-            };
-            return Err(bad(key, hint.into()));
-        }
-        if g.margin * pdop_max <= 1.0 || g.detour_factor * pdop_max <= 1.0 {
-            return Err(bad(
-                "ganp.margin",
-                format!(
-                    "margin and detour_factor times pdop_max must stay above 1.0 (got {:.3} and {:.3})",
-                    g.margin * pdop_max,
-                    g.detour_factor * pdop_max
-                ),
-            ));
-        }
+        check_ganp(&g, pdop_max, &bad)?;
         let ranging = raw.ranging.unwrap_or(RangeCalibration::PAPER);
         let ranging_ok = ranging.sigma_m.is_finite()
             && ranging.sigma_m > 0.0

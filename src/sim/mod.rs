@@ -7,14 +7,17 @@
 //! here on the true sites. The flight controller is a point mass that flies its *estimated*
 //! position to the setpoint at the cruise speed.
 
+pub mod metrics;
+
 use crate::math::geometry::Vec2;
-use crate::math::pdop::best_pdop;
+use crate::math::pdop::{best_pdop, capped};
 use crate::mission::scenario::Scenario;
 use crate::mission::setup::{PlannerChoice, anchor_map, mission_config, planner_for};
 use crate::mission::{EndAction, Event, Mission, Output, State};
 use crate::nav::anchors::{OffsetStatus, fmt_id, parse_id};
 use crate::nav::fusion::RangeSample;
 use crate::planner::{self, PlanOutcome};
+use metrics::{Rms, TruthTrack};
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 use serde::Serialize;
@@ -218,8 +221,8 @@ pub fn simulate_with(
     } else {
         (0.0f64, 0.0f64, 0usize)
     };
-    let (mut distance, mut max_pdop, mut violations) = (0.0, 0.0f64, 0usize);
-    let (mut err2, mut err_n, mut fix_failures) = (0.0, 0usize, 0usize);
+    let mut track = TruthTrack::new(s.pdop_max);
+    let (mut pos_err, mut fix_failures) = (Rms::default(), 0usize);
     let path_len = crate::math::geometry::Polyline::new(mission.path().to_vec())
         .expect("path")
         .length();
@@ -247,8 +250,7 @@ pub fn simulate_with(
         let est = mission.fix().map(|f| f.fix.position);
         if let Some(e) = est {
             last_fix = Some(e);
-            err2 += (e - pos).norm_squared();
-            err_n += 1;
+            pos_err.add_between(e, pos);
         }
         // Drain the mission's outputs; planning and drops take no simulated time.
         while let Some(out) = mission.poll_output() {
@@ -280,11 +282,8 @@ pub fn simulate_with(
         let p_true = best_pdop(&true_pts, pos, s.range_max_m);
         let p_fix = mission.fix().map_or(f64::INFINITY, |f| f.pdop);
         trajectory.push([t, pos.x, pos.y]);
-        pdop_rows.push([t, finite_or(p_true, 99.0), finite_or(p_fix, 99.0)]);
-        max_pdop = max_pdop.max(p_true);
-        if p_true > s.pdop_max {
-            violations += 1;
-        }
+        pdop_rows.push([t, capped(p_true), capped(p_fix)]);
+        track.row(t, true, p_true, p_true);
         match mission.state() {
             State::Finished => break,
             State::Failed => {
@@ -306,15 +305,14 @@ pub fn simulate_with(
         if step > 1e-12 {
             let mv = d / d.norm() * step;
             pos += mv;
-            distance += step;
+            track.moved(step);
         }
         t += opts.dt;
     }
     let completed = mission.state() == State::Finished;
     let map = mission.map();
     let mut anchors = Vec::new();
-    let mut anchor_err2 = 0.0;
-    let mut drop_err2 = 0.0;
+    let (mut anchor_err, mut drop_err) = (Rms::default(), Rms::default());
     let mut corrected = 0;
     for a in &truth {
         let entry = map.index_of(a.id).map(|k| &map.anchors()[k]);
@@ -322,8 +320,8 @@ pub fn simulate_with(
             Some((e, d)) => {
                 let corr = matches!(d.status, OffsetStatus::Corrected { .. });
                 corrected += usize::from(corr);
-                anchor_err2 += (e.position - a.pos).norm_squared();
-                drop_err2 += (d.estimate - a.pos).norm_squared();
+                anchor_err.add_between(e.position, a.pos);
+                drop_err.add_between(d.estimate, a.pos);
                 anchors.push(AnchorReport::dropped(
                     fmt_id(a.id),
                     (a.pos.x, a.pos.y),
@@ -336,7 +334,6 @@ pub fn simulate_with(
         }
     }
     let deployed = drops.len();
-    let rms = |s2: f64, n: usize| if n == 0 { 0.0 } else { (s2 / n as f64).sqrt() };
     SimReport {
         scenario: s.name.clone(),
         planner: opts.planner.name().into(),
@@ -348,27 +345,23 @@ pub fn simulate_with(
         path: mission.path().iter().map(|p| [p.x, p.y]).collect(),
         metrics: Metrics {
             anchors_deployed: deployed,
-            distance_m: distance,
-            max_pdop: finite_or(max_pdop, 99.0),
-            violations,
+            distance_m: track.distance_m,
+            max_pdop: track.max_pdop(),
+            violations: track.rows_above,
             planning_ms_total: plan_total,
             planning_ms_max: plan_max,
             completed,
             mission_time_s: t,
             planning_calls: plan_calls,
-            position_error_rms_m: rms(err2, err_n),
-            anchor_error_rms_m: rms(anchor_err2, deployed),
-            drop_error_rms_m: rms(drop_err2, deployed),
+            position_error_rms_m: pos_err.value(),
+            anchor_error_rms_m: anchor_err.value(),
+            drop_error_rms_m: drop_err.value(),
             offsets_corrected: corrected,
             fix_failures,
         },
         reason,
         events,
     }
-}
-
-fn finite_or(v: f64, cap: f64) -> f64 {
-    if v.is_finite() { v } else { cap }
 }
 
 /// A one-screen summary of a report.

@@ -5,7 +5,7 @@
 use crate::math::pdop::best_pdop;
 use crate::mission::scenario::Scenario;
 use crate::mission::setup::PlannerChoice;
-use crate::sim::{Metrics, SimOptions, SimReport, simulate};
+use crate::sim::{AnchorReport, Metrics, SimOptions, SimReport, simulate};
 use crate::tools::plot::{Frame, LineChart, Series, Svg, iso_segments, palette, pdop_band_color};
 use serde::Serialize;
 use std::fmt::Write as _;
@@ -258,8 +258,37 @@ pub fn render_tune(t: &TuneReport) -> String {
     s
 }
 
+/// What the map figure draws of a flight: its title, the path, the trajectory flown, the
+/// anchors (true positions, drop estimates and corrections).
+#[derive(Debug, Clone, Copy)]
+pub struct MapFlight<'a> {
+    /// Who flew it: the planner (simulator), "flown" (a review).
+    pub flown_by: &'a str,
+    /// The path points q_i.
+    pub path: &'a [[f64; 2]],
+    /// `[t_s, x_m, y_m]` rows.
+    pub trajectory: &'a [[f64; 3]],
+    pub anchors: &'a [AnchorReport],
+    pub anchors_dropped: usize,
+    /// The largest PDoP of the flight, for the title.
+    pub max_pdop: f64,
+}
+
+impl<'a> From<&'a SimReport> for MapFlight<'a> {
+    fn from(r: &'a SimReport) -> Self {
+        MapFlight {
+            flown_by: &r.planner,
+            path: &r.path,
+            trajectory: &r.trajectory,
+            anchors: &r.anchors,
+            anchors_dropped: r.metrics.anchors_deployed,
+            max_pdop: r.metrics.max_pdop,
+        }
+    }
+}
+
 /// Bounds of everything worth showing on a map, with a margin.
-fn map_bounds(s: &Scenario, r: &SimReport, margin: f64) -> (f64, f64, f64, f64) {
+fn map_bounds(s: &Scenario, r: &MapFlight, margin: f64) -> (f64, f64, f64, f64) {
     let mut b = (
         f64::INFINITY,
         f64::NEG_INFINITY,
@@ -272,13 +301,13 @@ fn map_bounds(s: &Scenario, r: &SimReport, margin: f64) -> (f64, f64, f64, f64) 
         b.2 = b.2.min(y);
         b.3 = b.3.max(y);
     };
-    for p in &r.path {
+    for p in r.path {
         add(p[0], p[1]);
     }
-    for t in &r.trajectory {
+    for t in r.trajectory {
         add(t[1], t[2]);
     }
-    for a in &r.anchors {
+    for a in r.anchors {
         add(a.x, a.y);
     }
     for a in &s.anchors {
@@ -301,7 +330,7 @@ fn nice_length(x: f64) -> f64 {
 /// The PDoP map of a flown mission: level bands and iso-lines of the final true anchor set,
 /// the planned path, the flown trajectory, surveyed and dropped anchors.
 pub fn map_figure(s: &Scenario, r: &SimReport, width: f64) -> String {
-    map_figure_with(s, r, width, &MapExtras::default())
+    map_figure_with(s, &MapFlight::from(r), width, &MapExtras::default())
 }
 
 /// What a flight review adds to the map: the estimated trajectory is `r.trajectory` and
@@ -318,7 +347,7 @@ pub struct MapExtras {
 }
 
 /// [`map_figure`] with a review's additions.
-pub fn map_figure_with(s: &Scenario, r: &SimReport, width: f64, extra: &MapExtras) -> String {
+pub fn map_figure_with(s: &Scenario, r: &MapFlight, width: f64, extra: &MapExtras) -> String {
     let (x0, x1, y0, y1) = map_bounds(s, r, 6.0);
     let plot_w = width - 40.0;
     let scale = plot_w / (x1 - x0);
@@ -344,7 +373,7 @@ pub fn map_figure_with(s: &Scenario, r: &SimReport, width: f64, extra: &MapExtra
         "middle",
         &format!(
             "{} / {}: {} anchors dropped, max PDoP {:.3} (p^m = {})",
-            r.scenario, r.planner, r.metrics.anchors_deployed, r.metrics.max_pdop, s.pdop_max
+            s.name, r.flown_by, r.anchors_dropped, r.max_pdop, s.pdop_max
         ),
     );
     // PDoP grid of the final true anchor set.
@@ -409,7 +438,7 @@ pub fn map_figure_with(s: &Scenario, r: &SimReport, width: f64, extra: &MapExtra
         let pts: Vec<(f64, f64)> = t.iter().step_by(2).map(|t| f.px(t[1], t[2])).collect();
         svg.polyline(&pts, palette::BLACK, 1.0, Some("2 2"));
     }
-    for a in &r.anchors {
+    for a in r.anchors {
         let (px, py) = f.px(a.x, a.y);
         if let Some((_, tx, ty)) = extra.truth_anchors.iter().find(|t| t.0 == a.id) {
             let (qx, qy) = f.px(*tx, *ty);

@@ -6,13 +6,16 @@
 //! (the mission, the path points, the effective config and the seed).
 
 use crate::math::geometry::Vec2;
+use crate::math::pdop::capped;
 use crate::mav::autopilot::LinkEvent;
 use crate::mission::Event;
 use crate::mission::scenario::Scenario;
 use crate::planner::{ManoeuvreKind, PlanStats};
 use crate::record::{self, Record, TruthRecord};
-use crate::sim::{AnchorReport, Metrics, SimReport};
-use crate::tools::experiments::{MapExtras, map_figure_with};
+use crate::sim::AnchorReport;
+use crate::sim::metrics::{Rms, TruthTrack};
+use crate::sitl::AIRBORNE_M;
+use crate::tools::experiments::{MapExtras, MapFlight, map_figure_with};
 use crate::tools::plot::{Band, LineChart, Series};
 use serde::Serialize;
 use std::fmt::Write as _;
@@ -221,8 +224,8 @@ pub fn review(path: &Path) -> Result<Review, String> {
             }
         }
         last = Some((t, p));
-        max_pdop = max_pdop.max(mp.min(1e6));
-        max_fix_pdop = max_fix_pdop.max(pd.min(1e6));
+        max_pdop = max_pdop.max(capped(mp));
+        max_fix_pdop = max_fix_pdop.max(capped(pd));
         trajectory.push([t, p.x, p.y]);
         pdop_rows.push([t, mp, pd]);
     }
@@ -247,63 +250,12 @@ pub fn review(path: &Path) -> Result<Review, String> {
             _ => None,
         })
         .collect();
-    // Anchors: surveyed, then dropped with their drop estimate and any correction.
-    let mut anchors: Vec<AnchorReport> = scen
-        .anchors
-        .iter()
-        .map(|a| AnchorReport::surveyed(a.id.clone(), a.position.x, a.position.y))
-        .collect();
-    let mut corrected = 0usize;
-    let mut dropped = 0usize;
-    for e in &events {
-        let Event::Dropped { t, id, estimate } = e else {
-            continue;
-        };
-        dropped += 1;
-        let (ex, ey) = (estimate[0], estimate[1]);
-        let corr = events.iter().find_map(|c| match c {
-            Event::OffsetCorrected { id: cid, delta, .. } if cid == id => {
-                Some((ex - delta[0], ey - delta[1]))
-            }
-            _ => None,
-        });
-        corrected += usize::from(corr.is_some());
-        anchors.push(AnchorReport::dropped(
-            id.clone(),
-            corr.unwrap_or((ex, ey)),
-            (ex, ey),
-            corr,
-            Some(*t),
-        ));
-    }
+    let (anchors, dropped, corrected) = anchor_reports(&scen, &events);
     let lost = events
         .iter()
         .filter(|e| matches!(e, Event::DropLost { .. }))
         .count();
-    let plans: Vec<PlanRow> = recs
-        .iter()
-        .filter_map(|r| match r {
-            Record::PlanResult {
-                t,
-                latency_ms,
-                outcome,
-                sites,
-                manoeuvre,
-                predicted_max_pdop,
-                stats,
-                ..
-            } => Some(PlanRow {
-                t: *t,
-                latency_ms: *latency_ms,
-                outcome,
-                manoeuvre: *manoeuvre,
-                sites,
-                predicted_max_pdop: *predicted_max_pdop,
-                stats: stats.as_ref(),
-            }),
-            _ => None,
-        })
-        .collect();
+    let plans = plan_rows(&recs);
     let mut lat: Vec<f64> = plans.iter().map(|p| p.latency_ms).collect();
     lat.sort_by(f64::total_cmp);
     let failsafes: Vec<String> = recs
@@ -320,48 +272,9 @@ pub fn review(path: &Path) -> Result<Review, String> {
     let finished = events.iter().any(|e| matches!(e, Event::Finished { .. }));
     // The truth: airborne rows (above 0.3 m, as the SITL runner judges) against p^m, the
     // anchors in use against their true positions, the estimate against the true trajectory.
-    let truth_summary = truth.as_ref().map(|tr| {
-        let (mut above, mut dist, mut max_p) = (0.0, 0.0, 0.0f64);
-        for w in tr.rows.windows(2) {
-            let (a, b) = (w[0], w[1]);
-            if b[0] > a[0] {
-                dist += ((b[1] - a[1]).powi(2) + (b[2] - a[2]).powi(2)).sqrt();
-                if b[3] > 0.3 && b[4] > scen.pdop_max {
-                    above += b[0] - a[0];
-                }
-            }
-            if b[3] > 0.3 {
-                max_p = max_p.max(b[4]);
-            }
-        }
-        let (mut e2, mut n) = (0.0, 0usize);
-        for a in anchors.iter().filter(|a| a.deployed) {
-            if let Some((_, x, y)) = tr.anchors.iter().find(|t| t.0 == a.id) {
-                e2 += (a.x - x).powi(2) + (a.y - y).powi(2);
-                n += 1;
-            }
-        }
-        let (mut p2, mut m) = (0.0, 0usize);
-        let mut k = 0;
-        for q in &trajectory {
-            while k + 1 < tr.rows.len() && tr.rows[k + 1][0] <= q[0] {
-                k += 1;
-            }
-            if let Some(r) = tr.rows.get(k) {
-                if (r[0] - q[0]).abs() <= 0.1 {
-                    p2 += (r[1] - q[1]).powi(2) + (r[2] - q[2]).powi(2);
-                    m += 1;
-                }
-            }
-        }
-        TruthSummary {
-            max_pdop: max_p,
-            time_above_limit_s: above,
-            distance_m: dist,
-            anchor_error_rms_m: if n > 0 { (e2 / n as f64).sqrt() } else { 0.0 },
-            position_error_rms_m: if m > 0 { (p2 / m as f64).sqrt() } else { 0.0 },
-        }
-    });
+    let truth_summary = truth
+        .as_ref()
+        .map(|tr| truth_summary(tr, &scen, &anchors, &trajectory));
     let summary = Summary {
         scenario: scen.name.clone(),
         seed,
@@ -401,42 +314,18 @@ pub fn review(path: &Path) -> Result<Review, String> {
         bad_lines,
         restarts,
     };
-    let sim = SimReport {
-        scenario: scen.name.clone(),
-        planner: "ganp".into(),
-        seed,
-        pdop_max: scen.pdop_max,
-        anchors,
-        trajectory,
-        pdop: pdop_rows.clone(),
-        path: path_pts,
-        metrics: Metrics {
-            anchors_deployed: dropped,
-            distance_m: distance,
-            max_pdop,
-            violations: pdop_rows.iter().filter(|r| r[1] > scen.pdop_max).count(),
-            planning_ms_total: lat.iter().sum(),
-            planning_ms_max: summary.planning_ms_max,
-            completed: finished,
-            mission_time_s: duration,
-            planning_calls: lat.len(),
-            position_error_rms_m: 0.0,
-            anchor_error_rms_m: 0.0,
-            drop_error_rms_m: 0.0,
-            offsets_corrected: corrected,
-            fix_failures: recs
-                .iter()
-                .filter(|r| matches!(r, Record::NoFix { .. }))
-                .count(),
-        },
-        reason: None,
-        events: Vec::new(),
-    };
     // The map figure is shared with the simulator; here its trajectory is the daemon's
     // estimate, with the truth beside it when the log is from SITL.
     let map = map_figure_with(
         &scen,
-        &sim,
+        &MapFlight {
+            flown_by: "flown",
+            path: &path_pts,
+            trajectory: &trajectory,
+            anchors: &anchors,
+            anchors_dropped: dropped,
+            max_pdop,
+        },
         900.0,
         &MapExtras {
             trajectory_label: Some("flown (estimate)".into()),
@@ -449,6 +338,32 @@ pub fn review(path: &Path) -> Result<Review, String> {
                 .unwrap_or_default(),
         },
     );
+    let chart = pdop_chart(&scen, &events, duration, &pdop_rows, truth.as_ref());
+    let rates = rates_chart(&fixes, &setpoint_t, duration, &recs);
+    let links: Vec<(f64, String)> = recs.iter().filter_map(|r| link_text(r)).collect();
+    let html = render_html(&Page {
+        s: &summary,
+        anchors: &anchors,
+        map: &map,
+        chart: &chart,
+        rates: &rates,
+        lat: &lat,
+        plans: &plans,
+        links: &links,
+        truth_anchors: truth.as_ref().map(|t| t.anchors.as_slice()).unwrap_or(&[]),
+    });
+    Ok(Review { summary, html })
+}
+
+/// PDoP over time: the fix's own, the map's at the estimate, the truth (SITL), with the
+/// mission states as bands.
+fn pdop_chart(
+    scen: &Scenario,
+    events: &[&Event],
+    duration: f64,
+    pdop_rows: &[[f64; 3]],
+    truth: Option<&Truth>,
+) -> String {
     // PDoP over time, with the mission states as bands.
     let colors = [
         ("mission", "#e8f0fe"),
@@ -491,19 +406,19 @@ pub fn review(path: &Path) -> Result<Review, String> {
             points: pdop_rows.iter().map(|r| (r[0], r[1].min(5.0))).collect(),
         },
     ];
-    if let Some(tr) = &truth {
+    if let Some(tr) = truth {
         series.push(Series {
             name: "truth (best 4, SITL)".into(),
             color: "#111111".into(),
             points: tr
                 .rows
                 .iter()
-                .filter(|r| r[3] > 0.3)
+                .filter(|r| r[3] > AIRBORNE_M)
                 .map(|r| (r[0], r[4].min(5.0)))
                 .collect(),
         });
     }
-    let chart = LineChart {
+    LineChart {
         title: "PDoP over time".into(),
         x_label: "mission time [s]".into(),
         y_label: "PDoP".into(),
@@ -516,21 +431,109 @@ pub fn review(path: &Path) -> Result<Review, String> {
         bands,
         y_range: None,
     }
-    .render(900.0, 320.0);
-    let rates = rates_chart(&fixes, &setpoint_t, duration, &recs);
-    let links: Vec<(f64, String)> = recs.iter().filter_map(|r| link_text(r)).collect();
-    let html = render_html(&Page {
-        s: &summary,
-        r: &sim,
-        map: &map,
-        chart: &chart,
-        rates: &rates,
-        lat: &lat,
-        plans: &plans,
-        links: &links,
-        truth_anchors: truth.as_ref().map(|t| t.anchors.as_slice()).unwrap_or(&[]),
-    });
-    Ok(Review { summary, html })
+    .render(900.0, 320.0)
+}
+
+/// What the simulator's truth says of a SITL flight: airborne rows against p^m, the anchors
+/// in use against their true positions, the estimate against the true trajectory.
+fn truth_summary(
+    tr: &Truth,
+    scen: &Scenario,
+    anchors: &[AnchorReport],
+    trajectory: &[[f64; 3]],
+) -> TruthSummary {
+    let mut track = TruthTrack::new(scen.pdop_max);
+    for r in &tr.rows {
+        track.move_to(Vec2::new(r[1], r[2]));
+        track.row(r[0], r[3] > AIRBORNE_M, r[4], r[4]);
+    }
+    let mut anchor_err = Rms::default();
+    for a in anchors.iter().filter(|a| a.deployed) {
+        if let Some((_, x, y)) = tr.anchors.iter().find(|t| t.0 == a.id) {
+            anchor_err.add_between(Vec2::new(a.x, a.y), Vec2::new(*x, *y));
+        }
+    }
+    // The estimate against the truth row of the same time (rows every 0.1 s).
+    let mut pos_err = Rms::default();
+    let mut k = 0;
+    for q in trajectory {
+        while k + 1 < tr.rows.len() && tr.rows[k + 1][0] <= q[0] {
+            k += 1;
+        }
+        if let Some(r) = tr.rows.get(k) {
+            if (r[0] - q[0]).abs() <= 0.1 {
+                pos_err.add_between(Vec2::new(q[1], q[2]), Vec2::new(r[1], r[2]));
+            }
+        }
+    }
+    TruthSummary {
+        max_pdop: track.max_pdop(),
+        time_above_limit_s: track.time_above_s,
+        distance_m: track.distance_m,
+        anchor_error_rms_m: anchor_err.value(),
+        position_error_rms_m: pos_err.value(),
+    }
+}
+
+/// The planning results of the record, in order.
+fn plan_rows<'a>(recs: &[&'a Record]) -> Vec<PlanRow<'a>> {
+    recs.iter()
+        .filter_map(|r| match r {
+            Record::PlanResult {
+                t,
+                latency_ms,
+                outcome,
+                sites,
+                manoeuvre,
+                predicted_max_pdop,
+                stats,
+                ..
+            } => Some(PlanRow {
+                t: *t,
+                latency_ms: *latency_ms,
+                outcome,
+                manoeuvre: *manoeuvre,
+                sites,
+                predicted_max_pdop: *predicted_max_pdop,
+                stats: stats.as_ref(),
+            }),
+            _ => None,
+        })
+        .collect()
+}
+
+/// The anchors of the flight: surveyed, then dropped with their drop estimate and any
+/// correction; with the counts of drops and corrections.
+fn anchor_reports(scen: &Scenario, events: &[&Event]) -> (Vec<AnchorReport>, usize, usize) {
+    let mut anchors: Vec<AnchorReport> = scen
+        .anchors
+        .iter()
+        .map(|a| AnchorReport::surveyed(a.id.clone(), a.position.x, a.position.y))
+        .collect();
+    let mut corrected = 0usize;
+    let mut dropped = 0usize;
+    for e in events {
+        let Event::Dropped { t, id, estimate } = e else {
+            continue;
+        };
+        dropped += 1;
+        let (ex, ey) = (estimate[0], estimate[1]);
+        let corr = events.iter().find_map(|c| match c {
+            Event::OffsetCorrected { id: cid, delta, .. } if cid == id => {
+                Some((ex - delta[0], ey - delta[1]))
+            }
+            _ => None,
+        });
+        corrected += usize::from(corr.is_some());
+        anchors.push(AnchorReport::dropped(
+            id.clone(),
+            corr.unwrap_or((ex, ey)),
+            (ex, ey),
+            corr,
+            Some(*t),
+        ));
+    }
+    (anchors, dropped, corrected)
 }
 
 fn esc(s: &str) -> String {
@@ -610,7 +613,7 @@ fn rates_chart(fixes: &[FixRow], setpoints: &[f64], duration: f64, recs: &[&Reco
 /// Everything the report page shows.
 struct Page<'a> {
     s: &'a Summary,
-    r: &'a SimReport,
+    anchors: &'a [AnchorReport],
     map: &'a str,
     chart: &'a str,
     rates: &'a str,
@@ -621,7 +624,7 @@ struct Page<'a> {
 }
 
 fn render_html(p: &Page) -> String {
-    let (s, r, lat) = (p.s, p.r, p.lat);
+    let (s, lat) = (p.s, p.lat);
     let mut h = String::new();
     let _ = write!(
         h,
@@ -749,7 +752,7 @@ td.n{{text-align:right;font-variant-numeric:tabular-nums}}</style></head><body>"
         );
     }
     h.push_str("</tr>");
-    for a in r.anchors.iter().filter(|a| a.deployed) {
+    for a in p.anchors.iter().filter(|a| a.deployed) {
         let (ex, ey) = (a.x_est.unwrap_or(a.x), a.y_est.unwrap_or(a.y));
         let _ = write!(
             h,
@@ -781,47 +784,8 @@ td.n{{text-align:right;font-variant-numeric:tabular-nums}}</style></head><body>"
         }
         h.push_str("</tr>");
     }
-    h.push_str("</table><h2>Planner</h2>");
-    if lat.is_empty() {
-        h.push_str("<p>No planning call.</p>");
-    } else {
-        let _ = write!(
-            h,
-            "<p>{} calls: min {:.1} ms, median {:.1} ms, 90 % {:.1} ms, max {:.1} ms (core time: simulated milliseconds in SITL).</p>",
-            lat.len(),
-            lat[0],
-            lat[lat.len() / 2],
-            lat[(lat.len() * 9 / 10).min(lat.len() - 1)],
-            lat[lat.len() - 1]
-        );
-        h.push_str("<table><tr><th>t [s]</th><th>latency [ms]</th><th>outcome</th><th>manoeuvre</th><th>sites</th><th>predicted max PDoP</th><th>GA runs</th><th>generations</th><th>evaluations</th><th>fitness</th></tr>");
-        for q in p.plans {
-            let sites: Vec<String> = q
-                .sites
-                .iter()
-                .map(|x| format!("({:.1}, {:.1})", x[0], x[1]))
-                .collect();
-            let num = |v: Option<f64>, d: usize| {
-                v.map(|x| format!("{x:.d$}")).unwrap_or_else(|| "-".into())
-            };
-            let st = q.stats;
-            let _ = write!(
-                h,
-                "<tr><td class=\"n\">{:.1}</td><td class=\"n\">{:.1}</td><td>{}</td><td>{}</td><td>{}</td><td class=\"n\">{}</td><td class=\"n\">{}</td><td class=\"n\">{}</td><td class=\"n\">{}</td><td class=\"n\">{}</td></tr>",
-                q.t,
-                q.latency_ms,
-                esc(q.outcome),
-                esc(&q.manoeuvre.map_or("-".to_string(), |m| format!("{m:?}"))),
-                esc(&sites.join(" ")),
-                num(q.predicted_max_pdop, 3),
-                num(st.map(|s| f64::from(s.ga_runs)), 0),
-                num(st.map(|s| f64::from(s.generations)), 0),
-                num(st.map(|s| s.evaluations as f64), 0),
-                num(st.map(|s| s.fitness), 3),
-            );
-        }
-        h.push_str("</table>");
-    }
+    h.push_str("</table>");
+    planner_section(&mut h, lat, p.plans);
     h.push_str("<h2>Link health</h2>");
     h.push_str(p.rates);
     if !p.links.is_empty() {
@@ -851,6 +815,51 @@ td.n{{text-align:right;font-variant-numeric:tabular-nums}}</style></head><body>"
     }
     h.push_str("<p style=\"color:#5f6368;font-size:12px\">ganpd review</p></body></html>\n");
     h
+}
+
+/// The planner section: latency figures and one row per planning result.
+fn planner_section(h: &mut String, lat: &[f64], plans: &[PlanRow]) {
+    h.push_str("<h2>Planner</h2>");
+    if lat.is_empty() {
+        h.push_str("<p>No planning call.</p>");
+    } else {
+        let _ = write!(
+            *h,
+            "<p>{} calls: min {:.1} ms, median {:.1} ms, 90 % {:.1} ms, max {:.1} ms (core time: simulated milliseconds in SITL).</p>",
+            lat.len(),
+            lat[0],
+            lat[lat.len() / 2],
+            lat[(lat.len() * 9 / 10).min(lat.len() - 1)],
+            lat[lat.len() - 1]
+        );
+        h.push_str("<table><tr><th>t [s]</th><th>latency [ms]</th><th>outcome</th><th>manoeuvre</th><th>sites</th><th>predicted max PDoP</th><th>GA runs</th><th>generations</th><th>evaluations</th><th>fitness</th></tr>");
+        for q in plans {
+            let sites: Vec<String> = q
+                .sites
+                .iter()
+                .map(|x| format!("({:.1}, {:.1})", x[0], x[1]))
+                .collect();
+            let num = |v: Option<f64>, d: usize| {
+                v.map(|x| format!("{x:.d$}")).unwrap_or_else(|| "-".into())
+            };
+            let st = q.stats;
+            let _ = write!(
+                *h,
+                "<tr><td class=\"n\">{:.1}</td><td class=\"n\">{:.1}</td><td>{}</td><td>{}</td><td>{}</td><td class=\"n\">{}</td><td class=\"n\">{}</td><td class=\"n\">{}</td><td class=\"n\">{}</td><td class=\"n\">{}</td></tr>",
+                q.t,
+                q.latency_ms,
+                esc(q.outcome),
+                esc(&q.manoeuvre.map_or("-".to_string(), |m| format!("{m:?}"))),
+                esc(&sites.join(" ")),
+                num(q.predicted_max_pdop, 3),
+                num(st.map(|s| f64::from(s.ga_runs)), 0),
+                num(st.map(|s| f64::from(s.generations)), 0),
+                num(st.map(|s| s.evaluations as f64), 0),
+                num(st.map(|s| s.fitness), 3),
+            );
+        }
+        h.push_str("</table>");
+    }
 }
 
 /// Write `report.html` and `summary.json` into `out`.

@@ -1,0 +1,321 @@
+//! The report of a SITL flight: the simulator's truth against the daemon's belief and its
+//! flight record, and the truth sidecar `ganpd review` reads.
+
+use super::faults::FaultKind;
+use super::run::{DaemonFigures, SitlOptions, SitlReport};
+use super::world::{TruthRows, World};
+use crate::addr::ShortAddr;
+use crate::daemon::state::Snapshot;
+use crate::math::geometry::Vec2;
+use crate::nav::anchors::{fmt_id, parse_id};
+use crate::record::{Record, TruthRecord};
+use crate::sim::metrics::Rms;
+use crate::sim::{AnchorReport, Metrics, SimReport};
+use std::path::{Path, PathBuf};
+
+/// How a flight ended, and what the runner saw of it.
+pub(super) struct Ended {
+    pub(super) reason: Option<String>,
+    pub(super) end_t: f64,
+    /// The daemon's last state (its state file).
+    pub(super) snapshot: Option<Snapshot>,
+    pub(super) starts: usize,
+    pub(super) handbacks: usize,
+    pub(super) airborne_at: Option<f64>,
+    pub(super) landing_at: Option<f64>,
+    pub(super) rows: TruthRows,
+    pub(super) path: Vec<Vec2>,
+    pub(super) flight_log: PathBuf,
+    pub(super) paused_wall_s: f64,
+    pub(super) speedup: f64,
+    pub(super) wall_s: f64,
+}
+
+/// The report of a flight: the simulator's truth against the daemon's belief and record.
+pub(super) fn report(o: &SitlOptions, w: &World, e: Ended) -> Result<SitlReport, String> {
+    let Ended {
+        mut reason,
+        end_t,
+        snapshot,
+        starts,
+        handbacks,
+        airborne_at,
+        landing_at,
+        rows,
+        path: path_pts,
+        flight_log,
+        paused_wall_s,
+        speedup,
+        wall_s,
+    } = e;
+    let s = &o.scenario;
+    let v = &w.vehicle;
+    let completed = reason.is_none() && v.companion_state == Some(crate::mission::State::Finished);
+    if reason.is_none() && !completed {
+        reason = Some(format!(
+            "the daemon ended in state {}",
+            v.companion_state.map_or("-", |s| s.name())
+        ));
+    }
+    // The daemon's belief about every anchor, from its state file.
+    let dropped: Vec<crate::daemon::state::DroppedRecord> = snapshot
+        .as_ref()
+        .map(|s| s.dropped.clone())
+        .unwrap_or_default();
+    let mut anchors = Vec::new();
+    let (mut drop_err, mut map_err, mut corrected) = (Rms::default(), Rms::default(), 0usize);
+    for (id, a) in &w.truth {
+        let rec = dropped.iter().find(|r| parse_id(&r.id) == Some(*id));
+        if let Some(r) = rec {
+            let corr = matches!(
+                r.offset,
+                crate::nav::anchors::OffsetStatus::Corrected { .. }
+            );
+            corrected += usize::from(corr);
+            let truth = Vec2::new(a[0], a[1]);
+            drop_err.add_between(Vec2::new(r.estimate[0], r.estimate[1]), truth);
+            map_err.add_between(Vec2::new(r.position[0], r.position[1]), truth);
+            anchors.push(AnchorReport::dropped(
+                fmt_id(*id),
+                (a[0], a[1]),
+                (r.estimate[0], r.estimate[1]),
+                corr.then_some((r.position[0], r.position[1])),
+                Some(r.t),
+            ));
+        } else {
+            // Released by the vehicle but not in the daemon's map (a lost drop), or surveyed.
+            let released = v.released().iter().find(|r| r.id == *id);
+            anchors.push(AnchorReport {
+                deployed: released.is_some(),
+                t: released.map(|r| r.t),
+                ..AnchorReport::surveyed(fmt_id(*id), a[0], a[1])
+            });
+        }
+    }
+    let no_anchor_forgotten = v
+        .released()
+        .iter()
+        .all(|r| dropped.iter().any(|d| parse_id(&d.id) == Some(r.id)));
+    let log = crate::record::read_file(&flight_log).unwrap_or_else(|_| crate::record::Log {
+        records: Vec::new(),
+        unread: Vec::new(),
+    });
+    let lat: Vec<f64> = log
+        .iter()
+        .filter_map(|r| match r {
+            Record::PlanResult { latency_ms, .. } => Some(latency_ms / speedup),
+            _ => None,
+        })
+        .collect();
+    let fix_failures = log
+        .iter()
+        .filter(|r| matches!(r, Record::NoFix { .. }))
+        .count();
+    let events: Vec<crate::mission::Event> = log
+        .iter()
+        .filter_map(|r| match r {
+            Record::Mission { event } => Some(event.clone()),
+            _ => None,
+        })
+        .collect();
+    // Setpoint gaps while the daemon ran and the link was up: the faults' windows excluded.
+    let excluded: Vec<(f64, f64)> = o
+        .faults
+        .iter()
+        .filter_map(|f| match f.kind {
+            FaultKind::LinkLoss { duration_s } => Some((f.at_s, f.at_s + duration_s + 1.0)),
+            FaultKind::Restart { down_s } => Some((f.at_s, f.at_s + down_s + 5.0)),
+            _ => None,
+        })
+        .collect();
+    // From the first arrival at flight height (ArduPilot climbs on NAV_TAKEOFF without
+    // setpoints, on purpose) to the landing command (the stream stops, on purpose).
+    let sp = &v.setpoint_times;
+    let (mut max_gap, mut max_gap_at) = (0.0f64, 0.0);
+    for w2 in sp.windows(2) {
+        let (a, b) = (w2[0], w2[1]);
+        if airborne_at.is_none_or(|t| a < t) || landing_at.is_some_and(|t| b > t) {
+            continue;
+        }
+        if excluded.iter().any(|(x, y)| a < *y && b > *x) {
+            continue;
+        }
+        // Landing: the daemon stops streaming on purpose.
+        if b - a > max_gap {
+            (max_gap, max_gap_at) = (b - a, a);
+        }
+    }
+    let sp_rate = if sp.len() > 1 {
+        (sp.len() - 1) as f64 / (sp[sp.len() - 1] - sp[0]).max(1e-9)
+    } else {
+        0.0
+    };
+    let mut verr = Rms::default();
+    for (_, est, truth) in &v.vision_samples {
+        verr.add_between(*est, *truth);
+    }
+    let vrms = verr.value();
+    let own_map_err = vision_error_in_own_map(
+        &v.vision_samples,
+        &w.truth,
+        v.released(),
+        &dropped,
+        s.range_max_m,
+    );
+    let mut own_map = Rms::default();
+    own_map_err.iter().for_each(|e| own_map.add(*e));
+    write_truth(
+        &flight_log.with_extension("truth.jsonl"),
+        &rows.trajectory,
+        &rows.pdop_rows,
+        &rows.heights,
+        &w.truth,
+        v.released(),
+    )?;
+    let sim = SimReport {
+        scenario: s.name.clone(),
+        planner: "ganp".into(),
+        seed: o.seed,
+        pdop_max: s.pdop_max,
+        anchors,
+        trajectory: rows.trajectory,
+        pdop: rows.pdop_rows,
+        path: path_pts.iter().map(|p| [p.x, p.y]).collect(),
+        metrics: Metrics {
+            anchors_deployed: v.released().len(),
+            distance_m: rows.track.distance_m,
+            max_pdop: rows.track.max_pdop(),
+            violations: rows.track.rows_above,
+            planning_ms_total: lat.iter().sum(),
+            planning_ms_max: lat.iter().copied().fold(0.0, f64::max),
+            completed,
+            mission_time_s: end_t,
+            planning_calls: lat.len(),
+            position_error_rms_m: vrms,
+            anchor_error_rms_m: map_err.value(),
+            drop_error_rms_m: drop_err.value(),
+            offsets_corrected: corrected,
+            fix_failures,
+        },
+        reason,
+        events: Vec::new(),
+    };
+    Ok(SitlReport {
+        sim,
+        daemon: DaemonFigures {
+            setpoint_max_gap_s: max_gap,
+            setpoint_max_gap_at_s: max_gap_at,
+            setpoint_rate_hz: sp_rate,
+            vision_error_rms_m: vrms,
+            vision_error_own_map_rms_m: own_map.value(),
+            vision_messages: verr.count(),
+            max_pdop_nearest4: rows.track.max_second_pdop(),
+            starts,
+            pilot_handbacks: handbacks,
+            no_anchor_forgotten,
+            statustext: v.statustext.iter().map(|(_, t)| t.clone()).collect(),
+            flight_log: flight_log.display().to_string(),
+            wall_s,
+            paused_wall_s,
+            events,
+        },
+    })
+}
+
+/// The simulator's truth beside the flight record, for `ganpd review`: `flight-<unix>.truth.jsonl`
+/// with one `truth_anchor` line per anchor on the ground (surveyed, or released with its time)
+/// and one `truth` line per 0.1 s: true position, height, the true PDoP of the best 4 anchors
+/// and of the nearest 4 (the ones the firmware ranges to).
+fn write_truth(
+    path: &Path,
+    trajectory: &[[f64; 3]],
+    pdop_rows: &[[f64; 3]],
+    heights: &[f64],
+    anchors: &[(u16, [f64; 3])],
+    released: &[super::vehicle::Released],
+) -> Result<(), String> {
+    use std::io::Write;
+    let err = |e: std::io::Error| format!("{}: {e}", path.display());
+    let mut w = std::io::BufWriter::new(std::fs::File::create(path).map_err(err)?);
+    let put = |w: &mut std::io::BufWriter<std::fs::File>, r: &TruthRecord| {
+        let line = serde_json::to_string(r).map_err(std::io::Error::other);
+        line.and_then(|l| writeln!(w, "{l}")).map_err(err)
+    };
+    for (id, a) in anchors {
+        let t = released.iter().find(|r| r.id == *id).map(|r| r.t);
+        let line = TruthRecord::TruthAnchor {
+            id: ShortAddr(*id),
+            x: a[0],
+            y: a[1],
+            released_at: t,
+        };
+        put(&mut w, &line)?;
+    }
+    for ((p, d), z) in trajectory.iter().zip(pdop_rows).zip(heights) {
+        let line = TruthRecord::Truth {
+            t: p[0],
+            x: p[1],
+            y: p[2],
+            z: *z,
+            pdop: d[1],
+            pdop_nearest: d[2],
+        };
+        put(&mut w, &line)?;
+    }
+    w.flush().map_err(err)
+}
+
+/// For each vision sample, the estimate's distance from where noise-free horizontal ranges to
+/// the (up to) 4 nearest anchors on the ground within `range_max` put the vehicle in the
+/// believed map (surveyed anchors where surveyed, dropped ones where the daemon's state has
+/// them). Samples with fewer than 3 such anchors are left out.
+fn vision_error_in_own_map(
+    samples: &[(f64, Vec2, Vec2)],
+    truth: &[(u16, [f64; 3])],
+    released: &[super::vehicle::Released],
+    dropped: &[crate::daemon::state::DroppedRecord],
+    range_max: f64,
+) -> Vec<f64> {
+    use crate::math::multilateration::{RangeObs, RefineOptions, refine};
+    let anchors: Vec<(Option<f64>, Vec2, Vec2)> = truth
+        .iter()
+        .map(|(id, a)| {
+            let at = Vec2::new(a[0], a[1]);
+            let t = released.iter().find(|r| r.id == *id).map(|r| r.t);
+            let believed = dropped
+                .iter()
+                .find(|d| parse_id(&d.id) == Some(*id))
+                .map_or(at, |d| Vec2::new(d.position[0], d.position[1]));
+            (t, at, believed)
+        })
+        .collect();
+    let mut out = Vec::with_capacity(samples.len());
+    let mut near: Vec<(f64, Vec2)> = Vec::new();
+    for (t, est, pos) in samples {
+        near.clear();
+        near.extend(
+            anchors
+                .iter()
+                .filter(|(tr, ..)| tr.is_none_or(|tr| tr <= *t))
+                .map(|(_, at, b)| ((at - pos).norm(), *b))
+                .filter(|(d, _)| *d <= range_max),
+        );
+        near.sort_by(|a, b| a.0.total_cmp(&b.0));
+        near.truncate(4);
+        if near.len() < 3 {
+            continue;
+        }
+        let obs: Vec<RangeObs> = near
+            .iter()
+            .map(|(d, b)| RangeObs {
+                anchor: *b,
+                range_m: *d,
+                sigma_m: 1.0,
+            })
+            .collect();
+        if let Ok(r) = refine(&obs, *est, RefineOptions::default()) {
+            out.push((est - r.fix.position).norm());
+        }
+    }
+    out
+}
