@@ -119,7 +119,7 @@ pub struct SerialSection {
     pub reconnect_max_s: f64,
     /// The onboard tag's own short address (4 hex digits): after landing as an anchor it joins
     /// the map under this id.
-    pub tag_id: Option<String>,
+    pub tag_id: Option<crate::addr::ShortAddr>,
 }
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -436,13 +436,6 @@ pub fn validate(c: &DaemonConfig) -> Result<(), ConfigError> {
     }
     range("mission.climb_rate_m_s", c.mission.climb_rate_m_s, 0.1, 5.0)?;
     range("failsafe.pdop_hold_s", c.failsafe.pdop_hold_s, 0.0, 30.0)?;
-    if let Some(t) = &c.serial.tag_id {
-        if crate::nav::anchors::parse_id(t).is_none() {
-            return Err(ConfigError(format!(
-                "key `serial.tag_id`: `{t}` is not a 4-hex-digit short address"
-            )));
-        }
-    }
     range(
         "mavlink.offboard_lead_s",
         c.mavlink.offboard_lead_s,

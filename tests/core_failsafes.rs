@@ -51,7 +51,7 @@ fn config() -> DaemonConfig {
     let mut c: DaemonConfig = toml::from_str(DEFAULT_TOML).unwrap();
     c.mavlink.start = ganpd::config::StartMode::Auto;
     c.failsafe.action_after_s = 3.0;
-    c.serial.tag_id = Some("0C2A".into());
+    c.serial.tag_id = Some(ganpd::addr::ShortAddr(0x0C2A));
     c
 }
 

@@ -636,9 +636,7 @@ impl Core {
             _ => None,
         };
         if let E::DropLost { id, .. } = &ev {
-            if let Some(i) = parse_id(id) {
-                self.lost.push(i);
-            }
+            self.lost.push(id.0);
         }
         if let E::Infeasible { .. } = &ev {
             self.begin_failsafe(now, FailsafeKind::NoPlacement);
@@ -756,14 +754,14 @@ impl Core {
         // No more polling (TLV): the module is about to reset into anchor mode.
         self.uwb.become_anchor(pos);
         self.flush_serial(now);
-        let id = self.cfg.serial.tag_id.clone();
-        if let Some(i) = id.as_deref().and_then(parse_id) {
-            self.mission.add_surveyed(i, p, 0.0);
-            self.added.push(i);
+        let id = self.cfg.serial.tag_id;
+        if let Some(i) = id {
+            self.mission.add_surveyed(i.0, p, 0.0);
+            self.added.push(i.0);
         }
         self.record(Record::BecameAnchor {
             t: now,
-            id: id.as_deref().and_then(parse_id).map(ShortAddr),
+            id,
             x: p.x,
             y: p.y,
         });

@@ -17,6 +17,7 @@ use crate::daemon::clock::Clock;
 use crate::mav::link::Address;
 use crate::planner;
 use crate::record::Record;
+use crate::record::writer::FlightWriters;
 use std::future::Future;
 use std::io;
 use std::path::PathBuf;
@@ -434,61 +435,27 @@ struct LogWriter {
 
 impl LogWriter {
     fn start(sinks: &Sinks) -> io::Result<Self> {
-        let mut jsonl = sinks.flight_log.as_deref().map(open_append).transpose()?;
-        let mut tlog = sinks.tlog.as_deref().map(open_append).transpose()?;
-        let mut mcap = match &sinks.mcap {
-            Some(p) => Some(crate::record::mcap::McapWriter::new(open_append(
-                &fresh_path(p),
-            )?)?),
+        let mcap = match &sinks.mcap {
+            Some(p) => Some(open_append(&fresh_path(p))?),
             None => None,
         };
+        let mut files = FlightWriters::new(
+            sinks.flight_log.as_deref().map(open_append).transpose()?,
+            mcap,
+            sinks.tlog.as_deref().map(open_append).transpose()?,
+        )?;
         let (tx, rx) = std::sync::mpsc::channel::<LogItem>();
         let thread = std::thread::Builder::new()
             .name("ganpd-logs".into())
             .spawn(move || -> io::Result<()> {
-                use std::io::Write;
                 for item in rx {
                     match item {
-                        LogItem::Record(r, ns) => {
-                            let Ok(line) = serde_json::to_string(&*r) else {
-                                continue;
-                            };
-                            if let Some(w) = jsonl.as_mut() {
-                                writeln!(w, "{line}")?;
-                            }
-                            if let Some(m) = mcap.as_mut() {
-                                m.flight_record(&r, &line, ns)?;
-                            }
-                        }
-                        LogItem::Tlog(frame, us) => {
-                            if let Some(w) = tlog.as_mut() {
-                                w.write_all(&us.to_be_bytes())?;
-                                w.write_all(&frame)?;
-                            }
-                        }
-                        LogItem::Flush => {
-                            if let Some(w) = jsonl.as_mut() {
-                                w.flush()?;
-                            }
-                            if let Some(w) = tlog.as_mut() {
-                                w.flush()?;
-                            }
-                            if let Some(m) = mcap.as_mut() {
-                                m.flush()?;
-                            }
-                        }
+                        LogItem::Record(r, ns) => files.record(&r, ns)?,
+                        LogItem::Tlog(frame, us) => files.tlog(&frame, us)?,
+                        LogItem::Flush => files.flush()?,
                     }
                 }
-                if let Some(w) = jsonl.as_mut() {
-                    w.flush()?;
-                }
-                if let Some(w) = tlog.as_mut() {
-                    w.flush()?;
-                }
-                if let Some(m) = mcap {
-                    m.finish()?;
-                }
-                Ok(())
+                files.finish()
             })?;
         Ok(Self {
             tx: Some(tx),

@@ -22,9 +22,10 @@
 pub mod scenario;
 pub mod setup;
 
+use crate::addr::ShortAddr;
 use crate::math::geometry::{Polyline, Vec2};
 use crate::math::ranging::project_slant_range;
-use crate::nav::anchors::{AnchorMap, OffsetSettings, OffsetUpdate, fmt_id};
+use crate::nav::anchors::{AnchorMap, OffsetSettings, OffsetUpdate};
 use crate::nav::fusion::{FusedFix, FusionError, FusionSettings, RangeSample, fuse};
 use crate::planner::{self, Leg, Limits, PlanOutcome, PlanRequest, PlannerKind};
 use nalgebra::Matrix2;
@@ -169,26 +170,26 @@ pub enum Event {
     },
     Dropped {
         t: f64,
-        id: String,
+        id: ShortAddr,
         estimate: [f64; 2],
     },
     DropRetry {
         t: f64,
-        id: String,
+        id: ShortAddr,
     },
     DropLost {
         t: f64,
-        id: String,
+        id: ShortAddr,
     },
     OffsetCorrected {
         t: f64,
-        id: String,
+        id: ShortAddr,
         delta: [f64; 2],
         iterations: u32,
     },
     OffsetRejected {
         t: f64,
-        id: String,
+        id: ShortAddr,
         reason: String,
         final_: bool,
     },
@@ -547,14 +548,14 @@ impl Mission {
                     iterations,
                 } => self.event(Event::OffsetCorrected {
                     t,
-                    id: fmt_id(id),
+                    id: ShortAddr(id),
                     delta: [delta.x, delta.y],
                     iterations,
                 }),
                 OffsetUpdate::Rejected { id, reason, final_ } => {
                     self.event(Event::OffsetRejected {
                         t,
-                        id: fmt_id(id),
+                        id: ShortAddr(id),
                         reason,
                         final_,
                     })
@@ -766,7 +767,7 @@ impl Mission {
             self.map.add_dropped(id, now, d.estimate, d.covariance, 0.0);
             self.event(Event::Dropped {
                 t: now,
-                id: fmt_id(id),
+                id: ShortAddr(id),
                 estimate: [d.estimate.x, d.estimate.y],
             });
             let leg = self.leg.as_mut().expect("deployment has a leg");
@@ -783,7 +784,7 @@ impl Mission {
         } else if d.tries <= self.cfg.drop_retries {
             self.event(Event::DropRetry {
                 t: now,
-                id: fmt_id(id),
+                id: ShortAddr(id),
             });
             self.drop = Some(PendingDrop {
                 tries: d.tries + 1,
@@ -798,7 +799,7 @@ impl Mission {
             self.spares.pop_front();
             self.event(Event::DropLost {
                 t: now,
-                id: fmt_id(id),
+                id: ShortAddr(id),
             });
             // Abandon the plan: back to the junction, where the planner is asked again.
             self.legs.clear();
@@ -806,7 +807,7 @@ impl Mission {
             let j = self.leg.as_ref().map_or(self.last_reached, |l| l.junction);
             self.set_state(
                 State::Placed,
-                format!("anchor {} lost; replanning", fmt_id(id)),
+                format!("anchor {} lost; replanning", ShortAddr(id)),
             );
             let q = self.path[j];
             self.set_target(q);

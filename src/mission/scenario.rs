@@ -4,6 +4,7 @@
 //! Every error names the file and the key (`anchor[2].x`, `path.waypoints[0]`, ...). See
 //! `sitl/scenarios/` for the shipped files and `sitl/README.md` for the format.
 
+use crate::addr::ShortAddr;
 use crate::math::geometry::{Polyline, Vec2, v2};
 use crate::math::pdop::best_pdop;
 use crate::math::ranging::RangeCalibration;
@@ -17,8 +18,8 @@ use std::path::Path;
 /// A surveyed or carried anchor: DWM1001 short address and map position.
 #[derive(Debug, Clone, PartialEq, Serialize)]
 pub struct AnchorSpec {
-    /// Short address, 4 hex digits, upper case.
-    pub id: String,
+    /// Short address (4 hex digits in the file).
+    pub id: ShortAddr,
     /// Map position, metres.
     pub position: Vec2,
     /// Height of the anchor above the anchors' plane, metres (0 for the plane itself).
@@ -39,7 +40,7 @@ pub struct Scenario {
     /// Surveyed anchors A0 (at least 4).
     pub anchors: Vec<AnchorSpec>,
     /// Short addresses of the anchors carried, in drop order.
-    pub spare_ids: Vec<String>,
+    pub spare_ids: Vec<ShortAddr>,
     /// The exploration path's vertices, map frame.
     pub waypoints: Vec<Vec2>,
     /// Spacing of the path points q_i, metres.
@@ -131,7 +132,7 @@ struct ScenarioToml {
     range_max_m: f64,
     altitude_m: f64,
     spare_anchors: usize,
-    spare_ids: Vec<String>,
+    spare_ids: Vec<ShortAddr>,
     path_spacing_m: f64,
     speed_m_s: f64,
     ganp: GanpSettings,
@@ -170,7 +171,7 @@ impl From<&Scenario> for ScenarioToml {
                 .anchors
                 .iter()
                 .map(|a| AnchorToml {
-                    id: a.id.clone(),
+                    id: a.id.to_string(),
                     x: a.position.x,
                     y: a.position.y,
                     z: a.z,
@@ -189,18 +190,18 @@ type Bad<'a> = dyn Fn(&str, String) -> ScenarioError + 'a;
 /// The surveyed anchors, each id a 4-hex-digit address seen once.
 fn surveyed_anchors(
     raw: &[RawAnchor],
-    seen: &mut HashSet<String>,
+    seen: &mut HashSet<ShortAddr>,
     bad: &Bad,
 ) -> Result<Vec<AnchorSpec>, ScenarioError> {
     let mut anchors = Vec::with_capacity(raw.len());
     for (k, a) in raw.iter().enumerate() {
-        let id = parse_short_id(&a.id).ok_or_else(|| {
+        let id: ShortAddr = a.id.parse().map_err(|_| {
             bad(
                 &format!("anchor[{k}].id"),
                 format!("`{}` is not a 4-hex-digit short address", a.id),
             )
         })?;
-        if !seen.insert(id.clone()) {
+        if !seen.insert(id) {
             return Err(bad(
                 &format!("anchor[{k}].id"),
                 format!("duplicate id {id}"),
@@ -228,9 +229,9 @@ fn surveyed_anchors(
 fn spare_ids(
     listed: Option<Vec<String>>,
     count: usize,
-    seen: &mut HashSet<String>,
+    seen: &mut HashSet<ShortAddr>,
     bad: &Bad,
-) -> Result<Vec<String>, ScenarioError> {
+) -> Result<Vec<ShortAddr>, ScenarioError> {
     Ok(match listed {
         Some(ids) => {
             if ids.len() != count {
@@ -241,13 +242,13 @@ fn spare_ids(
             }
             let mut out = Vec::with_capacity(ids.len());
             for (k, s) in ids.iter().enumerate() {
-                let id = parse_short_id(s).ok_or_else(|| {
+                let id: ShortAddr = s.parse().map_err(|_| {
                     bad(
                         &format!("spare_ids[{k}]"),
                         format!("`{s}` is not a 4-hex-digit short address"),
                     )
                 })?;
-                if !seen.insert(id.clone()) {
+                if !seen.insert(id) {
                     return Err(bad(
                         &format!("spare_ids[{k}]"),
                         format!("duplicate id {id}"),
@@ -259,11 +260,11 @@ fn spare_ids(
         }
         None => {
             let mut out = Vec::with_capacity(count);
-            let mut next = 0xD001u32;
+            let mut next = 0xD001u16;
             while out.len() < count {
-                let id = format!("{next:04X}");
+                let id = ShortAddr(next);
                 next += 1;
-                if seen.insert(id.clone()) {
+                if seen.insert(id) {
                     out.push(id);
                 }
             }
@@ -351,10 +352,6 @@ impl Scenario {
 }
 
 /// A short address: exactly 4 hex digits; returned upper case.
-pub fn parse_short_id(s: &str) -> Option<String> {
-    (s.len() == 4 && s.chars().all(|c| c.is_ascii_hexdigit())).then(|| s.to_ascii_uppercase())
-}
-
 impl Scenario {
     /// Read and validate a scenario file.
     pub fn load(path: &Path) -> Result<Self, ScenarioError> {
@@ -572,7 +569,13 @@ waypoints = [[2.5, 2.5], [62.5, 2.5]]
     fn parses_a_good_file() {
         let s = Scenario::parse("s.toml", GOOD).unwrap();
         assert_eq!(s.anchors.len(), 4);
-        assert_eq!(s.spare_ids, vec!["D001", "D002", "D003"]);
+        assert_eq!(
+            s.spare_ids
+                .iter()
+                .map(ToString::to_string)
+                .collect::<Vec<_>>(),
+            vec!["D001", "D002", "D003"]
+        );
         assert_eq!(s.path_points().len(), 61);
         assert_eq!(s.ganp, GanpSettings::default());
     }

@@ -5,7 +5,7 @@
 use crate::math::geometry::Vec2;
 use crate::mission::scenario::Scenario;
 use crate::mission::{EndAction, MissionConfig};
-use crate::nav::anchors::{AnchorMap, OffsetSettings, parse_id};
+use crate::nav::anchors::{AnchorMap, OffsetSettings};
 use crate::nav::fusion::FusionSettings;
 use crate::planner::{Limits, PlannerKind, offline};
 use serde::Serialize;
@@ -70,11 +70,7 @@ pub fn mission_config(
         path_spacing_m: s.path_spacing_m,
         limits: Limits::new(s.pdop_max, s.range_max_m, &s.ganp),
         planner,
-        spare_ids: s
-            .spare_ids
-            .iter()
-            .map(|i| parse_id(i).expect("validated id"))
-            .collect(),
+        spare_ids: s.spare_ids.iter().map(|i| i.0).collect(),
         acceptance_radius_m: 0.3,
         offset: OffsetSettings::default(),
         fusion: FusionSettings {
@@ -91,9 +87,5 @@ pub fn mission_config(
 
 /// The surveyed anchor map of a scenario.
 pub fn anchor_map(s: &Scenario) -> AnchorMap {
-    AnchorMap::surveyed(
-        s.anchors
-            .iter()
-            .map(|a| (parse_id(&a.id).expect("validated id"), a.position, a.z)),
-    )
+    AnchorMap::surveyed(s.anchors.iter().map(|a| (a.id.0, a.position, a.z)))
 }

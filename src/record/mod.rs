@@ -6,6 +6,7 @@
 //! - [`reader`]: the tolerant reader: typed records plus the lines it could not read, with
 //!   their line numbers. Tools never index JSON by hand.
 //! - [`TruthRecord`]: the SITL truth written beside the record (`*.truth.jsonl`).
+//! - [`writer`]: the flight's files: JSON lines, MCAP, and the MAVLink `.tlog`.
 //! - [`mcap`]: the record as an unchunked MCAP file, one channel per record kind.
 //! - [`foxglove`]: Foxglove's well-known messages derived from records.
 //!
@@ -18,6 +19,7 @@
 pub mod foxglove;
 pub mod mcap;
 pub mod reader;
+pub mod writer;
 
 use crate::addr::ShortAddr;
 use crate::config::{DaemonConfig, FailsafeAction};

@@ -14,7 +14,7 @@ use crate::math::pdop::{best_pdop, capped};
 use crate::mission::scenario::Scenario;
 use crate::mission::setup::{PlannerChoice, anchor_map, mission_config, planner_for};
 use crate::mission::{EndAction, Event, Mission, Output, State};
-use crate::nav::anchors::{OffsetStatus, fmt_id, parse_id};
+use crate::nav::anchors::{OffsetStatus, fmt_id};
 use crate::nav::fusion::RangeSample;
 use crate::planner::{self, PlanOutcome};
 use metrics::{Rms, TruthTrack};
@@ -204,7 +204,7 @@ pub fn simulate_with(
         .anchors
         .iter()
         .map(|a| TrueAnchor {
-            id: parse_id(&a.id).expect("validated"),
+            id: a.id.0,
             pos: a.position,
             z: a.z,
         })

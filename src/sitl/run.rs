@@ -311,7 +311,7 @@ fn daemon_config(o: &SitlOptions, scenario_path: &Path, vehicle_port: u16) -> Da
     c.ranging.calibration = o.scenario.ranging;
     c.serial.port = "sitl".into();
     c.serial.interface = o.interface;
-    c.serial.tag_id = Some("0C2A".into());
+    c.serial.tag_id = Some(crate::addr::ShortAddr(0x0C2A));
     c.state.dir = o.log_dir.join("state");
     c.log.dir = o.log_dir.clone();
     c.failsafe.action_after_s = 10.0;

@@ -32,7 +32,7 @@ impl World {
     /// The vehicle at the path's start, the DWM1001 emulator, the surveyed anchors' truth.
     pub(super) fn new(o: &SitlOptions, cfg: &DaemonConfig, ned: NedFromMap) -> World {
         let s = &o.scenario;
-        let payload: Vec<u16> = s.spare_ids.iter().filter_map(|i| parse_id(i)).collect();
+        let payload: Vec<u16> = s.spare_ids.iter().map(|i| i.0).collect();
         World {
             vehicle: SimVehicle::new(VehicleConfig {
                 flavour: o.autopilot,
@@ -56,12 +56,7 @@ impl World {
             truth: s
                 .anchors
                 .iter()
-                .map(|a| {
-                    (
-                        parse_id(&a.id).expect("validated"),
-                        [a.position.x, a.position.y, a.z],
-                    )
-                })
+                .map(|a| (a.id.0, [a.position.x, a.position.y, a.z]))
                 .collect(),
             port_gone_until: f64::NEG_INFINITY,
             link_down_until: f64::NEG_INFINITY,

@@ -508,7 +508,7 @@ fn anchor_reports(scen: &Scenario, events: &[&Event]) -> (Vec<AnchorReport>, usi
     let mut anchors: Vec<AnchorReport> = scen
         .anchors
         .iter()
-        .map(|a| AnchorReport::surveyed(a.id.clone(), a.position.x, a.position.y))
+        .map(|a| AnchorReport::surveyed(a.id.to_string(), a.position.x, a.position.y))
         .collect();
     let mut corrected = 0usize;
     let mut dropped = 0usize;
@@ -526,7 +526,7 @@ fn anchor_reports(scen: &Scenario, events: &[&Event]) -> (Vec<AnchorReport>, usi
         });
         corrected += usize::from(corr.is_some());
         anchors.push(AnchorReport::dropped(
-            id.clone(),
+            id.to_string(),
             corr.unwrap_or((ex, ey)),
             (ex, ey),
             corr,
