@@ -247,7 +247,7 @@ fn log_record(r: &Record) {
             connected, gap_s, ..
         } => tracing::info!(connected, gap_s = ?gap_s, "serial"),
         Record::Link { what, .. } => tracing::info!(link = %what),
-        Record::HeightAssumed { height_m, .. } => tracing::warn!(
+        Record::HeightAssumed { height_m, .. } => tracing::info!(
             height_m,
             "no height from the autopilot yet: ranges projected with the flight height"
         ),
