@@ -64,16 +64,8 @@ impl<W: Write> FlightWriters<W> {
 
     /// Flush, and close the MCAP file (data end, footer, magic).
     pub fn finish(mut self) -> io::Result<()> {
-        if let Some(w) = self.jsonl.as_mut() {
-            w.flush()?;
-        }
-        if let Some(w) = self.tlog.as_mut() {
-            w.flush()?;
-        }
-        if let Some(m) = self.mcap {
-            m.finish()?;
-        }
-        Ok(())
+        self.flush()?;
+        self.mcap.map_or(Ok(()), |m| m.finish().map(drop))
     }
 }
 
