@@ -1,67 +1,88 @@
-//! Planning speed: single GANP calls captured from real missions, and a whole mission.
-//! Targets (README): the 60 m corridor's whole mission planned in < 0.3 s, no single call
-//! over 50 ms on the shipped scenarios.
+//! Planning speed: the slowest single call of each planner's mission over every scenario
+//! (SITL and planning sets) under both selections, and one whole mission's planning.
+//! Targets (README "Planners"): no single lookahead call over 50 ms under the nearest 4, the
+//! daemon's selection; the 60 m corridor's whole GANP mission planned in < 0.3 s.
 
 use criterion::{Criterion, criterion_group, criterion_main};
+use ganpd::math::pdop::Selection;
 use ganpd::mission::scenario::Scenario;
+use ganpd::mission::setup::PlannerChoice;
 use ganpd::planner::{self, PlanRequest};
 use ganpd::sim::{SimOptions, simulate, simulate_with};
 use std::hint::black_box;
-use std::path::Path;
+use std::path::{Path, PathBuf};
 
-fn load(name: &str) -> Scenario {
-    Scenario::load(
-        &Path::new(env!("CARGO_MANIFEST_DIR"))
-            .join("sitl/scenarios")
-            .join(name),
-    )
-    .unwrap()
+fn files() -> Vec<PathBuf> {
+    let root = Path::new(env!("CARGO_MANIFEST_DIR"));
+    let mut all = Vec::new();
+    for dir in ["sitl/scenarios", "sitl/scenarios/planning"] {
+        let mut v: Vec<PathBuf> = std::fs::read_dir(root.join(dir))
+            .unwrap()
+            .map(|e| e.unwrap().path())
+            .filter(|p| p.extension().is_some_and(|e| e == "toml"))
+            .collect();
+        v.sort();
+        all.extend(v);
+    }
+    all
 }
 
-/// Every planning request a GANP mission over `name` makes.
-fn requests(name: &str) -> Vec<PlanRequest> {
-    let s = load(name);
+/// Every planning request a mission of `planner` over `s` makes.
+fn requests(s: &Scenario, planner: PlannerChoice) -> Vec<PlanRequest> {
     let mut out = Vec::new();
     simulate_with(
-        &s,
-        &SimOptions::default(),
+        s,
+        &SimOptions {
+            planner,
+            ..SimOptions::default()
+        },
         &mut |r, _| out.push(r.clone()),
         &mut |_| true,
     );
     out
 }
 
+/// The slowest request, found by timing each once.
+fn slowest(reqs: &[PlanRequest]) -> Option<PlanRequest> {
+    reqs.iter()
+        .max_by_key(|r| {
+            let t = std::time::Instant::now();
+            black_box(planner::plan(r));
+            t.elapsed()
+        })
+        .cloned()
+}
+
 fn bench_calls(c: &mut Criterion) {
-    let mut g = c.benchmark_group("ganp_call");
-    g.sample_size(20);
-    for name in ["corridor-60m.toml", "spiral.toml", "tunnel-300m.toml"] {
-        let reqs = requests(name);
-        // The slowest call of the mission, found by timing each once.
-        let slowest = reqs
-            .iter()
-            .max_by_key(|r| {
-                let t = std::time::Instant::now();
-                black_box(planner::plan(r));
-                t.elapsed()
-            })
-            .expect("the mission plans")
-            .clone();
-        g.bench_function(format!("{}_slowest", name.trim_end_matches(".toml")), |b| {
-            b.iter(|| planner::plan(black_box(&slowest)))
-        });
-        g.bench_function(format!("{}_first", name.trim_end_matches(".toml")), |b| {
-            b.iter(|| planner::plan(black_box(&reqs[0])))
-        });
+    let mut g = c.benchmark_group("slowest_call");
+    g.sample_size(10);
+    for f in files() {
+        let base = Scenario::load(&f).unwrap();
+        for sel in [Selection::Nearest, Selection::Best] {
+            let mut s = base.clone();
+            s.selection = sel;
+            for p in [PlannerChoice::Lookahead, PlannerChoice::Greedy] {
+                let Some(req) = slowest(&requests(&s, p)) else {
+                    continue;
+                };
+                g.bench_function(format!("{}/{}/{}", s.name, sel.name(), p.name()), |b| {
+                    b.iter(|| planner::plan(black_box(&req)))
+                });
+            }
+        }
     }
     g.finish();
 }
 
 fn bench_mission(c: &mut Criterion) {
-    let s = load("corridor-60m.toml");
-    let reqs = requests("corridor-60m.toml");
+    let s = Scenario::load(
+        &Path::new(env!("CARGO_MANIFEST_DIR")).join("sitl/scenarios/corridor-60m.toml"),
+    )
+    .unwrap();
+    let reqs = requests(&s, PlannerChoice::Ganp);
     let mut g = c.benchmark_group("mission");
     g.sample_size(10);
-    g.bench_function("corridor-60m_all_plans", |b| {
+    g.bench_function("corridor-60m_all_ganp_plans", |b| {
         b.iter(|| {
             for r in &reqs {
                 black_box(planner::plan(r));

@@ -52,6 +52,29 @@ pub enum EndChoice {
     Continue,
 }
 
+/// The planner the daemon flies.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum DaemonPlanner {
+    /// Greedy with a lookahead over its best sites (the default: fewest anchors under the
+    /// nearest 4, README "Planners").
+    Lookahead,
+    /// One anchor at a time, the site that extends the verified path the furthest.
+    Greedy,
+    /// The paper's GANP.
+    Ganp,
+}
+
+impl From<DaemonPlanner> for setup::PlannerChoice {
+    fn from(p: DaemonPlanner) -> Self {
+        match p {
+            DaemonPlanner::Lookahead => setup::PlannerChoice::Lookahead,
+            DaemonPlanner::Greedy => setup::PlannerChoice::Greedy,
+            DaemonPlanner::Ganp => setup::PlannerChoice::Ganp,
+        }
+    }
+}
+
 /// Who starts the flight.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case")]
@@ -79,6 +102,8 @@ pub enum LogFormat {
 pub struct MissionSection {
     /// Scenario file (path, A0, spare anchors, p^m, rho^m): the format of `sitl/scenarios/`.
     pub scenario: PathBuf,
+    /// The planner: `lookahead`, `greedy` or `ganp` (each with its scenario settings).
+    pub planner: DaemonPlanner,
     /// End action at the last path point.
     pub end_action: EndChoice,
     /// Path file for `end_action = "continue"` (a TOML with `waypoints = [[x, y], ...]`).
@@ -95,6 +120,9 @@ pub struct MissionSection {
     /// The planner counts an anchor within rho^m minus this (metres), so that hovering off a
     /// drop site, fix noise and the map's distortion do not lose the 4th anchor at rho^m.
     pub range_margin_m: f64,
+    /// Under the nearest 4, the planner judges every selection the tag could make among
+    /// anchors whose distances differ by less than this (metres): drops land off their sites.
+    pub tie_margin_m: f64,
     /// Climb rate of the PX4 take-off ramp, m/s.
     pub climb_rate_m_s: f64,
     /// Seed of the planner (each call adds its number).
@@ -295,7 +323,7 @@ impl DaemonConfig {
         };
         let mut m = setup::mission_config(
             s,
-            setup::planner_for(s, setup::PlannerChoice::Ganp),
+            setup::planner_for(s, self.mission.planner.into()),
             self.mission.seed,
             end,
         );
@@ -303,6 +331,7 @@ impl DaemonConfig {
         m.drop_settle_fixes = self.mission.drop_settle_fixes;
         m.limits.selection = self.ranging.selection;
         m.limits.range_margin_m = self.mission.range_margin_m;
+        m.limits.tie_margin_m = self.mission.tie_margin_m;
         m.offset.enabled = self.ranging.offset_correction;
         m.fusion = FusionSettings {
             calibration: self.ranging.calibration,
@@ -423,6 +452,7 @@ pub fn validate(c: &DaemonConfig) -> Result<(), ConfigError> {
         0.0,
         crate::planner::RANGE_MARGIN_MAX_M,
     )?;
+    range("mission.tie_margin_m", c.mission.tie_margin_m, 0.0, 2.0)?;
     range(
         "mission.acceptance_radius_m",
         c.mission.acceptance_radius_m,

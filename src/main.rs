@@ -2,6 +2,7 @@
 
 use anyhow::{Context, Result};
 use clap::{Parser, Subcommand};
+use ganpd::math::pdop::Selection;
 use ganpd::math::ranging::RangeCalibration;
 use ganpd::mission::EndAction;
 use ganpd::mission::scenario::Scenario;
@@ -56,9 +57,12 @@ enum Command {
     },
     /// Fly every scenario with every planner and print the comparison table.
     Compare {
-        /// Scenario files (default: every file in sitl/scenarios/).
+        /// Scenario files (default: every file in sitl/scenarios/ and sitl/scenarios/planning/).
         #[arg(long = "scenario")]
         scenarios: Vec<PathBuf>,
+        /// The tag's selection to plan with and judge on (default: a table for each).
+        #[arg(long, value_enum)]
+        selection: Option<SelectionArg>,
         /// Seed of every run.
         #[arg(long, default_value_t = 1)]
         seed: u64,
@@ -71,6 +75,9 @@ enum Command {
         /// Scenario TOML.
         #[arg(long)]
         scenario: PathBuf,
+        /// The tag's selection (default: the scenario's `selection`, else best, the paper's).
+        #[arg(long, value_enum)]
+        selection: Option<SelectionArg>,
         /// Seeds per run (1..=N).
         #[arg(long, default_value_t = 3)]
         seeds: u64,
@@ -202,6 +209,35 @@ struct MissionArgs {
     /// Seed of the ranging noise and the planner.
     #[arg(long, default_value_t = 1)]
     seed: u64,
+    /// The tag's selection (default: the scenario's `selection`, else best, the paper's).
+    #[arg(long, value_enum)]
+    selection: Option<SelectionArg>,
+}
+
+/// `--selection`: which 4 anchors the simulated tag ranges to and the planner assumes.
+#[derive(Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+enum SelectionArg {
+    /// The 4 nearest within range (what a DWM1001 does).
+    Nearest,
+    /// The best 4 by PDoP (the paper's model).
+    Best,
+}
+
+impl From<SelectionArg> for Selection {
+    fn from(s: SelectionArg) -> Self {
+        match s {
+            SelectionArg::Nearest => Selection::Nearest,
+            SelectionArg::Best => Selection::Best,
+        }
+    }
+}
+
+/// The scenario with `--selection` applied, if given.
+fn with_selection(mut s: Scenario, sel: Option<SelectionArg>) -> Scenario {
+    if let Some(sel) = sel {
+        s.selection = sel.into();
+    }
+    s
 }
 
 /// `--planner`: the library's [`PlannerChoice`] as a flag (the library knows no clap).
@@ -209,6 +245,10 @@ struct MissionArgs {
 enum PlannerArg {
     /// The paper's GANP.
     Ganp,
+    /// One anchor at a time, at the site that extends the verified path the furthest.
+    Greedy,
+    /// Greedy's best sites, each followed by the drops after it (the daemon's default).
+    Lookahead,
     /// The paper's trivial baseline.
     Trivial,
     /// The offline yardstick (path known before take-off).
@@ -219,6 +259,8 @@ impl From<PlannerArg> for PlannerChoice {
     fn from(p: PlannerArg) -> Self {
         match p {
             PlannerArg::Ganp => PlannerChoice::Ganp,
+            PlannerArg::Greedy => PlannerChoice::Greedy,
+            PlannerArg::Lookahead => PlannerChoice::Lookahead,
             PlannerArg::Trivial => PlannerChoice::Trivial,
             PlannerArg::Offline => PlannerChoice::Offline,
         }
@@ -296,14 +338,16 @@ fn dispatch(cli: Cli) -> Result<()> {
         Command::Simulate { mission, end, json } => run_simulate(mission, end, json),
         Command::Compare {
             scenarios,
+            selection,
             seed,
             json,
-        } => run_compare(scenarios, seed, json),
+        } => run_compare(scenarios, selection, seed, json),
         Command::Tune {
             scenario,
+            selection,
             seeds,
             json,
-        } => run_tune(scenario, seeds, json),
+        } => run_tune(scenario, selection, seeds, json),
         Command::Heatmap { mission, out } => run_heatmap(mission, out),
         Command::Run { .. } => unreachable!("handled in main"),
         Command::Export { log, csv } => {
@@ -455,10 +499,11 @@ fn run_simulate(m: MissionArgs, end: EndChoice, json: Option<PathBuf>) -> Result
         scenario,
         planner,
         seed,
+        selection,
     } = m;
     let planner = PlannerChoice::from(planner);
-    let s = load_or_default(scenario.as_deref())?;
-    tracing::info!(scenario = %s.name, planner = planner.name(), seed, "simulate");
+    let s = with_selection(load_or_default(scenario.as_deref())?, selection);
+    tracing::info!(scenario = %s.name, planner = planner.name(), selection = ?s.selection, seed, "simulate");
     let opts = SimOptions {
         planner,
         seed,
@@ -554,33 +599,53 @@ fn bar(len: u64, what: &str) -> ProgressBar {
     bar
 }
 
+/// The SITL scenarios, then the planning ones (`sitl/scenarios/planning/`).
 fn shipped_scenarios() -> Result<Vec<PathBuf>> {
-    let dir = PathBuf::from("sitl/scenarios");
-    let mut v: Vec<PathBuf> = std::fs::read_dir(&dir)
-        .with_context(|| {
-            format!(
-                "listing {} (run from the repository, or pass --scenario)",
-                dir.display()
-            )
-        })?
-        .filter_map(|e| e.ok().map(|e| e.path()))
-        .filter(|p| p.extension().is_some_and(|e| e == "toml"))
-        .collect();
-    v.sort();
-    Ok(v)
+    let mut all = Vec::new();
+    for dir in ["sitl/scenarios", "sitl/scenarios/planning"] {
+        let dir = PathBuf::from(dir);
+        let mut v: Vec<PathBuf> = std::fs::read_dir(&dir)
+            .with_context(|| {
+                format!(
+                    "listing {} (run from the repository, or pass --scenario)",
+                    dir.display()
+                )
+            })?
+            .filter_map(|e| e.ok().map(|e| e.path()))
+            .filter(|p| p.extension().is_some_and(|e| e == "toml"))
+            .collect();
+        v.sort();
+        all.extend(v);
+    }
+    Ok(all)
 }
 
-fn run_compare(files: Vec<PathBuf>, seed: u64, json: Option<PathBuf>) -> Result<()> {
+fn run_compare(
+    files: Vec<PathBuf>,
+    selection: Option<SelectionArg>,
+    seed: u64,
+    json: Option<PathBuf>,
+) -> Result<()> {
     let files = if files.is_empty() {
         shipped_scenarios()?
     } else {
         files
     };
-    let scenarios = files
+    let loaded = files
         .iter()
         .map(|f| Scenario::load(f))
         .collect::<Result<Vec<_>, _>>()?;
+    let selections = match selection {
+        Some(s) => vec![s],
+        None => vec![SelectionArg::Best, SelectionArg::Nearest],
+    };
+    let scenarios: Vec<Scenario> = selections
+        .iter()
+        .flat_map(|sel| loaded.iter().map(|s| with_selection(s.clone(), Some(*sel))))
+        .collect();
     let planners = [
+        PlannerChoice::Lookahead,
+        PlannerChoice::Greedy,
         PlannerChoice::Ganp,
         PlannerChoice::Trivial,
         PlannerChoice::Offline,
@@ -596,9 +661,14 @@ fn run_compare(files: Vec<PathBuf>, seed: u64, json: Option<PathBuf>) -> Result<
     Ok(())
 }
 
-fn run_tune(scenario: PathBuf, seeds: u64, json: Option<PathBuf>) -> Result<()> {
+fn run_tune(
+    scenario: PathBuf,
+    selection: Option<SelectionArg>,
+    seeds: u64,
+    json: Option<PathBuf>,
+) -> Result<()> {
     anyhow::ensure!(seeds >= 1, "--seeds must be at least 1");
-    let s = Scenario::load(&scenario)?;
+    let s = with_selection(Scenario::load(&scenario)?, selection);
     let seeds: Vec<u64> = (1..=seeds).collect();
     tracing::info!(scenario = %s.name, ?seeds, "tune");
     let b = bar(9 * seeds.len() as u64, "missions");
@@ -660,6 +730,7 @@ fn run_heatmap(m: MissionArgs, out: PathBuf) -> Result<()> {
         scenario,
         planner,
         seed,
+        selection,
     } = m;
     let planner = PlannerChoice::from(planner);
     let ext = out
@@ -680,7 +751,7 @@ fn run_heatmap(m: MissionArgs, out: PathBuf) -> Result<()> {
         };
         std::fs::write(path, bytes).with_context(|| format!("writing {}", path.display()))
     };
-    let s = load_or_default(scenario.as_deref())?;
+    let s = with_selection(load_or_default(scenario.as_deref())?, selection);
     let opts = |p| SimOptions {
         planner: p,
         seed,

@@ -168,7 +168,7 @@ fn simulate_prints_a_summary_and_writes_the_contract() {
         json.as_ref(),
     ]);
     assert!(
-        stdout.contains("planner ganp seed 2: completed"),
+        stdout.contains("planner ganp selection best seed 2: completed"),
         "{stdout}"
     );
     let v = read_json(&json);

@@ -10,14 +10,26 @@ use ganpd::planner::{PlanOutcome, PlanRequest, PlannerKind};
 use ganpd::sim::{SimOptions, SimReport, simulate, simulate_with};
 use std::path::{Path, PathBuf};
 
-fn scenarios() -> Vec<PathBuf> {
-    let mut v: Vec<PathBuf> =
-        std::fs::read_dir(Path::new(env!("CARGO_MANIFEST_DIR")).join("sitl/scenarios"))
-            .unwrap()
-            .map(|e| e.unwrap().path())
-            .filter(|p| p.extension().is_some_and(|e| e == "toml"))
-            .collect();
+/// The scenarios `dir` (under the repository) holds, sorted.
+fn scenarios_in(dir: &str) -> Vec<PathBuf> {
+    let mut v: Vec<PathBuf> = std::fs::read_dir(Path::new(env!("CARGO_MANIFEST_DIR")).join(dir))
+        .unwrap()
+        .map(|e| e.unwrap().path())
+        .filter(|p| p.extension().is_some_and(|e| e == "toml"))
+        .collect();
     v.sort();
+    v
+}
+
+/// The SITL scenarios.
+fn scenarios() -> Vec<PathBuf> {
+    scenarios_in("sitl/scenarios")
+}
+
+/// The SITL scenarios and the planning ones.
+fn all_scenarios() -> Vec<PathBuf> {
+    let mut v = scenarios();
+    v.extend(scenarios_in("sitl/scenarios/planning"));
     v
 }
 
@@ -132,12 +144,7 @@ fn ganp_keeps_the_limit_on_every_scenario_and_beats_the_trivial_rule() {
             );
             // Path points are sampled exactly by the planner: held to the margin, or to p^m
             // where an earlier plan verified them.
-            let relaxed = matches!(out, PlanOutcome::Plan(p) if p.stats.margin_relaxed);
-            let path_limit = if req.verified_until.is_some() || relaxed {
-                s.pdop_max
-            } else {
-                0.95 * s.pdop_max
-            };
+            let path_limit = path_limit_of(req, out, &s);
             assert!(
                 path_max <= path_limit + 1e-9,
                 "{}: path PDoP {path_max} at q_{}",
@@ -167,6 +174,98 @@ fn ganp_keeps_the_limit_on_every_scenario_and_beats_the_trivial_rule() {
         trivial_violated_somewhere,
         "the trivial rule kept the limit everywhere"
     );
+}
+
+/// The limit a plan's path points are held to: the margin, or p^m where an earlier plan
+/// verified them or the plan relaxed the margin.
+fn path_limit_of(req: &PlanRequest, out: &PlanOutcome, s: &Scenario) -> f64 {
+    let relaxed = matches!(out, PlanOutcome::Plan(p) if p.stats.margin_relaxed);
+    if req.verified_until.is_some() || relaxed {
+        s.pdop_max
+    } else {
+        0.95 * s.pdop_max
+    }
+}
+
+/// Fly `s` with `planner`, re-check every plan independently, and return the report.
+fn flown_and_rechecked(s: &Scenario, planner: PlannerChoice) -> SimReport {
+    let mut plans = Vec::new();
+    let r = simulate_with(
+        s,
+        &SimOptions {
+            planner,
+            ..SimOptions::default()
+        },
+        &mut |req, out| plans.push((req.clone(), out.clone())),
+        &mut |_| true,
+    );
+    let who = format!("{} {:?} {}", s.name, s.selection, planner.name());
+    for (req, out) in &plans {
+        let Some((path_max, detour_max, count)) = recheck(req, out) else {
+            continue;
+        };
+        assert!(count >= 1 && count <= req.budget, "{who}: {count} anchors");
+        let path_limit = path_limit_of(req, out, s);
+        assert!(
+            path_max <= path_limit + 1e-9,
+            "{who}: path PDoP {path_max} at q_{}",
+            req.index
+        );
+        assert!(
+            detour_max <= s.pdop_max,
+            "{who}: detour PDoP {detour_max} at q_{}",
+            req.index
+        );
+    }
+    // The truth, every 0.2 m of flight (10 Hz at 2 m/s), under the selection flown.
+    assert_eq!(r.metrics.violations, 0, "{who}: rows above p^m");
+    r
+}
+
+#[test]
+fn lookahead_never_places_more_than_greedy_under_the_nearest_4_and_every_plan_rechecks() {
+    use ganpd::math::pdop::Selection;
+    let files = all_scenarios();
+    assert!(files.len() >= 12, "{files:?}");
+    for sel in [Selection::Nearest, Selection::Best] {
+        let (mut sum_g, mut sum_l) = (0, 0);
+        for f in &files {
+            let mut s = Scenario::load(f).unwrap();
+            s.selection = sel;
+            let g = flown_and_rechecked(&s, PlannerChoice::Greedy);
+            let l = flown_and_rechecked(&s, PlannerChoice::Lookahead);
+            let (ng, nl) = (g.metrics.anchors_deployed, l.metrics.anchors_deployed);
+            println!(
+                "{:?} {:<20} greedy {ng:>3} ({}) lookahead {nl:>3} ({})",
+                sel,
+                s.name,
+                g.completion(),
+                l.completion()
+            );
+            assert!(
+                l.metrics.completed || !g.metrics.completed,
+                "{} {sel:?}: greedy completes, lookahead does not: {:?}",
+                s.name,
+                l.reason
+            );
+            if l.metrics.completed && g.metrics.completed {
+                // Under the best 4 the two tie in sum (README "Planners"): only the nearest
+                // 4, what a DWM1001 ranges to, is held to fewer.
+                if sel == Selection::Nearest {
+                    assert!(nl <= ng, "{} {sel:?}: lookahead {nl} > greedy {ng}", s.name);
+                }
+                sum_g += ng;
+                sum_l += nl;
+            }
+        }
+        println!("{sel:?}: summed over the completed missions, greedy {sum_g}, lookahead {sum_l}");
+        if sel == Selection::Nearest {
+            assert!(
+                sum_l as f64 <= 0.9 * sum_g as f64,
+                "nearest 4: lookahead {sum_l} vs greedy {sum_g}"
+            );
+        }
+    }
 }
 
 struct GanpSettingsView {
@@ -265,6 +364,55 @@ fn a_budget_that_cannot_cover_the_path_ends_incomplete_with_a_reason() {
     assert_eq!(
         r.metrics.violations, 0,
         "failing safe must not break the limit"
+    );
+}
+
+#[test]
+fn a_shortfall_is_told_at_the_first_plan_and_once() {
+    // The 300 m tunnel needs about 33 anchors under the nearest 4; carry 12.
+    let mut s = load("tunnel-300m.toml");
+    s.selection = ganpd::math::pdop::Selection::Nearest;
+    s.spare_ids.truncate(12);
+    let r = run(&s, PlannerChoice::Lookahead, 1);
+    let told: Vec<&Event> = r
+        .events
+        .iter()
+        .filter(|e| matches!(e, Event::BudgetShortfall { .. }))
+        .collect();
+    assert_eq!(told.len(), 1, "{told:?}");
+    let Event::BudgetShortfall {
+        t,
+        needed,
+        carried,
+        left,
+        ..
+    } = told[0]
+    else {
+        unreachable!()
+    };
+    assert_eq!(*carried, 12);
+    assert!(*needed > 12, "{needed}");
+    // Said with most spares still aboard: at the first plan, whose rate already tells.
+    assert!(*left >= 10, "told with {left} left");
+    let first_plan = r
+        .events
+        .iter()
+        .find_map(|e| match e {
+            Event::PlanReady { t, .. } => Some(*t),
+            _ => None,
+        })
+        .unwrap();
+    assert_eq!(*t, first_plan);
+    // A budget that lasts is not warned about.
+    let mut ok = load("corridor-60m.toml");
+    ok.selection = ganpd::math::pdop::Selection::Nearest;
+    let r = run(&ok, PlannerChoice::Lookahead, 1);
+    assert!(r.metrics.completed);
+    assert!(
+        !r.events
+            .iter()
+            .any(|e| matches!(e, Event::BudgetShortfall { .. })),
+        "a warning on a mission that had enough"
     );
 }
 

@@ -588,12 +588,7 @@ impl Core {
                     self.record(Record::PlanRequest {
                         t: now,
                         id,
-                        planner: match &req.planner {
-                            crate::planner::PlannerKind::Ganp(_) => "ganp",
-                            crate::planner::PlannerKind::Trivial { .. } => "trivial",
-                            crate::planner::PlannerKind::Offline { .. } => "offline",
-                        }
-                        .into(),
+                        planner: req.planner.name().into(),
                         path_points: req.path.len(),
                         request: req.clone(),
                     });
@@ -624,6 +619,15 @@ impl Core {
             E::OffsetCorrected { id, delta, .. } => Some((
                 MavSeverity::MAV_SEVERITY_INFO,
                 format!("ganpd: anchor {id} offset {:.2},{:.2}", delta[0], delta[1]),
+            )),
+            E::BudgetShortfall {
+                needed,
+                carried,
+                left,
+                ..
+            } => Some((
+                MavSeverity::MAV_SEVERITY_WARNING,
+                format!("ganpd: spares short: ~{needed} needed, {carried} carried, {left} left"),
             )),
             E::Infeasible { reason, .. } => Some((
                 MavSeverity::MAV_SEVERITY_ERROR,

@@ -166,6 +166,16 @@ pub enum Selection {
     Nearest,
 }
 
+impl Selection {
+    /// `best` or `nearest`, as flags and config spell it.
+    pub fn name(&self) -> &'static str {
+        match self {
+            Selection::Best => "best",
+            Selection::Nearest => "nearest",
+        }
+    }
+}
+
 /// The subset `sel` chooses at `s` among the anchors within `range_max`, with its PDoP.
 pub fn subset_with(
     scratch: &mut PdopScratch,
@@ -188,6 +198,120 @@ pub fn selected_pdop(anchors: &[Vec2], s: Vec2, range_max: f64, sel: Selection) 
             nearest_subset(anchors, s, range_max).map_or(f64::INFINITY, |b| b.pdop)
         }
     }
+}
+
+/// The PDoP a planner can count on at `s` under `sel` when the anchors' distances are known
+/// only to within `tie_m` (drop error, map error, the tag's own offset): for the nearest 4,
+/// the largest PDoP over the 4-subsets the tag could pick, i.e. the anchors surely among the
+/// nearest (closer than the 4th nearest minus `tie_m`) with every choice of the rest from those
+/// within `tie_m` of the 4th; and an anchor within [`BLIND_PER_TIE`] tie margins of `s`
+/// counted without its bearing. With `tie_m = 0`, or for the best 4 (whose choice a small shift
+/// does not turn), it is [`subset_with`]'s PDoP; +infinity when fewer than 4 are in range.
+pub fn planning_pdop(
+    scratch: &mut PdopScratch,
+    anchors: &[Vec2],
+    s: Vec2,
+    range_max: f64,
+    sel: Selection,
+    tie_m: f64,
+) -> f64 {
+    if sel == Selection::Best || tie_m <= 0.0 {
+        return subset_with(scratch, anchors, s, range_max, sel).map_or(f64::INFINITY, |b| b.pdop);
+    }
+    // The 4 smallest squared distances within range.
+    let r2max = range_max * range_max;
+    let mut d2best = [f64::INFINITY; SUBSET_SIZE];
+    let mut in_range = 0usize;
+    for a in anchors {
+        let d2 = (s - *a).norm_squared();
+        if d2.is_nan() || d2 > r2max {
+            continue;
+        }
+        in_range += 1;
+        if d2 < d2best[SUBSET_SIZE - 1] {
+            let mut k = SUBSET_SIZE - 1;
+            while k > 0 && d2best[k - 1] > d2 {
+                d2best[k] = d2best[k - 1];
+                k -= 1;
+            }
+            d2best[k] = d2;
+        }
+    }
+    if in_range < SUBSET_SIZE {
+        return f64::INFINITY;
+    }
+    let d4 = d2best[SUBSET_SIZE - 1].sqrt();
+    let sure_below = (d4 - tie_m).max(0.0).powi(2);
+    let amb_below = (d4 + tie_m).powi(2);
+    const AMBIGUOUS: usize = 8;
+    let mut sure = [Vec2::zeros(); SUBSET_SIZE];
+    let mut n_sure = 0;
+    let mut amb = [Vec2::zeros(); AMBIGUOUS];
+    let mut n_amb = 0;
+    for a in anchors {
+        let d2 = (s - *a).norm_squared();
+        if d2.is_nan() || d2 > r2max {
+            continue;
+        }
+        if d2 < sure_below {
+            if n_sure < SUBSET_SIZE {
+                sure[n_sure] = *a;
+                n_sure += 1;
+            }
+        } else if d2 <= amb_below && n_amb < AMBIGUOUS {
+            amb[n_amb] = *a;
+            n_amb += 1;
+        }
+    }
+    let need = SUBSET_SIZE - n_sure;
+    let mut worst: f64 = 0.0;
+    let mut pts = sure;
+    for mask in 0u32..(1 << n_amb) {
+        if mask.count_ones() as usize != need {
+            continue;
+        }
+        let mut k = n_sure;
+        for (j, a) in amb.iter().enumerate().take(n_amb) {
+            if mask & (1 << j) != 0 {
+                pts[k] = *a;
+                k += 1;
+            }
+        }
+        worst = worst.max(pdop4_closed_form(&pts, s, BLIND_PER_TIE * tie_m));
+    }
+    worst
+}
+
+/// In [`planning_pdop`], an anchor closer than this many tie margins gives no bearing: an
+/// anchor off by e metres at distance d turns its bearing by up to e / d radians, so next to
+/// a fresh drop the believed geometry says little (0.3 m at 1.2 m is 14 degrees).
+pub const BLIND_PER_TIE: f64 = 4.0;
+
+/// PDoP of four anchors at `s` by the closed form, without a square root per anchor
+/// (cos 2t and sin 2t from the displacement); anchors nearer than `blind_m` (and than
+/// [`MIN_ANCHOR_DISTANCE_M`]) give no bearing; the singularity rule of [`pdop`].
+fn pdop4_closed_form(pts: &[Vec2; SUBSET_SIZE], s: Vec2, blind_m: f64) -> f64 {
+    let (mut c, mut sn, mut n) = (0.0, 0.0, 0usize);
+    let min2 = MIN_ANCHOR_DISTANCE_M.max(blind_m).powi(2);
+    for a in pts {
+        let d = s - *a;
+        let r2 = d.norm_squared();
+        if r2 < min2 || !r2.is_finite() {
+            continue;
+        }
+        c += (d.x * d.x - d.y * d.y) / r2;
+        sn += 2.0 * d.x * d.y / r2;
+        n += 1;
+    }
+    if n < 2 {
+        return f64::INFINITY;
+    }
+    let nf = n as f64;
+    let den = nf * nf - (c * c + sn * sn);
+    if den <= 4e-12 * nf * nf {
+        return f64::INFINITY;
+    }
+    (4.0 * nf / den).sqrt()
 }
 
 /// The 4 nearest anchors within `range_max` of `s` (ties by index), with their PDoP.

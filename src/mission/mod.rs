@@ -198,6 +198,15 @@ pub enum Event {
         index: usize,
         reason: String,
     },
+    /// The spares will not last to the end of the path at the rate spent so far: `needed`
+    /// anchors predicted in all, `carried` at take-off, `left` after this plan.
+    BudgetShortfall {
+        t: f64,
+        index: usize,
+        needed: usize,
+        carried: usize,
+        left: usize,
+    },
     Finished {
         t: f64,
         action: String,
@@ -217,6 +226,7 @@ impl Event {
             | Event::OffsetCorrected { t, .. }
             | Event::OffsetRejected { t, .. }
             | Event::Infeasible { t, .. }
+            | Event::BudgetShortfall { t, .. }
             | Event::Finished { t, .. } => *t,
         }
     }
@@ -310,6 +320,25 @@ pub struct Mission {
     now: f64,
     continued: bool,
     failure: Option<String>,
+    /// A budget shortfall was predicted (it is said once).
+    shortfall_told: bool,
+}
+
+/// The anchors a mission will need in all, predicted at a plan that verifies the path to
+/// `horizon_end` with `used` anchors dropped by then (this plan's included): the rate so far,
+/// anchors per metre of verified path, carried over the rest. `None` before any path is
+/// verified.
+pub fn predicted_need(path: &[Vec2], horizon_end: usize, used: usize) -> Option<usize> {
+    let arc =
+        |a: usize, b: usize| -> f64 { path[a..=b].windows(2).map(|w| (w[1] - w[0]).norm()).sum() };
+    let last = path.len().checked_sub(1)?;
+    let end = horizon_end.min(last);
+    let covered = arc(0, end);
+    if covered <= 0.0 {
+        return None;
+    }
+    let rest = arc(end, last);
+    Some(used + (used as f64 * rest / covered).ceil() as usize)
 }
 
 impl Mission {
@@ -338,6 +367,7 @@ impl Mission {
             now: 0.0,
             continued: false,
             failure: None,
+            shortfall_told: false,
             cfg,
         };
         let first = m.path[0];
@@ -726,6 +756,7 @@ impl Mission {
                 if matches!(self.cfg.planner, PlannerKind::Trivial { .. }) {
                     self.pattern_start = self.map.len();
                 }
+                self.check_budget(now, i, &p);
                 self.verified_until = Some(p.horizon_end.max(self.verified_until.unwrap_or(0)));
                 self.legs = p
                     .manoeuvre
@@ -750,6 +781,29 @@ impl Mission {
                     reason: reason.clone(),
                 });
                 self.fail(&reason);
+            }
+        }
+    }
+
+    /// Say once when the spares are predicted not to last ([`predicted_need`]).
+    fn check_budget(&mut self, now: f64, index: usize, p: &planner::Plan) {
+        if self.shortfall_told {
+            return;
+        }
+        let carried = self.cfg.spare_ids.len();
+        let planned = p.manoeuvre.anchor_count();
+        let used = carried - self.spares.len() + planned;
+        let left = self.spares.len().saturating_sub(planned);
+        if let Some(needed) = predicted_need(&self.path, p.horizon_end, used) {
+            if needed > carried {
+                self.shortfall_told = true;
+                self.event(Event::BudgetShortfall {
+                    t: now,
+                    index,
+                    needed,
+                    carried,
+                    left,
+                });
             }
         }
     }

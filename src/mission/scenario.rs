@@ -6,9 +6,10 @@
 
 use crate::addr::ShortAddr;
 use crate::math::geometry::{Polyline, Vec2, v2};
-use crate::math::pdop::best_pdop;
+use crate::math::pdop::{Selection, selected_pdop};
 use crate::math::ranging::RangeCalibration;
 pub use crate::planner::ganp::GanpSettings;
+use crate::planner::{GreedySettings, LookaheadSettings};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
@@ -47,8 +48,17 @@ pub struct Scenario {
     pub path_spacing_m: f64,
     /// Cruise speed, m/s.
     pub speed_m_s: f64,
-    /// Planner settings.
+    /// GANP's settings.
     pub ganp: GanpSettings,
+    /// The greedy planner's settings.
+    pub greedy: GreedySettings,
+    /// The lookahead planner's settings.
+    pub lookahead: LookaheadSettings,
+    /// Which 4 anchors the simulated tag ranges to, and the planner assumes: `best` (the
+    /// paper's model, the default) or `nearest` (what a DWM1001 does).
+    pub selection: Selection,
+    /// The planner's tie margin under the nearest 4, metres ([`crate::planner::Limits`]).
+    pub tie_margin_m: f64,
     /// Ranging model of the simulated DWM1001.
     pub ranging: RangeCalibration,
 }
@@ -121,6 +131,14 @@ struct RawScenario {
     #[serde(default)]
     ganp: GanpSettings,
     #[serde(default)]
+    greedy: GreedySettings,
+    #[serde(default)]
+    lookahead: LookaheadSettings,
+    #[serde(default)]
+    selection: Selection,
+    #[serde(default)]
+    tie_margin_m: Option<f64>,
+    #[serde(default)]
     ranging: Option<RangeCalibration>,
 }
 
@@ -136,6 +154,10 @@ struct ScenarioToml {
     path_spacing_m: f64,
     speed_m_s: f64,
     ganp: GanpSettings,
+    greedy: GreedySettings,
+    lookahead: LookaheadSettings,
+    selection: Selection,
+    tie_margin_m: f64,
     ranging: crate::math::ranging::RangeCalibration,
     anchor: Vec<AnchorToml>,
     path: PathToml,
@@ -166,6 +188,10 @@ impl From<&Scenario> for ScenarioToml {
             path_spacing_m: s.path_spacing_m,
             speed_m_s: s.speed_m_s,
             ganp: s.ganp,
+            greedy: s.greedy,
+            lookahead: s.lookahead,
+            selection: s.selection,
+            tie_margin_m: s.tie_margin_m,
             ranging: s.ranging,
             anchor: s
                 .anchors
@@ -417,6 +443,21 @@ impl Scenario {
         let waypoints = waypoints(raw.path, &bad)?;
         let g = raw.ganp;
         check_ganp(&g, pdop_max, &bad)?;
+        if let Some((key, hint)) = raw.greedy.invalid() {
+            return Err(bad(&format!("greedy.{key}"), hint.into()));
+        }
+        if let Some((key, hint)) = raw.lookahead.invalid() {
+            return Err(bad(&format!("lookahead.{key}"), hint.into()));
+        }
+        let tie_margin_m = raw
+            .tie_margin_m
+            .unwrap_or(crate::planner::DEFAULT_TIE_MARGIN_M);
+        if !(tie_margin_m.is_finite() && (0.0..=2.0).contains(&tie_margin_m)) {
+            return Err(bad(
+                "tie_margin_m",
+                format!("must be a number in [0, 2] metres, got {tie_margin_m}"),
+            ));
+        }
         let ranging = raw.ranging.unwrap_or(RangeCalibration::PAPER);
         let ranging_ok = ranging.sigma_m.is_finite()
             && ranging.sigma_m > 0.0
@@ -440,11 +481,15 @@ impl Scenario {
             path_spacing_m,
             speed_m_s,
             ganp: g,
+            greedy: raw.greedy,
+            lookahead: raw.lookahead,
+            selection: raw.selection,
+            tie_margin_m,
             ranging,
         };
         let start = s.waypoints[0];
         let a0 = s.anchor_positions();
-        let p0 = best_pdop(&a0, start, s.range_max_m);
+        let p0 = selected_pdop(&a0, start, s.range_max_m, s.selection);
         if p0 > s.pdop_max {
             return Err(bad(
                 "path.waypoints[0]",

@@ -16,6 +16,10 @@ use serde::Serialize;
 pub enum PlannerChoice {
     /// The paper's GANP.
     Ganp,
+    /// One anchor at a time, the site that extends the verified path the furthest.
+    Greedy,
+    /// Greedy's best sites, each followed by the drops after it (the daemon's default).
+    Lookahead,
     /// The paper's trivial baseline.
     Trivial,
     /// The offline yardstick (path known before take-off).
@@ -27,6 +31,8 @@ impl PlannerChoice {
     pub fn name(&self) -> &'static str {
         match self {
             PlannerChoice::Ganp => "ganp",
+            PlannerChoice::Greedy => "greedy",
+            PlannerChoice::Lookahead => "lookahead",
             PlannerChoice::Trivial => "trivial",
             PlannerChoice::Offline => "offline",
         }
@@ -37,6 +43,8 @@ impl PlannerChoice {
 pub fn planner_for(s: &Scenario, choice: PlannerChoice) -> PlannerKind {
     match choice {
         PlannerChoice::Ganp => PlannerKind::Ganp(s.ganp),
+        PlannerChoice::Greedy => PlannerKind::Greedy(s.greedy),
+        PlannerChoice::Lookahead => PlannerKind::Lookahead(s.lookahead),
         PlannerChoice::Trivial => {
             let start = s.waypoints[0];
             PlannerKind::Trivial {
@@ -48,7 +56,7 @@ pub fn planner_for(s: &Scenario, choice: PlannerChoice) -> PlannerKind {
             }
         }
         PlannerChoice::Offline => {
-            let limits = Limits::new(s.pdop_max, s.range_max_m, &s.ganp);
+            let limits = limits(s);
             let path: Vec<Vec2> = s.path_points().points().to_vec();
             let sol = offline::solve(&s.anchor_positions(), &path, &limits, s.ganp.width_m, 2.0);
             PlannerKind::Offline {
@@ -56,6 +64,14 @@ pub fn planner_for(s: &Scenario, choice: PlannerChoice) -> PlannerKind {
             }
         }
     }
+}
+
+/// The limits a scenario sets: p^m, rho^m, GANP's margins and the tag's selection.
+pub fn limits(s: &Scenario) -> Limits {
+    let mut l = Limits::new(s.pdop_max, s.range_max_m, &s.ganp);
+    l.selection = s.selection;
+    l.tie_margin_m = s.tie_margin_m;
+    l
 }
 
 /// The mission configuration for a scenario.
@@ -68,7 +84,7 @@ pub fn mission_config(
     MissionConfig {
         waypoints: s.waypoints.clone(),
         path_spacing_m: s.path_spacing_m,
-        limits: Limits::new(s.pdop_max, s.range_max_m, &s.ganp),
+        limits: limits(s),
         planner,
         spare_ids: s.spare_ids.iter().map(|i| i.0).collect(),
         acceptance_radius_m: 0.3,

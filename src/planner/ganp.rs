@@ -286,7 +286,7 @@ impl Problem<'_> {
         let dims = 2 * subset.len();
         let mut rng = ChaCha8Rng::seed_from_u64(self.req.seed);
         rng.set_stream(stream);
-        let mut tl = Timeline::new(self.req.limits.selection);
+        let mut tl = Timeline::for_limits(&self.req.limits);
         tl.cache_base(
             &self.req.anchors,
             &self.req.path,

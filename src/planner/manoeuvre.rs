@@ -12,7 +12,7 @@
 
 use super::Limits;
 use crate::math::geometry::Vec2;
-use crate::math::pdop::{PdopScratch, Selection, subset_with};
+use crate::math::pdop::{PdopScratch, Selection, planning_pdop};
 use serde::Serialize;
 
 /// Which shape a manoeuvre has.
@@ -154,15 +154,37 @@ pub struct Timeline {
     base_from: usize,
     base_pdop: Vec<f64>,
     selection: Selection,
+    tie_m: f64,
 }
 
 impl Timeline {
-    /// A timeline judging PDoP with the subsets `selection` picks.
+    /// A timeline judging PDoP with the subsets `selection` picks, distances taken as exact.
     pub fn new(selection: Selection) -> Self {
         Self {
             selection,
             ..Self::default()
         }
+    }
+
+    /// A timeline judging PDoP as the planner must under `limits`: its selection and tie
+    /// margin ([`crate::math::pdop::planning_pdop`]).
+    pub fn for_limits(limits: &Limits) -> Self {
+        Self {
+            selection: limits.selection,
+            tie_m: limits.tie_margin_m,
+            ..Self::default()
+        }
+    }
+
+    fn eval(&mut self, s: Vec2, range_max: f64) -> f64 {
+        planning_pdop(
+            &mut self.scratch,
+            &self.anchors,
+            s,
+            range_max,
+            self.selection,
+            self.tie_m,
+        )
     }
 
     /// Remember the PDoP of `base` at path points `from..=to`, for every later [`check`] with
@@ -180,8 +202,14 @@ impl Timeline {
         self.base_from = from;
         self.base_pdop = (from..=to)
             .map(|k| {
-                subset_with(&mut self.scratch, base, path[k], range_max, self.selection)
-                    .map_or(f64::INFINITY, |b| b.pdop)
+                planning_pdop(
+                    &mut self.scratch,
+                    base,
+                    path[k],
+                    range_max,
+                    self.selection,
+                    self.tie_m,
+                )
             })
             .collect();
     }
@@ -281,14 +309,7 @@ impl Timeline {
         self.anchors.clear();
         self.anchors.extend_from_slice(base);
         self.anchors.extend_from_slice(extra);
-        subset_with(
-            &mut self.scratch,
-            &self.anchors,
-            s,
-            range_max,
-            self.selection,
-        )
-        .map_or(f64::INFINITY, |b| b.pdop)
+        self.eval(s, range_max)
     }
 
     /// Load `base` plus `extra` as the anchor set for [`Timeline::pdop_loaded`].
@@ -300,25 +321,11 @@ impl Timeline {
 
     /// PDoP at `s` of the anchors given to the last [`Timeline::load`].
     pub fn pdop_loaded(&mut self, s: Vec2, range_max: f64) -> f64 {
-        subset_with(
-            &mut self.scratch,
-            &self.anchors,
-            s,
-            range_max,
-            self.selection,
-        )
-        .map_or(f64::INFINITY, |b| b.pdop)
+        self.eval(s, range_max)
     }
 
     fn sample(&mut self, s: Vec2, limit: f64, range_max: f64, acc: &mut TimelineCheck) {
-        let p = subset_with(
-            &mut self.scratch,
-            &self.anchors,
-            s,
-            range_max,
-            self.selection,
-        )
-        .map_or(f64::INFINITY, |b| b.pdop);
+        let p = self.eval(s, range_max);
         record(p, limit, acc);
     }
 
@@ -398,6 +405,7 @@ mod tests {
             pdop_max: 1e9,
             range_max_m: 60.0,
             range_margin_m: 0.0,
+            tie_margin_m: 0.0,
             margin: 1.0,
             detour_factor: 1.0,
         };

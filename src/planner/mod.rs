@@ -4,21 +4,32 @@
 //!
 //! - [`ganp`]: the paper's Genetic Anchor Node Placement (section III).
 //! - [`trivial`]: the paper's baseline: drop a new set of 4 in the initial pattern.
+//! - [`greedy`]: the yardstick under either selection: one anchor at a time, at the site that
+//!   extends the verified path the furthest.
+//! - [`lookahead`]: greedy's best sites each followed by the drops after it; the daemon's
+//!   default.
 //! - [`offline`]: the whole path known before take-off; fewest anchors by greedy cover.
 //! - [`manoeuvre`]: back-and-forth or sequential deployment tours (section III-A) and the flown
 //!   timeline they imply, on which OEPP feasibility is judged.
 
 pub mod ganp;
+pub mod greedy;
+pub mod lookahead;
 pub mod manoeuvre;
 pub mod offline;
 pub mod trivial;
 
 use crate::math::geometry::Vec2;
 pub use ganp::GanpSettings;
+pub use greedy::GreedySettings;
+pub use lookahead::LookaheadSettings;
 use serde::Serialize;
 use std::sync::Arc;
 
 pub use manoeuvre::{Leg, Manoeuvre, ManoeuvreKind};
+
+/// The tie margin [`Limits::new`] sets, metres: a few drop errors (SITL's are 0.05-0.1 m).
+pub const DEFAULT_TIE_MARGIN_M: f64 = 0.3;
 
 /// Largest planner range margin the config and `ganpd replan --range-margin` accept, metres.
 pub const RANGE_MARGIN_MAX_M: f64 = 10.0;
@@ -36,6 +47,14 @@ pub struct Limits {
     /// a margin (`mission.range_margin_m`). Records before it existed planned with none.
     #[serde(default)]
     pub range_margin_m: f64,
+    /// How far apart (metres) two anchors' distances must be before the planner trusts the
+    /// nearest-4 selection to tell them apart: within it, every choice the tag could make is
+    /// judged and the worst counts (see [`crate::math::pdop::planning_pdop`]). A drop lands
+    /// off its planned site and the map is off the truth, so a plan that relies on one anchor
+    /// being 4 cm nearer than another fails in flight. Records before it existed planned
+    /// with none; it does not change plans under the best-4 selection.
+    #[serde(default)]
+    pub tie_margin_m: f64,
     /// Fraction of p^m the path points must stay under (offset margin, 0.95 in the paper).
     pub margin: f64,
     /// p* / p^m on the deployment detours.
@@ -51,6 +70,7 @@ impl Limits {
             pdop_max,
             range_max_m,
             range_margin_m: 0.0,
+            tie_margin_m: DEFAULT_TIE_MARGIN_M,
             margin: g.margin,
             detour_factor: g.detour_factor,
             selection: crate::math::pdop::Selection::Best,
@@ -65,7 +85,14 @@ impl Limits {
     /// The PDoP the planner judges at `q` with `anchors`: the tag's selection of those within
     /// the planning range.
     pub fn pdop(&self, anchors: &[Vec2], q: Vec2) -> f64 {
-        crate::math::pdop::selected_pdop(anchors, q, self.planning_range_m(), self.selection)
+        crate::math::pdop::planning_pdop(
+            &mut crate::math::pdop::PdopScratch::default(),
+            anchors,
+            q,
+            self.planning_range_m(),
+            self.selection,
+            self.tie_margin_m,
+        )
     }
 
     /// The limit on path points: margin * p^m.
@@ -85,10 +112,37 @@ impl Limits {
 pub enum PlannerKind {
     /// GANP with its settings.
     Ganp(GanpSettings),
+    /// Greedy, one anchor at a time.
+    Greedy(GreedySettings),
+    /// Greedy with a lookahead over its best sites.
+    Lookahead(LookaheadSettings),
     /// The trivial rule with the pattern of A0 as offsets from the start point.
     Trivial { pattern: Vec<[f64; 2]> },
     /// Drops at precomputed sites, each flown back and forth from its junction.
     Offline { sites: Vec<[f64; 2]> },
+}
+
+impl PlannerKind {
+    /// The planner's name, as `--planner` and the flight record spell it.
+    pub fn name(&self) -> &'static str {
+        match self {
+            PlannerKind::Ganp(_) => "ganp",
+            PlannerKind::Greedy(_) => "greedy",
+            PlannerKind::Lookahead(_) => "lookahead",
+            PlannerKind::Trivial { .. } => "trivial",
+            PlannerKind::Offline { .. } => "offline",
+        }
+    }
+
+    /// The horizon r a plan is triggered by, in path points (30 for the rules without one).
+    pub fn horizon_points(&self) -> usize {
+        match self {
+            PlannerKind::Ganp(g) => g.horizon_points,
+            PlannerKind::Greedy(g) => g.horizon_points,
+            PlannerKind::Lookahead(l) => l.greedy.horizon_points,
+            PlannerKind::Trivial { .. } | PlannerKind::Offline { .. } => 30,
+        }
+    }
 }
 
 /// One planning problem, owned so it can cross to a worker thread.
@@ -172,7 +226,7 @@ impl Plan {
     /// A plan made by a rule rather than a search: its timeline PDoP up to `horizon_end` is
     /// measured and reported, not enforced.
     pub fn by_rule(req: &PlanRequest, manoeuvre: Manoeuvre, horizon_end: usize) -> Plan {
-        let check = manoeuvre::Timeline::new(req.limits.selection).check(
+        let check = manoeuvre::Timeline::for_limits(&req.limits).check(
             &req.anchors,
             &req.path,
             req.index,
@@ -213,6 +267,8 @@ pub struct PlanStats {
 pub fn plan(req: &PlanRequest) -> PlanOutcome {
     match &req.planner {
         PlannerKind::Ganp(settings) => ganp::plan(req, settings),
+        PlannerKind::Greedy(settings) => greedy::plan(req, settings),
+        PlannerKind::Lookahead(settings) => lookahead::plan(req, settings),
         PlannerKind::Trivial { pattern } => trivial::plan(req, pattern),
         PlannerKind::Offline { sites } => offline::plan_next(req, sites),
     }
@@ -223,6 +279,8 @@ pub fn plan(req: &PlanRequest) -> PlanOutcome {
 pub fn needs_plan(req: &PlanRequest) -> bool {
     match &req.planner {
         PlannerKind::Ganp(settings) => ganp::horizon_violated(req, settings.horizon_points),
+        PlannerKind::Greedy(settings) => greedy::needs_plan(req, settings),
+        PlannerKind::Lookahead(settings) => greedy::needs_plan(req, &settings.greedy),
         PlannerKind::Trivial { .. } => trivial::triggered(req),
         PlannerKind::Offline { sites } => offline::next_site_due(req, sites).is_some(),
     }

@@ -125,7 +125,7 @@ pub fn solve(
         .map(|c| junction_for(path, 0, path.len() - 1, *c))
         .collect();
     let mut chosen: Vec<(usize, Vec2)> = Vec::new();
-    let mut tl = Timeline::new(limits.selection);
+    let mut tl = Timeline::for_limits(limits);
     let mut buf = Vec::new();
     let mut open = uncovered(base, &chosen, path, limits);
     while !open.is_empty() {

@@ -10,7 +10,7 @@
 pub mod metrics;
 
 use crate::math::geometry::Vec2;
-use crate::math::pdop::{best_pdop, capped};
+use crate::math::pdop::{Selection, capped, selected_pdop};
 use crate::mission::scenario::Scenario;
 use crate::mission::setup::{PlannerChoice, anchor_map, mission_config, planner_for};
 use crate::mission::{EndAction, Event, Mission, Output, State};
@@ -115,7 +115,8 @@ pub struct Metrics {
     pub anchors_deployed: usize,
     /// True distance flown, metres.
     pub distance_m: f64,
-    /// Largest true PDoP along the trajectory (best 4 of the anchors on the ground).
+    /// Largest true PDoP along the trajectory (the scenario's selection of the anchors on the
+    /// ground: the best 4, or the nearest 4 a DWM1001 ranges to).
     pub max_pdop: f64,
     /// Trajectory rows whose true PDoP exceeds pdop_max.
     pub violations: usize,
@@ -144,6 +145,8 @@ pub struct SimReport {
     pub planner: String,
     pub seed: u64,
     pub pdop_max: f64,
+    /// The selection the tag made and the planner assumed (`best` or `nearest`).
+    pub selection: Selection,
     pub anchors: Vec<AnchorReport>,
     /// `[t_s, x_m, y_m]`, true positions.
     pub trajectory: Vec<[f64; 3]>,
@@ -176,6 +179,21 @@ struct TrueAnchor {
     id: u16,
     pos: Vec2,
     z: f64,
+}
+
+/// The ids of the true anchors the tag ranges to at `pos`: every one within rho^m, or the 4
+/// nearest of them under the scenario's `nearest` selection.
+fn heard_anchors(truth: &[TrueAnchor], pos: Vec2, s: &Scenario) -> Vec<u16> {
+    let mut near: Vec<(f64, u16)> = truth
+        .iter()
+        .map(|a| ((pos - a.pos).norm(), a.id))
+        .filter(|(d, _)| *d <= s.range_max_m)
+        .collect();
+    if s.selection == Selection::Nearest {
+        near.sort_by(|a, b| a.0.total_cmp(&b.0));
+        near.truncate(4);
+    }
+    near.into_iter().map(|(_, id)| id).collect()
 }
 
 /// Fly the scenario.
@@ -232,11 +250,13 @@ pub fn simulate_with(
     let mut last_fix: Option<Vec2> = None;
     let mut reason = None;
     loop {
-        // The DWM1001: slant ranges to every true anchor within rho^m.
+        // The tag: slant ranges to every true anchor within rho^m (the paper's model), or to
+        // the 4 nearest of them (a DWM1001).
         ranges.clear();
-        for a in &truth {
+        let heard = heard_anchors(&truth, pos, s);
+        for a in truth.iter().filter(|a| heard.contains(&a.id)) {
             let h = (pos - a.pos).norm();
-            if h <= s.range_max_m {
+            {
                 let d = (h * h + (s.altitude_m - a.z).powi(2)).sqrt();
                 ranges.push(RangeSample {
                     id: a.id,
@@ -279,7 +299,7 @@ pub fn simulate_with(
             }
         }
         let true_pts: Vec<Vec2> = truth.iter().map(|a| a.pos).collect();
-        let p_true = best_pdop(&true_pts, pos, s.range_max_m);
+        let p_true = selected_pdop(&true_pts, pos, s.range_max_m, s.selection);
         let p_fix = mission.fix().map_or(f64::INFINITY, |f| f.pdop);
         trajectory.push([t, pos.x, pos.y]);
         pdop_rows.push([t, capped(p_true), capped(p_fix)]);
@@ -339,6 +359,7 @@ pub fn simulate_with(
         planner: opts.planner.name().into(),
         seed: opts.seed,
         pdop_max: s.pdop_max,
+        selection: s.selection,
         anchors,
         trajectory,
         pdop: pdop_rows,
@@ -368,9 +389,10 @@ pub fn simulate_with(
 pub fn summary(r: &SimReport) -> String {
     let m = &r.metrics;
     let mut s = format!(
-        "scenario {} planner {} seed {}: {}\n",
+        "scenario {} planner {} selection {} seed {}: {}\n",
         r.scenario,
         r.planner,
+        r.selection.name(),
         r.seed,
         r.completion()
     );

@@ -107,6 +107,15 @@ pub(super) fn report(o: &SitlOptions, w: &World, e: Ended) -> Result<SitlReport,
             _ => None,
         })
         .collect();
+    let planner = log
+        .iter()
+        .find_map(|r| match r {
+            Record::Start {
+                config: Some(c), ..
+            } => Some(crate::mission::setup::PlannerChoice::from(c.mission.planner).name()),
+            _ => None,
+        })
+        .unwrap_or("unknown");
     let fix_failures = log
         .iter()
         .filter(|r| matches!(r, Record::NoFix { .. }))
@@ -174,9 +183,12 @@ pub(super) fn report(o: &SitlOptions, w: &World, e: Ended) -> Result<SitlReport,
     )?;
     let sim = SimReport {
         scenario: s.name.clone(),
-        planner: "ganp".into(),
+        planner: planner.into(),
         seed: o.seed,
         pdop_max: s.pdop_max,
+        // metrics.max_pdop is judged on the best 4; daemon.max_pdop_nearest4 on the 4 the
+        // simulated firmware ranges to.
+        selection: crate::math::pdop::Selection::Best,
         anchors,
         trajectory: rows.trajectory,
         pdop: rows.pdop_rows,

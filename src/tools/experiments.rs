@@ -2,7 +2,7 @@
 //! Taguchi L9 tuning of Table DoE / Table FactorComb, and the PDoP maps of Figs. HeatmapGANP,
 //! HeatmapTrivial and PDoPComparison.
 
-use crate::math::pdop::best_pdop;
+use crate::math::pdop::{Selection, selected_pdop};
 use crate::mission::scenario::Scenario;
 use crate::mission::setup::PlannerChoice;
 use crate::sim::{AnchorReport, Metrics, SimOptions, SimReport, simulate};
@@ -15,6 +15,8 @@ use std::fmt::Write as _;
 pub struct CompareRow {
     pub scenario: String,
     pub planner: String,
+    /// The selection planned with and judged on (`best` or `nearest`).
+    pub selection: Selection,
     pub metrics: Metrics,
     /// "completed" or "not completed: <reason>".
     pub completion: String,
@@ -25,6 +27,7 @@ impl CompareRow {
         Self {
             scenario: r.scenario.clone(),
             planner: r.planner.clone(),
+            selection: r.selection,
             metrics: r.metrics.clone(),
             completion: r.completion(),
         }
@@ -41,7 +44,12 @@ pub fn compare(
 ) -> Vec<CompareRow> {
     let mut rows = Vec::new();
     for s in scenarios {
-        for p in planners {
+        // The offline cover assumes an added anchor never raises PDoP, true of the best 4
+        // only: under the nearest 4 it is no yardstick (README "Planners").
+        let fits = |p: &&PlannerChoice| {
+            !(**p == PlannerChoice::Offline && s.selection == Selection::Nearest)
+        };
+        for p in planners.iter().filter(fits) {
             let r = simulate(
                 s,
                 &SimOptions {
@@ -57,8 +65,56 @@ pub fn compare(
     rows
 }
 
-/// The comparison as a Markdown table.
+/// The comparison as Markdown: one table per selection, each followed by the anchors each
+/// planner placed summed over the scenarios, and their ratio to greedy's.
 pub fn render_compare(rows: &[CompareRow]) -> String {
+    let mut out = String::new();
+    for sel in [Selection::Best, Selection::Nearest] {
+        let part: Vec<&CompareRow> = rows.iter().filter(|r| r.selection == sel).collect();
+        if part.is_empty() {
+            continue;
+        }
+        if !out.is_empty() {
+            out.push('\n');
+        }
+        let _ = writeln!(out, "selection {}:\n", sel.name());
+        out += &render_table(&part);
+        out += &render_sums(&part);
+    }
+    out
+}
+
+/// Anchors summed per planner over the scenarios, and each sum over greedy's.
+fn render_sums(rows: &[&CompareRow]) -> String {
+    let mut planners: Vec<&str> = Vec::new();
+    for r in rows {
+        if !planners.contains(&r.planner.as_str()) {
+            planners.push(&r.planner);
+        }
+    }
+    let sum = |p: &str| -> (usize, usize, usize) {
+        let mine: Vec<&&CompareRow> = rows.iter().filter(|r| r.planner == p).collect();
+        (
+            mine.iter().map(|r| r.metrics.anchors_deployed).sum(),
+            mine.iter().filter(|r| r.metrics.completed).count(),
+            mine.len(),
+        )
+    };
+    let greedy = planners.contains(&"greedy").then(|| sum("greedy").0);
+    let mut s =
+        String::from("\n| planner | anchors summed | completed | / greedy |\n|---|---|---|---|\n");
+    for p in planners {
+        let (n, done, of) = sum(p);
+        let ratio = match greedy {
+            Some(g) if g > 0 => format!("{:.3}", n as f64 / g as f64),
+            _ => "-".into(),
+        };
+        let _ = writeln!(s, "| {p} | {n} | {done} of {of} | {ratio} |");
+    }
+    s
+}
+
+fn render_table(rows: &[&CompareRow]) -> String {
     let mut s = String::from(
         "| scenario | planner | anchors | distance [m] | max PDoP | rows > p^m | planning total [ms] | worst call [ms] | completed |\n|---|---|---|---|---|---|---|---|---|\n",
     );
@@ -392,7 +448,7 @@ pub fn map_figure_with(s: &Scenario, r: &MapFlight, width: f64, extra: &MapExtra
                 x0 + (i as f64 + 0.5) * cell,
                 y0 + (j as f64 + 0.5) * cell,
             );
-            grid[j * nx + i] = best_pdop(&anchors, p, s.range_max_m);
+            grid[j * nx + i] = selected_pdop(&anchors, p, s.range_max_m, s.selection);
         }
     }
     for j in 0..ny {

@@ -230,10 +230,7 @@ pub fn detail(r: &Replayed) -> String {
             }
         }
     }
-    let r_points = match &req.planner {
-        PlannerKind::Ganp(g) => g.horizon_points,
-        _ => 30,
-    };
+    let r_points = req.planner.horizon_points();
     let end = (req.index + r_points).min(req.path.len() - 1);
     let mut after = req.anchors.clone();
     after.extend(sites(&r.outcome));
