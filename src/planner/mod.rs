@@ -85,6 +85,15 @@ impl Limits {
     /// The PDoP the planner judges at `q` with `anchors`: the tag's selection of those within
     /// the planning range.
     pub fn pdop(&self, anchors: &[Vec2], q: Vec2) -> f64 {
+        if self.selection == crate::math::pdop::Selection::Best || self.tie_margin_m <= 0.0 {
+            // The same value, with the thread's reusable scratch.
+            return crate::math::pdop::selected_pdop(
+                anchors,
+                q,
+                self.planning_range_m(),
+                self.selection,
+            );
+        }
         crate::math::pdop::planning_pdop(
             &mut crate::math::pdop::PdopScratch::default(),
             anchors,
