@@ -177,7 +177,7 @@ enum Command {
         #[arg(long = "range-margin")]
         range_margin: Option<f64>,
     },
-    /// The onboard service: DWM1001 serial in, MAVLink to the autopilot, GANP in between.
+    /// The onboard service: DWM1001 serial in, MAVLink to the autopilot, the planner in between.
     Run {
         /// Configuration file (default /etc/ganpd/ganpd.toml when present).
         #[arg(long)]

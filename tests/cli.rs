@@ -300,12 +300,62 @@ fn compare_prints_the_table_for_given_scenarios() {
         scenario("corridor-60m.toml").as_ref(),
     ]);
     for p in [
+        "selection best:",
+        "selection nearest:",
+        "| corridor-60m | lookahead |",
+        "| corridor-60m | greedy |",
         "| corridor-60m | ganp |",
         "| corridor-60m | trivial |",
         "| corridor-60m | offline |",
+        "| planner | anchors summed | completed | / greedy |",
+        "| greedy | ",
     ] {
         assert!(stdout.contains(p), "{stdout}");
     }
+    // The offline cover is listed under the best 4 only.
+    let nearest = stdout.split("selection nearest:").nth(1).unwrap();
+    assert!(!nearest.contains("| offline |"), "{nearest}");
+    // One selection when asked, and the JSON rows say which.
+    let json = tmp("compare.json");
+    let one = ok(&[
+        os("compare"),
+        os("--selection"),
+        os("nearest"),
+        os("--scenario"),
+        scenario("corridor-60m.toml").as_ref(),
+        os("--json"),
+        json.as_ref(),
+    ]);
+    assert!(!one.contains("selection best:"), "{one}");
+    let rows = read_json(&json);
+    let rows = rows.as_array().unwrap();
+    assert_eq!(rows.len(), 4, "lookahead, greedy, ganp, trivial");
+    assert!(rows.iter().all(|r| r["selection"] == "nearest"));
+    let anchors = |p: &str| {
+        rows.iter().find(|r| r["planner"] == p).unwrap()["metrics"]["anchors_deployed"]
+            .as_u64()
+            .unwrap()
+    };
+    assert!(anchors("lookahead") <= anchors("greedy"));
+}
+
+#[test]
+fn simulate_takes_the_selection_and_a_bad_one_is_named() {
+    let stdout = ok(&[
+        os("simulate"),
+        os("--planner"),
+        os("greedy"),
+        os("--selection"),
+        os("nearest"),
+        os("--scenario"),
+        scenario("corridor-60m.toml").as_ref(),
+    ]);
+    assert!(
+        stdout.contains("planner greedy selection nearest seed 1: completed"),
+        "{stdout}"
+    );
+    let err = fails(&[os("simulate"), os("--selection"), os("closest")]);
+    assert!(err.contains("closest") && err.contains("nearest"), "{err}");
 }
 
 #[test]

@@ -648,6 +648,30 @@ waypoints = [[2.5, 2.5], [62.5, 2.5]]
         );
         assert!(err(&format!("{GOOD}\n[ganp]\nsub_areas = 9\n")).contains("ganp.sub_areas"));
         assert!(err(&format!("{GOOD}\n[ganp]\nmargin = 0.5\n")).contains("ganp.margin"));
+        assert!(err(&format!("{GOOD}\n[lookahead]\nbeam = 0\n")).contains("lookahead.beam"));
+        assert!(err(&format!("{GOOD}\n[greedy]\nreach_m = -1.0\n")).contains("greedy.reach_m"));
+        assert!(
+            err(&GOOD.replace("spare_anchors = 3", "spare_anchors = 3\ntie_margin_m = 5.0"))
+                .contains("key `tie_margin_m`")
+        );
+        assert!(
+            err(&GOOD.replace(
+                "spare_anchors = 3",
+                "spare_anchors = 3\nselection = \"closest\""
+            ))
+            .contains("selection")
+        );
+        let near = Scenario::parse(
+            "s.toml",
+            &GOOD.replace(
+                "spare_anchors = 3",
+                "spare_anchors = 3\nselection = \"nearest\"",
+            ),
+        )
+        .unwrap();
+        assert_eq!(near.selection, Selection::Nearest);
+        // Written back and read again, equal (the new keys included).
+        assert_eq!(Scenario::parse("back.toml", &near.to_toml()).unwrap(), near);
         assert!(
             err(&GOOD.replace(
                 "spare_anchors = 3",
