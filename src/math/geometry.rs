@@ -49,6 +49,11 @@ pub fn left_normal(d: Vec2) -> Option<Vec2> {
     }
 }
 
+/// Length of the polyline through `points` (0 for fewer than two), metres.
+pub fn arc_length(points: &[Vec2]) -> f64 {
+    points.windows(2).map(|w| (w[1] - w[0]).norm()).sum()
+}
+
 /// An open polyline in the map frame: consecutive vertices joined by straight segments.
 ///
 /// Invariant: at least one vertex, every coordinate finite.
@@ -101,7 +106,7 @@ impl Polyline {
 
     /// Total length, metres.
     pub fn length(&self) -> f64 {
-        self.points.windows(2).map(|w| (w[1] - w[0]).norm()).sum()
+        arc_length(&self.points)
     }
 
     /// Cumulative arc length at each vertex (first is 0), metres.

@@ -23,7 +23,7 @@ pub mod scenario;
 pub mod setup;
 
 use crate::addr::ShortAddr;
-use crate::math::geometry::{Polyline, Vec2};
+use crate::math::geometry::{Polyline, Vec2, arc_length};
 use crate::math::ranging::project_slant_range;
 use crate::nav::anchors::{AnchorMap, OffsetSettings, OffsetUpdate};
 use crate::nav::fusion::{FusedFix, FusionError, FusionSettings, RangeSample, fuse};
@@ -329,15 +329,13 @@ pub struct Mission {
 /// anchors per metre of verified path, carried over the rest. `None` before any path is
 /// verified.
 pub fn predicted_need(path: &[Vec2], horizon_end: usize, used: usize) -> Option<usize> {
-    let arc =
-        |a: usize, b: usize| -> f64 { path[a..=b].windows(2).map(|w| (w[1] - w[0]).norm()).sum() };
     let last = path.len().checked_sub(1)?;
     let end = horizon_end.min(last);
-    let covered = arc(0, end);
+    let covered = arc_length(&path[..=end]);
     if covered <= 0.0 {
         return None;
     }
-    let rest = arc(end, last);
+    let rest = arc_length(&path[end..]);
     Some(used + (used as f64 * rest / covered).ceil() as usize)
 }
 

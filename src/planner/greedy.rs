@@ -13,7 +13,8 @@
 //! shared [`Timeline`], OEPP) is the plan. When no single site passes q_b, the site that
 //! lowers PDoP at q_b the most is a step towards it (nearest-4 coverage is not submodular:
 //! two drops can clear what one cannot); when none helps, the margin is relaxed to p^m once
-//! (as GANP does), then the request is infeasible.
+//! (as GANP does), then two sites at once are tried ([`pair_plan`]), then the request is
+//! infeasible.
 //!
 //! PDoP is judged by [`crate::math::pdop::planning_pdop`] under the request's tie margin:
 //! a plan must not rest on one anchor being a few centimetres nearer than another, nor on
@@ -22,7 +23,7 @@
 //! [`rank`] exposes the ranked feasible candidates, which [`super::lookahead`] searches over.
 //! Deterministic: no random draw; the candidate order is fixed by the lattice.
 
-use super::manoeuvre::{Leg, Manoeuvre, ManoeuvreKind, Timeline, choose, junction_for};
+use super::manoeuvre::{Manoeuvre, Timeline, choose, junction_for};
 use super::{Limits, Plan, PlanOutcome, PlanRequest, PlanStats};
 use crate::math::geometry::{Vec2, distance_to_segment, v2};
 use crate::math::pdop::{PdopScratch, Selection, planning_pdop};
@@ -138,13 +139,15 @@ pub fn blocking_point(req: &PlanRequest, limits: &Limits, r: usize) -> Option<us
         .find(|&k| limits.pdop(&req.anchors, req.path[k]) > path_limit(req, limits, k))
 }
 
+/// The corners (lowest x and y, highest x and y) of the box around `pts` (not empty).
+fn bounds(pts: &[Vec2]) -> (Vec2, Vec2) {
+    pts.iter()
+        .fold((pts[0], pts[0]), |(lo, hi), p| (lo.inf(p), hi.sup(p)))
+}
+
 /// Lattice points within `reach` of the polyline `pts`.
 fn lattice_near(pts: &[Vec2], reach: f64, grid: f64) -> Vec<Vec2> {
-    let (mut lo, mut hi) = (pts[0], pts[0]);
-    for p in pts {
-        lo = lo.inf(p);
-        hi = hi.sup(p);
-    }
+    let (lo, hi) = bounds(pts);
     let (x0, x1) = (
         ((lo.x - reach) / grid).floor() as i64,
         ((hi.x + reach) / grid).ceil() as i64,
@@ -181,11 +184,7 @@ fn anchors_near(
     reach: f64,
     range: f64,
 ) -> Vec<Vec2> {
-    let (mut lo, mut hi) = (path[from], path[from]);
-    for p in &path[from..=to] {
-        lo = lo.inf(p);
-        hi = hi.sup(p);
-    }
+    let (lo, hi) = bounds(&path[from..=to]);
     let pad = reach + range + 1.0;
     anchors
         .iter()
@@ -269,44 +268,29 @@ fn extent_of(
     cap: usize,
     evals: &mut u64,
 ) -> (usize, f64) {
-    let mut k = junction + 1;
-    while k <= cap {
+    extent_from(req, limits, junction + 1, cap, |k| {
         *evals += 1;
-        let p = near.pdop_with(scratch, &req.path, k, site, limits);
+        near.pdop_with(scratch, &req.path, k, site, limits)
+    })
+}
+
+/// Walk path points `from..=cap` while `pdop_at` keeps each within its limit: the last
+/// index within (`from - 1` when the first is not) and the PDoP at the point that stops the
+/// walk (+inf when it reaches `cap`).
+fn extent_from(
+    req: &PlanRequest,
+    limits: &Limits,
+    from: usize,
+    cap: usize,
+    mut pdop_at: impl FnMut(usize) -> f64,
+) -> (usize, f64) {
+    for k in from..=cap {
+        let p = pdop_at(k);
         if p > path_limit(req, limits, k) {
             return (k - 1, p);
         }
-        k += 1;
     }
     (cap, f64::INFINITY)
-}
-
-/// Whether the back-and-forth detour from `junction` to `site` stays within p*.
-fn detour_ok(
-    tl: &mut Timeline,
-    req: &PlanRequest,
-    limits: &Limits,
-    anchors: &[Vec2],
-    site: Vec2,
-    junction: usize,
-    spacing: f64,
-) -> bool {
-    let m = single(site, junction);
-    tl.check(
-        anchors, &req.path, junction, junction, &m, limits, spacing, None,
-    )
-    .violation
-        == 0.0
-}
-
-fn single(site: Vec2, junction: usize) -> Manoeuvre {
-    Manoeuvre {
-        kind: ManoeuvreKind::BackAndForth,
-        legs: vec![Leg {
-            junction,
-            sites: vec![site],
-        }],
-    }
 }
 
 fn order(a: &Ranked, b: &Ranked) -> std::cmp::Ordering {
@@ -421,25 +405,29 @@ impl Scene<'_> {
         let (extent, blocking_pdop) = extent_of(
             self.near, scratch, req, limits, site, junction, self.cap, evals,
         );
-        (extent >= at_least.max(self.b)).then(|| Ranked {
+        (extent >= at_least.max(self.b)).then(|| self.ranked(site, junction, extent, blocking_pdop))
+    }
+
+    fn detour_ok(&self, tl: &mut Timeline, r: &Ranked, spacing: f64) -> bool {
+        tl.detour_ok(
+            self.anchors,
+            &self.req.path,
+            r.site,
+            r.junction,
+            self.limits,
+            spacing,
+        )
+    }
+
+    /// `site` dropped from `junction`, reaching `extent`, stopped by `blocking_pdop`.
+    fn ranked(&self, site: Vec2, junction: usize, extent: usize, blocking_pdop: f64) -> Ranked {
+        Ranked {
             site,
             junction,
             extent,
             blocking_pdop,
-            detour_m: 2.0 * (site - req.path[junction]).norm(),
-        })
-    }
-
-    fn detour_ok(&self, tl: &mut Timeline, r: &Ranked, spacing: f64) -> bool {
-        detour_ok(
-            tl,
-            self.req,
-            self.limits,
-            self.anchors,
-            r.site,
-            r.junction,
-            spacing,
-        )
+            detour_m: 2.0 * (site - self.req.path[junction]).norm(),
+        }
     }
 
     /// The best feasible candidate. Candidates are scored in parallel against the best extent
@@ -521,13 +509,7 @@ impl Scene<'_> {
                     b - 1,
                     &mut n,
                 );
-                let r = (extent + 1 >= b).then(|| Ranked {
-                    site,
-                    junction,
-                    extent: b - 1,
-                    blocking_pdop: at_b,
-                    detour_m: 2.0 * (site - req.path[junction]).norm(),
-                });
+                let r = (extent + 1 >= b).then(|| self.ranked(site, junction, b - 1, at_b));
                 (r, n)
             })
             .collect();
@@ -613,7 +595,7 @@ pub(super) fn plan_of(
     spacing: f64,
     stats: PlanStats,
 ) -> Plan {
-    let manoeuvre = single(r.site, r.junction);
+    let manoeuvre = Manoeuvre::single(r.site, r.junction);
     let check = Timeline::for_limits(limits).check(
         &req.anchors,
         &req.path,
@@ -784,13 +766,9 @@ pub fn pair_plan(req: &PlanRequest, limits: &Limits, s: &GreedySettings) -> (Opt
                 }
                 // How far past q_b both reach.
                 tl.load(&anchors, &[picked[a], picked[c]]);
-                let mut k = b;
-                while k < cap
-                    && tl.pdop_loaded(req.path[k + 1], limits.planning_range_m())
-                        <= path_limit(req, limits, k + 1)
-                {
-                    k += 1;
-                }
+                let (k, _) = extent_from(req, limits, b + 1, cap, |k| {
+                    tl.pdop_loaded(req.path[k], limits.planning_range_m())
+                });
                 Some((k, chk.max_pdop, m))
             },
         )

@@ -5,15 +5,16 @@
 //! that is short-sighted: the last drops dominate the selection, so a site that reaches far
 //! but sits where the next anchor cannot complement it (same side, same bearing) costs an
 //! extra anchor later. Here the `beam` best feasible sites of [`greedy::rank`] (at least
-//! `separation_m` apart) are each followed by `depth - 1` further greedy drops, as the mission
-//! would make them: the next request is at the point where the horizon would next be violated
-//! (never before the junction), with the site in the map and the path to its extent
-//! verified. A first site is scored by the extent the whole chain reaches, then by the first
-//! drop's own extent; only the first drop is planned (receding horizon), so every later
+//! `separation_m` apart) start a beam search `depth` drops deep: each level expands every
+//! node with its `beam` best next sites (its single best at the last level), placed as the
+//! mission would place them (the next request is at the point where the horizon would next be
+//! violated, never before the junction, with the site in the map and the path to its extent
+//! verified), and keeps the `beam` best nodes by extent, then by the PDoP that stops them.
+//! The first drop of the best final node is planned (receding horizon), so every later
 //! choice is made again with the anchor's real, estimated position.
 //!
-//! Never worse than greedy at a step: greedy's choice is the first of the beam, and a chain
-//! that finds nothing still scores its first drop's extent. The margin is relaxed to p^m as
+//! Greedy's choice is the first of the beam, and a chain that finds nothing still scores its
+//! last drop's extent; ties keep the first site's rank order. The margin is relaxed to p^m as
 //! in greedy before the request is infeasible.
 
 use super::greedy::{self, GreedySettings, Ranked, limit_steps, plan_of};
@@ -123,24 +124,19 @@ fn search(
         let grown: Vec<(Vec<Node>, u64)> = nodes
             .par_iter()
             .map(|n| {
-                if n.done || n.req.budget == 0 || n.last.extent + 1 >= req.path.len() {
-                    return (
-                        vec![Node {
-                            done: true,
-                            ..n.clone()
-                        }],
-                        0,
-                    );
-                }
-                let r = greedy::rank(&n.req, limits, &s.greedy, keep, s.separation_m);
+                let end = n.done || n.req.budget == 0 || n.last.extent + 1 >= req.path.len();
+                let r = if end {
+                    greedy::Ranking::default()
+                } else {
+                    greedy::rank(&n.req, limits, &s.greedy, keep, s.separation_m)
+                };
                 if r.ranked.is_empty() {
-                    return (
-                        vec![Node {
-                            done: true,
-                            ..n.clone()
-                        }],
-                        r.evaluations,
-                    );
+                    // A chain that can go no further keeps its extent.
+                    let done = Node {
+                        done: true,
+                        ..n.clone()
+                    };
+                    return (vec![done], r.evaluations);
                 }
                 let children = r
                     .ranked

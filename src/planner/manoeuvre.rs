@@ -47,6 +47,17 @@ pub struct Manoeuvre {
 }
 
 impl Manoeuvre {
+    /// One back-and-forth detour from path point `junction` to `site`.
+    pub fn single(site: Vec2, junction: usize) -> Self {
+        Manoeuvre {
+            kind: ManoeuvreKind::BackAndForth,
+            legs: vec![Leg {
+                junction,
+                sites: vec![site],
+            }],
+        }
+    }
+
     /// Every drop site in drop order.
     pub fn sites(&self) -> impl Iterator<Item = Vec2> + '_ {
         self.legs.iter().flat_map(|l| l.sites.iter().copied())
@@ -302,6 +313,23 @@ impl Timeline {
             self.sample(*q, path_limit(k), limits.planning_range_m(), &mut acc);
         }
         acc
+    }
+
+    /// Whether the back-and-forth detour from path point `junction` to `site`, with `anchors`
+    /// present, stays within p* (only the detour: checked from the junction to itself).
+    pub fn detour_ok(
+        &mut self,
+        anchors: &[Vec2],
+        path: &[Vec2],
+        site: Vec2,
+        junction: usize,
+        limits: &Limits,
+        spacing: f64,
+    ) -> bool {
+        let m = Manoeuvre::single(site, junction);
+        self.check(anchors, path, junction, junction, &m, limits, spacing, None)
+            .violation
+            == 0.0
     }
 
     /// PDoP of the base anchors plus `extra` at point `s` (a helper for fitness sums).

@@ -83,17 +83,7 @@ fn detour_ok(
             .filter(|(k, _)| *k < junction)
             .map(|(_, s)| *s),
     );
-    let m = Manoeuvre {
-        kind: ManoeuvreKind::BackAndForth,
-        legs: vec![Leg {
-            junction,
-            sites: vec![site],
-        }],
-    };
-    // Only the detour: check from the junction to itself.
-    tl.check(&before, path, junction, junction, &m, limits, 0.5, None)
-        .violation
-        == 0.0
+    tl.detour_ok(&before, path, site, junction, limits, 0.5)
 }
 
 fn uncovered(

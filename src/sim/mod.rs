@@ -241,9 +241,7 @@ pub fn simulate_with(
     };
     let mut track = TruthTrack::new(s.pdop_max);
     let (mut pos_err, mut fix_failures) = (Rms::default(), 0usize);
-    let path_len = crate::math::geometry::Polyline::new(mission.path().to_vec())
-        .expect("path")
-        .length();
+    let path_len = crate::math::geometry::arc_length(mission.path());
     // Generous: the path twice over at cruise speed, plus detours and planning holds.
     let t_max = 60.0 + 6.0 * path_len / s.speed_m_s;
     let mut ranges = Vec::with_capacity(16);
@@ -256,13 +254,11 @@ pub fn simulate_with(
         let heard = heard_anchors(&truth, pos, s);
         for a in truth.iter().filter(|a| heard.contains(&a.id)) {
             let h = (pos - a.pos).norm();
-            {
-                let d = (h * h + (s.altitude_m - a.z).powi(2)).sqrt();
-                ranges.push(RangeSample {
-                    id: a.id,
-                    range_m: s.ranging.sample(d, &mut rng),
-                });
-            }
+            let d = (h * h + (s.altitude_m - a.z).powi(2)).sqrt();
+            ranges.push(RangeSample {
+                id: a.id,
+                range_m: s.ranging.sample(d, &mut rng),
+            });
         }
         if mission.handle_ranges(t, &ranges, s.altitude_m).is_err() {
             fix_failures += 1;
