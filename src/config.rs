@@ -272,6 +272,8 @@ pub struct DaemonConfig {
     pub mavlink: MavlinkSection,
     pub frame: FrameSection,
     pub drop: DropSettings,
+    /// How a dropped anchor's short address is settled (listed or learned).
+    pub anchors: crate::nav::binding::BindingSettings,
     pub failsafe: FailsafeSection,
     pub state: StateSection,
     pub log: LogSection,
@@ -333,6 +335,7 @@ impl DaemonConfig {
         m.limits.range_margin_m = self.mission.range_margin_m;
         m.limits.tie_margin_m = self.mission.tie_margin_m;
         m.offset.enabled = self.ranging.offset_correction;
+        m.binding = Some(self.anchors);
         m.fusion = FusionSettings {
             calibration: self.ranging.calibration,
             height_tolerance_m: self.ranging.height_tolerance_m,
@@ -466,6 +469,20 @@ pub fn validate(c: &DaemonConfig) -> Result<(), ConfigError> {
     }
     range("mission.climb_rate_m_s", c.mission.climb_rate_m_s, 0.1, 5.0)?;
     range("failsafe.pdop_hold_s", c.failsafe.pdop_hold_s, 0.0, 30.0)?;
+    range("anchors.window_s", c.anchors.window_s, 1.0, 600.0)?;
+    range(
+        "anchors.confirm_s",
+        c.anchors.confirm_s,
+        0.0,
+        c.anchors.window_s,
+    )?;
+    range(
+        "anchors.min_consistent",
+        f64::from(c.anchors.min_consistent),
+        1.0,
+        1000.0,
+    )?;
+    range("anchors.gate_m", c.anchors.gate_m, 0.05, 20.0)?;
     range(
         "mavlink.offboard_lead_s",
         c.mavlink.offboard_lead_s,

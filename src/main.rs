@@ -117,6 +117,9 @@ enum Command {
         /// Seed of the simulated ranging noise.
         #[arg(long, default_value_t = 1)]
         seed: u64,
+        /// Seconds from a release until the tag can range to the new module.
+        #[arg(long, default_value_t = 2.0)]
+        join_delay: f64,
         /// Write the report (the `simulate` contract plus `daemon`) as JSON.
         #[arg(long)]
         json: Option<PathBuf>,
@@ -142,6 +145,9 @@ enum Command {
         /// Seed of the simulated ranging noise.
         #[arg(long, default_value_t = 1)]
         seed: u64,
+        /// Seconds from a release until the tag can range to the new module.
+        #[arg(long, default_value_t = 2.0)]
+        join_delay: f64,
         /// Write the report as JSON at the end.
         #[arg(long)]
         json: Option<PathBuf>,
@@ -404,6 +410,7 @@ fn dispatch(cli: Cli) -> Result<()> {
             faults,
             log_dir,
             seed,
+            join_delay,
             json,
         } => run_sitl(SitlArgs {
             external_port: None,
@@ -417,6 +424,7 @@ fn dispatch(cli: Cli) -> Result<()> {
             faults,
             log_dir,
             seed,
+            join_delay,
             json,
         }),
         Command::SimVehicle {
@@ -426,6 +434,7 @@ fn dispatch(cli: Cli) -> Result<()> {
             faults,
             log_dir,
             seed,
+            join_delay,
             json,
         } => run_sitl(SitlArgs {
             external_port: Some(port),
@@ -436,6 +445,7 @@ fn dispatch(cli: Cli) -> Result<()> {
             faults,
             log_dir,
             seed,
+            join_delay,
             json,
         }),
     }
@@ -532,6 +542,7 @@ struct SitlArgs {
     faults: Option<PathBuf>,
     log_dir: PathBuf,
     seed: u64,
+    join_delay: f64,
     json: Option<PathBuf>,
 }
 
@@ -545,8 +556,12 @@ fn run_sitl(a: SitlArgs) -> Result<()> {
         faults,
         log_dir,
         seed,
+        join_delay,
         json,
     } = a;
+    if !(join_delay.is_finite() && (0.0..=60.0).contains(&join_delay)) {
+        anyhow::bail!("--join-delay {join_delay}: must be within 0..=60 seconds");
+    }
     if !(speedup.is_finite() && (0.1..=100.0).contains(&speedup)) {
         anyhow::bail!("--speedup {speedup}: must be within 0.1..=100");
     }
@@ -571,6 +586,7 @@ fn run_sitl(a: SitlArgs) -> Result<()> {
         status_line: true,
         interface,
         external_port,
+        join_delay_s: join_delay,
     };
     let report = ganpd::sitl::run::run_sitl(&opts).map_err(anyhow::Error::msg)?;
     print!("{}", ganpd::sitl::run::summary(&report));

@@ -113,6 +113,18 @@ fn judge_report(r: &SitlReport, tag: &str) {
         r.daemon.no_anchor_forgotten,
         "{tag}: a released anchor is missing from the state"
     );
+    // The addresses: every anchor of the daemon's map carries the address of the module
+    // released there (learned when the scenario lists no spare_ids, as the shipped ones).
+    assert!(
+        r.daemon.wrong_bindings.is_empty(),
+        "{tag}: wrong bindings {:?}",
+        r.daemon.wrong_bindings
+    );
+    assert_eq!(
+        r.daemon.bound_right + r.daemon.ambiguous_ids.len(),
+        m.anchors_deployed,
+        "{tag}: released modules not all in the map under their address"
+    );
     // No gap beyond PX4's 1 s offboard-loss timeout (COM_OF_LOSS_T). The shared SITL clock
     // does not count pauses of the whole machine (src/clock.rs): this machine freezes for
     // 100-220 ms every few seconds, which at 10x would otherwise read as 1-2 s gaps.
@@ -152,6 +164,17 @@ fn every_shipped_scenario_flies_with_px4() {
         let tag = p.file_stem().unwrap().to_string_lossy().to_string();
         let r = fly(p, Autopilot::Px4, None, &tag);
         judge(&r, &tag);
+        // The shipped scenarios list no spare_ids: every address was learned in flight.
+        let learned = r
+            .daemon
+            .events
+            .iter()
+            .filter(|e| matches!(e, ganpd::mission::Event::AnchorBound { .. }))
+            .count();
+        assert_eq!(
+            learned, r.sim.metrics.anchors_deployed,
+            "{tag}: learned {learned}"
+        );
     }
 }
 
@@ -163,11 +186,32 @@ fn ardupilot_flies_the_corridor_and_the_l_corridor() {
         let r = fly(&p, Autopilot::Ardupilot, None, &tag);
         judge(&r, &tag);
     }
-    // The generic TLV interface (dwm_loc_get polling) instead of the shell's lec stream.
-    let p = root().join("sitl/scenarios/corridor-60m.toml");
-    let tag = "ardupilot-tlv-corridor-60m";
+    // The generic TLV interface (dwm_loc_get polling) instead of the shell's lec stream, with
+    // the spares' addresses listed (the modules carry them): taken as given, each confirmed
+    // when heard, none learned.
+    let text = std::fs::read_to_string(root().join("sitl/scenarios/corridor-60m.toml")).unwrap();
+    let ids: Vec<String> = (1..=20).map(|k| format!("\"A{k:03X}\"")).collect();
+    let listed = text.replace(
+        "spare_anchors = 20",
+        &format!("spare_anchors = 20\nspare_ids = [{}]", ids.join(", ")),
+    );
+    assert_ne!(
+        listed, text,
+        "corridor-60m.toml no longer carries 20 spares"
+    );
+    let p = std::env::temp_dir().join(format!("ganpd-listed-{}.toml", std::process::id()));
+    std::fs::write(&p, listed).unwrap();
+    let tag = "ardupilot-tlv-corridor-60m-listed";
     let r = fly_with(&p, Autopilot::Ardupilot, Interface::Tlv, None, tag);
     judge(&r, tag);
+    assert!(
+        r.daemon.events.iter().all(|e| !matches!(
+            e,
+            ganpd::mission::Event::AnchorBound { .. } | ganpd::mission::Event::AnchorRebound { .. }
+        )),
+        "{tag}: listed ids were learned"
+    );
+    let _ = std::fs::remove_file(&p);
 }
 
 #[test]
@@ -178,7 +222,7 @@ fn every_shipped_fault_file() {
         .filter(|p| p.extension().is_some_and(|x| x == "toml"))
         .collect();
     files.sort();
-    assert!(files.len() >= 9);
+    assert!(files.len() >= 10);
     let corridor = root().join("sitl/scenarios/corridor-60m.toml");
     for f in &files {
         let tag = f.file_stem().unwrap().to_string_lossy().to_string();
@@ -206,6 +250,24 @@ fn every_shipped_fault_file() {
                         .filter(|e| matches!(e, ganpd::mission::Event::DropLost { .. }))
                         .count();
                     assert_eq!(lost, 1, "{tag}: one anchor lost");
+                }
+                FaultKind::DoubleRelease { id, .. } => {
+                    // Two new ids in one window: neither bound, both named, kept for fusion.
+                    let mut amb = r.daemon.ambiguous_ids.clone();
+                    amb.sort();
+                    assert_eq!(amb.len(), 2, "{tag}: {amb:?}");
+                    assert!(amb.contains(&id), "{tag}: {amb:?}");
+                    assert!(
+                        r.daemon.statustext.iter().any(|t| t.contains("none bound")),
+                        "{tag}: the ambiguity was not said"
+                    );
+                    let amb_events = r
+                        .daemon
+                        .events
+                        .iter()
+                        .filter(|e| matches!(e, ganpd::mission::Event::BindingAmbiguous { .. }))
+                        .count();
+                    assert_eq!(amb_events, 1, "{tag}");
                 }
                 FaultKind::UwbDropout { .. } => {
                     assert!(

@@ -605,12 +605,60 @@ impl Core {
     fn on_mission_event(&mut self, now: f64, ev: mission::Event) {
         use mission::Event as E;
         let text = match &ev {
-            E::Dropped { id, estimate, .. } => Some((
+            E::Dropped {
+                id,
+                estimate,
+                provisional,
+                ..
+            } => Some((
                 MavSeverity::MAV_SEVERITY_INFO,
+                if *provisional {
+                    format!(
+                        "ganpd: dropped at {:.2},{:.2}; learning its id",
+                        estimate[0], estimate[1]
+                    )
+                } else {
+                    format!(
+                        "ganpd: anchor {id} dropped at {:.2},{:.2}",
+                        estimate[0], estimate[1]
+                    )
+                },
+            )),
+            E::AnchorBound {
+                drop, id, estimate, ..
+            } => Some((
+                MavSeverity::MAV_SEVERITY_NOTICE,
                 format!(
-                    "ganpd: anchor {id} dropped at {:.2},{:.2}",
+                    "ganpd: anchor {id} = drop {drop} at {:.2},{:.2}",
                     estimate[0], estimate[1]
                 ),
+            )),
+            E::AnchorRebound {
+                drop, listed, id, ..
+            } => Some((
+                MavSeverity::MAV_SEVERITY_WARNING,
+                format!("ganpd: drop {drop} is {id}, not listed {listed}"),
+            )),
+            E::BindingAmbiguous { drop, ids, .. } => Some((
+                MavSeverity::MAV_SEVERITY_WARNING,
+                format!(
+                    "ganpd: drop {drop}: {} new at once; none bound",
+                    ids.iter()
+                        .map(ToString::to_string)
+                        .collect::<Vec<_>>()
+                        .join(" ")
+                ),
+            )),
+            E::AnchorNotHeard { drop, listed, .. } => Some((
+                MavSeverity::MAV_SEVERITY_WARNING,
+                match listed {
+                    Some(id) => format!("ganpd: listed anchor {id} (drop {drop}) not heard"),
+                    None => format!("ganpd: drop {drop} not heard; not used"),
+                },
+            )),
+            E::UnknownAnchor { id, .. } => Some((
+                MavSeverity::MAV_SEVERITY_WARNING,
+                format!("ganpd: unknown anchor {id} ignored"),
             )),
             E::DropLost { id, .. } => Some((
                 MavSeverity::MAV_SEVERITY_WARNING,

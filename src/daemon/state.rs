@@ -34,6 +34,9 @@ pub struct DroppedRecord {
     pub z: f64,
     /// Offset estimation status.
     pub offset: OffsetStatus,
+    /// One of several new ids heard after one release: used by fusion, bound to no drop.
+    #[serde(default, skip_serializing_if = "std::ops::Not::not")]
+    pub ambiguous: bool,
 }
 
 /// An anchor added after landing (the drone's own DWM1001 switched to anchor mode).
@@ -91,6 +94,7 @@ impl Snapshot {
                     position: [a.position.x, a.position.y],
                     z: a.z,
                     offset: d.status.clone(),
+                    ambiguous: d.ambiguous,
                 });
             } else if added_ids.contains(&a.id) {
                 added.push(SurveyedRecord {
@@ -133,6 +137,9 @@ impl Snapshot {
                 r.offset.clone(),
             );
             map.restore_dropped(id, d, Vec2::new(r.position[0], r.position[1]), r.z);
+            if r.ambiguous {
+                map.set_ambiguous(id);
+            }
         }
         for r in &self.added {
             let id = crate::nav::anchors::parse_id(&r.id).ok_or_else(|| {
@@ -225,6 +232,14 @@ mod tests {
             state: State::Mission,
             continued: false,
             failure: None,
+            unsettled: vec![crate::nav::binding::PendingDrop::new(
+                2,
+                0xD002,
+                false,
+                40.0,
+                Vec2::new(3.0, 4.0),
+                nalgebra::Matrix2::identity() * 0.01,
+            )],
         }
     }
 

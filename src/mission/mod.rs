@@ -26,6 +26,7 @@ use crate::addr::ShortAddr;
 use crate::math::geometry::{Polyline, Vec2, arc_length};
 use crate::math::ranging::project_slant_range;
 use crate::nav::anchors::{AnchorMap, OffsetSettings, OffsetUpdate};
+use crate::nav::binding::{self, Binder, Binding, BindingSettings};
 use crate::nav::fusion::{FusedFix, FusionError, FusionSettings, RangeSample, fuse};
 use crate::planner::{self, Leg, Limits, PlanOutcome, PlanRequest, PlannerKind};
 use nalgebra::Matrix2;
@@ -56,8 +57,15 @@ pub struct MissionConfig {
     pub limits: Limits,
     /// Planner and its settings.
     pub planner: PlannerKind,
-    /// Short addresses of the anchors carried, in drop order.
+    /// Short addresses of the anchors carried, in drop order (provisional labels when
+    /// `learn_ids`).
     pub spare_ids: Vec<u16>,
+    /// The spares' addresses are not known: each is learned after its release.
+    pub learn_ids: bool,
+    /// Bind every release to the id the tag hears from it ([`crate::nav::binding`]), and hold
+    /// at the drop site until it is heard (or its window closes). `None`: the ids are taken
+    /// as given and never checked (the kinematic simulator: the paper's model).
+    pub binding: Option<BindingSettings>,
     /// A target counts as reached within this distance of the estimate, metres.
     pub acceptance_radius_m: f64,
     /// Offset estimation of dropped anchors.
@@ -168,10 +176,46 @@ pub enum Event {
         predicted_max_pdop: f64,
         horizon_end: usize,
     },
+    /// A release the autopilot confirmed. `provisional`: the spares' addresses are learned,
+    /// `id` is only the release's label until [`Event::AnchorBound`] names its address.
     Dropped {
         t: f64,
         id: ShortAddr,
         estimate: [f64; 2],
+        #[serde(default, skip_serializing_if = "std::ops::Not::not")]
+        provisional: bool,
+    },
+    /// Drop number `drop` (from 1) answers to `id`; it joins the map at `estimate`.
+    AnchorBound {
+        t: f64,
+        drop: usize,
+        id: ShortAddr,
+        estimate: [f64; 2],
+    },
+    /// Drop number `drop`, listed as `listed`, answers to `id` instead: renamed in the map.
+    AnchorRebound {
+        t: f64,
+        drop: usize,
+        listed: ShortAddr,
+        id: ShortAddr,
+    },
+    /// Several new ids agreed with drop number `drop`: none was bound.
+    BindingAmbiguous {
+        t: f64,
+        drop: usize,
+        ids: Vec<ShortAddr>,
+    },
+    /// No id was bound to drop number `drop` within the window (`listed`: its listed id
+    /// was never heard; the anchor stays in the map under it).
+    AnchorNotHeard {
+        t: f64,
+        drop: usize,
+        listed: Option<ShortAddr>,
+    },
+    /// A short address not in the map, heard outside any drop's window: ignored.
+    UnknownAnchor {
+        t: f64,
+        id: ShortAddr,
     },
     DropRetry {
         t: f64,
@@ -221,6 +265,11 @@ impl Event {
             | Event::PlanRequested { t, .. }
             | Event::PlanReady { t, .. }
             | Event::Dropped { t, .. }
+            | Event::AnchorBound { t, .. }
+            | Event::AnchorRebound { t, .. }
+            | Event::BindingAmbiguous { t, .. }
+            | Event::AnchorNotHeard { t, .. }
+            | Event::UnknownAnchor { t, .. }
             | Event::DropRetry { t, .. }
             | Event::DropLost { t, .. }
             | Event::OffsetCorrected { t, .. }
@@ -247,6 +296,9 @@ pub struct Progress {
     pub continued: bool,
     /// Why the mission failed, if it did.
     pub failure: Option<String>,
+    /// Released anchors whose address was not settled yet.
+    #[serde(default)]
+    pub unsettled: Vec<binding::PendingDrop>,
 }
 
 /// What the mission wants done.
@@ -322,6 +374,10 @@ pub struct Mission {
     failure: Option<String>,
     /// A budget shortfall was predicted (it is said once).
     shortfall_told: bool,
+    /// The address binder (`cfg.binding`).
+    binder: Option<Binder>,
+    /// The drop (its number) the vehicle holds at until its address is settled.
+    awaiting: Option<usize>,
 }
 
 /// The anchors a mission will need in all, predicted at a plan that verifies the path to
@@ -366,6 +422,8 @@ impl Mission {
             continued: false,
             failure: None,
             shortfall_told: false,
+            binder: cfg.binding.map(|b| Binder::new(b, Vec::new())),
+            awaiting: None,
             cfg,
         };
         let first = m.path[0];
@@ -483,6 +541,7 @@ impl Mission {
     ) -> Result<(), FusionError> {
         self.now = now;
         let prior = self.fix.as_ref().map(|f| f.fix.position);
+        self.observe_bindings(ranges, altitude_m, prior);
         let fused = fuse(&self.map, ranges, altitude_m, prior, None, &self.cfg.fusion)?;
         self.observe_offsets(ranges, altitude_m, fused.fix.position);
         self.fix = Some(fused);
@@ -498,6 +557,11 @@ impl Mission {
             state: self.state,
             continued: self.continued,
             failure: self.failure.clone(),
+            unsettled: self
+                .binder
+                .as_ref()
+                .map(|b| b.pending().to_vec())
+                .unwrap_or_default(),
         }
     }
 
@@ -518,6 +582,9 @@ impl Mission {
             _ => State::Mission,
         };
         m.failure = p.failure.clone();
+        if let Some(b) = m.cfg.binding {
+            m.binder = Some(Binder::new(b, p.unsettled.clone()));
+        }
         m.outputs.clear();
         m.target = None;
         let q = m.path[m.last_reached];
@@ -601,6 +668,14 @@ impl Mission {
                 }
             }
             State::Deployment => {
+                if let Some(n) = self.awaiting {
+                    if self.binder.as_ref().is_some_and(|b| b.is_pending(n)) {
+                        return;
+                    }
+                    self.awaiting = None;
+                    self.leave_site();
+                    return;
+                }
                 let Some(leg) = self.leg.as_ref() else { return };
                 let site = leg.sites[leg.k];
                 if self.drop.is_some() {
@@ -816,23 +891,31 @@ impl Mission {
         if ok {
             self.drop = None;
             self.spares.pop_front();
-            self.map.add_dropped(id, now, d.estimate, d.covariance, 0.0);
+            let number = self.cfg.spare_ids.len() - self.spares.len();
+            let learned = self.cfg.learn_ids && self.binder.is_some();
+            if !learned {
+                self.map.add_dropped(id, now, d.estimate, d.covariance, 0.0);
+            }
             self.event(Event::Dropped {
                 t: now,
                 id: ShortAddr(id),
                 estimate: [d.estimate.x, d.estimate.y],
+                provisional: learned,
             });
-            let leg = self.leg.as_mut().expect("deployment has a leg");
-            leg.k += 1;
-            if leg.k < leg.sites.len() {
-                let next = leg.sites[leg.k];
-                self.set_target(next);
-            } else {
-                let j = leg.junction;
-                self.set_state(State::Placed, "all anchors of the leg dropped");
-                let q = self.path[j];
-                self.set_target(q);
+            if let Some(b) = self.binder.as_mut() {
+                b.expect(binding::PendingDrop::new(
+                    number,
+                    id,
+                    !learned,
+                    now,
+                    d.estimate,
+                    d.covariance,
+                ));
+                // Hold at the site until the tag hears the new anchor.
+                self.awaiting = Some(number);
+                return;
             }
+            self.leave_site();
         } else if d.tries <= self.cfg.drop_retries {
             self.event(Event::DropRetry {
                 t: now,
@@ -863,6 +946,94 @@ impl Mission {
             );
             let q = self.path[j];
             self.set_target(q);
+        }
+    }
+
+    /// After a drop: on to the leg's next site, or back to its junction.
+    fn leave_site(&mut self) {
+        let Some(leg) = self.leg.as_mut() else { return };
+        leg.k += 1;
+        if leg.k < leg.sites.len() {
+            let next = leg.sites[leg.k];
+            self.set_target(next);
+        } else {
+            let j = leg.junction;
+            self.set_state(State::Placed, "all anchors of the leg dropped");
+            let q = self.path[j];
+            self.set_target(q);
+        }
+    }
+
+    /// Feed the address binder one epoch and apply what it decided.
+    fn observe_bindings(&mut self, ranges: &[RangeSample], altitude_m: f64, at: Option<Vec2>) {
+        let Some(b) = self.binder.as_mut() else {
+            return;
+        };
+        let cal = self.cfg.fusion.calibration;
+        let decided = b.observe(self.now, ranges, altitude_m, at, &self.map, &cal);
+        let t = self.now;
+        for d in decided {
+            match d {
+                Binding::Bound { pending, id } => {
+                    let e = pending.estimate();
+                    self.map
+                        .add_dropped(id, pending.t, e, pending.covariance(), 0.0);
+                    self.event(Event::AnchorBound {
+                        t,
+                        drop: pending.drop,
+                        id: ShortAddr(id),
+                        estimate: pending.estimate,
+                    });
+                }
+                Binding::Confirmed { .. } => {}
+                Binding::Rebound { drop, listed, id } => {
+                    self.map.rename(listed, id);
+                    self.event(Event::AnchorRebound {
+                        t,
+                        drop,
+                        listed: ShortAddr(listed),
+                        id: ShortAddr(id),
+                    });
+                }
+                Binding::Ambiguous { pending, ids } => {
+                    // Neither is drop N; both are near its estimate and take slots of the
+                    // tag's 4, so fusion gets them there with the gate in their covariance
+                    // (without them the tag is left 2 known anchors under the drone).
+                    let g = self.cfg.binding.map_or(1.0, |b| b.gate_m);
+                    let cov = pending.covariance() + Matrix2::identity() * g * g;
+                    if pending.listed {
+                        self.map.rename(pending.label, ids[0]);
+                    }
+                    for id in &ids {
+                        if self.map.index_of(*id).is_none() {
+                            self.map
+                                .add_dropped(*id, pending.t, pending.estimate(), cov, 0.0);
+                        }
+                        self.map.set_ambiguous(*id);
+                    }
+                    // The plan counted on one anchor there, not on a doubtful pair.
+                    self.verified_until = None;
+                    self.event(Event::BindingAmbiguous {
+                        t,
+                        drop: pending.drop,
+                        ids: ids.into_iter().map(ShortAddr).collect(),
+                    });
+                }
+                Binding::NotHeard { pending } => {
+                    if !pending.listed {
+                        self.verified_until = None;
+                    }
+                    self.event(Event::AnchorNotHeard {
+                        t,
+                        drop: pending.drop,
+                        listed: pending.listed.then_some(ShortAddr(pending.label)),
+                    });
+                }
+                Binding::Unknown { id } => self.event(Event::UnknownAnchor {
+                    t,
+                    id: ShortAddr(id),
+                }),
+            }
         }
     }
 

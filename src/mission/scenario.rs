@@ -40,8 +40,12 @@ pub struct Scenario {
     pub altitude_m: f64,
     /// Surveyed anchors A0 (at least 4).
     pub anchors: Vec<AnchorSpec>,
-    /// Short addresses of the anchors carried, in drop order.
+    /// Short addresses of the anchors carried, in drop order: the listed `spare_ids`, else
+    /// provisional labels D001... (skipping the surveyed ids) for addresses to be learned.
     pub spare_ids: Vec<ShortAddr>,
+    /// `spare_ids` was listed in the file. When not, the daemon learns each spare's address
+    /// after its release ([`crate::nav::binding`]).
+    pub spare_ids_listed: bool,
     /// The exploration path's vertices, map frame.
     pub waypoints: Vec<Vec2>,
     /// Spacing of the path points q_i, metres.
@@ -150,7 +154,8 @@ struct ScenarioToml {
     range_max_m: f64,
     altitude_m: f64,
     spare_anchors: usize,
-    spare_ids: Vec<ShortAddr>,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    spare_ids: Option<Vec<ShortAddr>>,
     path_spacing_m: f64,
     speed_m_s: f64,
     ganp: GanpSettings,
@@ -184,7 +189,7 @@ impl From<&Scenario> for ScenarioToml {
             range_max_m: s.range_max_m,
             altitude_m: s.altitude_m,
             spare_anchors: s.spare_ids.len(),
-            spare_ids: s.spare_ids.clone(),
+            spare_ids: s.spare_ids_listed.then(|| s.spare_ids.clone()),
             path_spacing_m: s.path_spacing_m,
             speed_m_s: s.speed_m_s,
             ganp: s.ganp,
@@ -439,6 +444,7 @@ impl Scenario {
         }
         let mut seen = HashSet::new();
         let anchors = surveyed_anchors(&raw.anchor, &mut seen, &bad)?;
+        let spare_ids_listed = raw.spare_ids.is_some();
         let spare_ids = spare_ids(raw.spare_ids, raw.spare_anchors, &mut seen, &bad)?;
         let waypoints = waypoints(raw.path, &bad)?;
         let g = raw.ganp;
@@ -477,6 +483,7 @@ impl Scenario {
             altitude_m: raw.altitude_m,
             anchors,
             spare_ids,
+            spare_ids_listed,
             waypoints,
             path_spacing_m,
             speed_m_s,
@@ -621,6 +628,18 @@ waypoints = [[2.5, 2.5], [62.5, 2.5]]
                 .collect::<Vec<_>>(),
             vec!["D001", "D002", "D003"]
         );
+        // Not listed: provisional labels, learned in flight; written back unlisted.
+        assert!(!s.spare_ids_listed);
+        let back = Scenario::parse("back.toml", &s.to_toml()).unwrap();
+        assert!(!back.spare_ids_listed);
+        let listed = GOOD.replace(
+            "spare_anchors = 3",
+            "spare_anchors = 3\nspare_ids = [\"5001\", \"5002\", \"5003\"]",
+        );
+        let l = Scenario::parse("l.toml", &listed).unwrap();
+        assert!(l.spare_ids_listed);
+        let back = Scenario::parse("back.toml", &l.to_toml()).unwrap();
+        assert!(back.spare_ids_listed && back.spare_ids == l.spare_ids);
         assert_eq!(s.path_points().len(), 61);
         assert_eq!(s.ganp, GanpSettings::default());
     }

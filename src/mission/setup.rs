@@ -87,6 +87,8 @@ pub fn mission_config(
         limits: limits(s),
         planner,
         spare_ids: s.spare_ids.iter().map(|i| i.0).collect(),
+        learn_ids: !s.spare_ids_listed,
+        binding: None,
         acceptance_radius_m: 0.3,
         offset: OffsetSettings::default(),
         fusion: FusionSettings {

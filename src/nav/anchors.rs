@@ -92,6 +92,10 @@ pub struct Dropped {
     pub covariance: Matrix2<f64>,
     /// Estimation state.
     pub status: OffsetStatus,
+    /// One of several new ids heard together after one release ([`super::binding`]): not
+    /// bound to the drop, kept at the drop estimate with the binding gate in its covariance
+    /// so that fusion can use its ranges (the tag spends one of its 4 on it regardless).
+    pub ambiguous: bool,
     attempts: u32,
     block_pos: Vec2,
     block_pos2: f64,
@@ -119,6 +123,7 @@ impl Dropped {
             estimate,
             covariance,
             status,
+            ambiguous: false,
             attempts: 0,
             block_pos: Vec2::zeros(),
             block_pos2: 0.0,
@@ -241,6 +246,33 @@ impl AnchorMap {
                 OffsetStatus::Collecting { observations: 0 },
             )),
         });
+    }
+
+    /// Mark dropped anchor `id` as one of an ambiguous release ([`Dropped::ambiguous`]).
+    pub fn set_ambiguous(&mut self, id: u16) {
+        if let Some(d) = self
+            .anchors
+            .iter_mut()
+            .find(|a| a.id == id)
+            .and_then(|a| a.dropped.as_mut())
+        {
+            d.ambiguous = true;
+        }
+    }
+
+    /// Give anchor `from` the short address `to` (a listed spare that answers to another
+    /// address). False when `from` is not in the map or `to` already is.
+    pub fn rename(&mut self, from: u16, to: u16) -> bool {
+        if self.index_of(to).is_some() {
+            return false;
+        }
+        match self.anchors.iter_mut().find(|a| a.id == from) {
+            Some(a) => {
+                a.id = to;
+                true
+            }
+            None => false,
+        }
     }
 
     /// Set the ranging calibration of anchor `index`.

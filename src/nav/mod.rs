@@ -2,7 +2,9 @@
 //!
 //! - [`anchors`]: the anchor map keyed by short address; dropped anchors and their offset
 //!   estimation.
+//! - [`binding`]: which short address a dropped anchor answers to (listed or learned).
 //! - [`fusion`]: DWM1001 ranges to a fix (projection, anchor selection, WLS, residual test).
 
 pub mod anchors;
+pub mod binding;
 pub mod fusion;

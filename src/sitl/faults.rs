@@ -11,6 +11,7 @@
 //! Kinds and their keys: `uwb_dropout` (duration_s), `nlos_burst` (anchor, duration_s),
 //! `serial_garbage` (bytes), `serial_vanish` (duration_s), `link_loss` (duration_s),
 //! `reject_mode` (the next OFFBOARD/GUIDED request is refused once), `release_fails` (times),
+//! `double_release` (id, offset_m: a second module falls with the next anchor),
 //! `wind` (east_m_s, north_m_s), `restart` (down_s: the daemon is killed and started again from
 //! its state file).
 
@@ -44,6 +45,9 @@ pub enum FaultKind {
     RejectMode,
     /// The next `times` releases fail.
     ReleaseFails { times: u32 },
+    /// The next release lets a second module fall too: `id` (not aboard the daemon's list),
+    /// landing `offset_m` east of the first. Both are heard in one window.
+    DoubleRelease { id: String, offset_m: f64 },
     /// Wind drift from now on.
     Wind { east_m_s: f64, north_m_s: f64 },
     /// The daemon is killed, and started again after `down_s`.

@@ -96,6 +96,7 @@ pub(super) fn report(o: &SitlOptions, w: &World, e: Ended) -> Result<SitlReport,
         .released()
         .iter()
         .all(|r| dropped.iter().any(|d| parse_id(&d.id) == Some(r.id)));
+    let (bound_right, wrong_bindings, ambiguous_ids) = bindings(&dropped, v.released());
     let log = crate::record::read_file(&flight_log).unwrap_or_else(|_| crate::record::Log {
         records: Vec::new(),
         unread: Vec::new(),
@@ -225,6 +226,9 @@ pub(super) fn report(o: &SitlOptions, w: &World, e: Ended) -> Result<SitlReport,
             starts,
             pilot_handbacks: handbacks,
             no_anchor_forgotten,
+            bound_right,
+            wrong_bindings,
+            ambiguous_ids,
             statustext: v.statustext.iter().map(|(_, t)| t.clone()).collect(),
             flight_log: flight_log.display().to_string(),
             wall_s,
@@ -232,6 +236,38 @@ pub(super) fn report(o: &SitlOptions, w: &World, e: Ended) -> Result<SitlReport,
             events,
         },
     })
+}
+
+/// The daemon's addresses against the modules': each dropped anchor of the map (ambiguous
+/// ones aside) must carry the address of the released module nearest to its drop estimate.
+fn bindings(
+    dropped: &[crate::daemon::state::DroppedRecord],
+    released: &[super::vehicle::Released],
+) -> (usize, Vec<String>, Vec<String>) {
+    let (mut right, mut wrong, mut ambiguous) = (0usize, Vec::new(), Vec::new());
+    for d in dropped {
+        if d.ambiguous {
+            ambiguous.push(d.id.clone());
+            continue;
+        }
+        let at = Vec2::new(d.estimate[0], d.estimate[1]);
+        let nearest = released
+            .iter()
+            .min_by(|a, b| (a.pos - at).norm().total_cmp(&(b.pos - at).norm()));
+        match nearest {
+            Some(r) if parse_id(&d.id) == Some(r.id) => right += 1,
+            Some(r) => wrong.push(format!(
+                "{} at {:.2},{:.2}: the module there is {} ({:.2} m away)",
+                d.id,
+                at.x,
+                at.y,
+                fmt_id(r.id),
+                (r.pos - at).norm()
+            )),
+            None => wrong.push(format!("{}: no module was released", d.id)),
+        }
+    }
+    (right, wrong, ambiguous)
 }
 
 /// The simulator's truth beside the flight record, for `ganpd review`: `flight-<unix>.truth.jsonl`

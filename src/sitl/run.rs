@@ -49,6 +49,9 @@ pub struct SitlOptions {
     /// running one in process: the vehicle listens on this UDP port of 127.0.0.1 and the
     /// DWM1001 is the master side of a pty whose slave path is printed.
     pub external_port: Option<u16>,
+    /// A released module joins the UWB network (the tag can range to it) this long after it
+    /// leaves the drone, seconds: the reference says "plan for seconds".
+    pub join_delay_s: f64,
 }
 
 impl SitlOptions {
@@ -66,6 +69,7 @@ impl SitlOptions {
             status_line: false,
             interface: crate::dwm::Interface::Shell,
             external_port: None,
+            join_delay_s: 2.0,
         }
     }
 }
@@ -98,6 +102,14 @@ pub struct DaemonFigures {
     pub pilot_handbacks: usize,
     /// Every dropped anchor is in the final state file.
     pub no_anchor_forgotten: bool,
+    /// Anchors in the daemon's map under the address of the module released there (the truth
+    /// module nearest to the daemon's drop estimate has that address).
+    pub bound_right: usize,
+    /// Anchors in the daemon's map whose address is not the module's at that place (a wrong
+    /// binding, or a provisional label left in the map), described.
+    pub wrong_bindings: Vec<String>,
+    /// Ids the daemon kept as an ambiguous release (used by fusion, bound to no drop).
+    pub ambiguous_ids: Vec<String>,
     /// STATUSTEXT lines the vehicle received.
     pub statustext: Vec<String>,
     /// The flight log.
@@ -546,7 +558,7 @@ pub fn summary(r: &SitlReport) -> String {
     let m = &r.sim.metrics;
     let d = &r.daemon;
     format!(
-        "sitl {} ({}): {}\n  anchors dropped {}   distance {:.1} m   mission time {:.1} s (wall {:.1} s, machine paused {:.2} s)\n  max PDoP (true, best 4) {:.3} (limit {:.2})   rows above the limit {}   nearest-4 max {:.2}\n  planning: {} calls, worst {:.1} ms\n  vision error RMS {:.3} m (in the daemon's own map {:.3} m) over {} messages; drop error RMS {:.3} m, map error {:.3} m ({} corrected)\n  setpoints {:.1} Hz, longest gap {:.3} s; daemon starts {}; every dropped anchor in the state file: {}\n  flight log {}\n",
+        "sitl {} ({}): {}\n  anchors dropped {}   distance {:.1} m   mission time {:.1} s (wall {:.1} s, machine paused {:.2} s)\n  max PDoP (true, best 4) {:.3} (limit {:.2})   rows above the limit {}   nearest-4 max {:.2}\n  planning: {} calls, worst {:.1} ms\n  vision error RMS {:.3} m (in the daemon's own map {:.3} m) over {} messages; drop error RMS {:.3} m, map error {:.3} m ({} corrected)\n  setpoints {:.1} Hz, longest gap {:.3} s; daemon starts {}; every dropped anchor in the state file: {}\n  addresses: {} bound to the module released there, {} wrong{}, {} ambiguous\n  flight log {}\n",
         r.sim.scenario,
         r.sim.planner,
         if m.completed {
@@ -575,6 +587,14 @@ pub fn summary(r: &SitlReport) -> String {
         d.setpoint_max_gap_s,
         d.starts,
         d.no_anchor_forgotten,
+        d.bound_right,
+        d.wrong_bindings.len(),
+        if d.wrong_bindings.is_empty() {
+            String::new()
+        } else {
+            format!(" ({})", d.wrong_bindings.join("; "))
+        },
+        d.ambiguous_ids.len(),
         d.flight_log
     )
 }

@@ -90,6 +90,8 @@ pub struct SimVehicle {
     pub statustext: Vec<(f64, String)>,
     /// Refuse this many releases from now on (fault injection).
     pub fail_releases: u32,
+    /// The next release drops this module too, at this east offset (fault injection).
+    pub extra_release: Option<(u16, f64)>,
     fail_streak: u32,
     hold_at: Option<[f64; 3]>,
     /// Refuse the next OFFBOARD/GUIDED request (fault injection).
@@ -137,6 +139,7 @@ impl SimVehicle {
             companion_state: None,
             statustext: Vec::new(),
             fail_releases: 0,
+            extra_release: None,
             fail_streak: 0,
             hold_at: None,
             reject_next_mode: false,
@@ -378,11 +381,15 @@ impl SimVehicle {
             return MavResult::MAV_RESULT_FAILED;
         }
         let id = self.c.payload.remove(0);
-        self.released.push(Released {
-            id,
-            pos: Vec2::new(self.pos[0], self.pos[1]),
-            t: now,
-        });
+        let pos = Vec2::new(self.pos[0], self.pos[1]);
+        self.released.push(Released { id, pos, t: now });
+        if let Some((extra, offset_m)) = self.extra_release.take() {
+            self.released.push(Released {
+                id: extra,
+                pos: pos + Vec2::new(offset_m, 0.0),
+                t: now,
+            });
+        }
         MavResult::MAV_RESULT_ACCEPTED
     }
 

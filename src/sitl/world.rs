@@ -26,13 +26,34 @@ pub(super) struct World {
     pub(super) truth: Vec<(u16, [f64; 3])>,
     pub(super) port_gone_until: f64,
     pub(super) link_down_until: f64,
+    /// A released module joins the tag's network this long after the release, seconds.
+    pub(super) join_delay_s: f64,
+}
+
+/// The short addresses of the spare modules aboard, in release order: the scenario's listed
+/// `spare_ids`, else 5001, 5002... (skipping ids in use), which the daemon has to learn: its
+/// provisional labels are D001...
+pub fn module_ids(s: &crate::mission::scenario::Scenario) -> Vec<u16> {
+    if s.spare_ids_listed {
+        return s.spare_ids.iter().map(|i| i.0).collect();
+    }
+    let taken: Vec<u16> = s
+        .anchors
+        .iter()
+        .map(|a| a.id.0)
+        .chain(s.spare_ids.iter().map(|i| i.0))
+        .collect();
+    (0x5001u16..)
+        .filter(|id| !taken.contains(id))
+        .take(s.spare_ids.len())
+        .collect()
 }
 
 impl World {
     /// The vehicle at the path's start, the DWM1001 emulator, the surveyed anchors' truth.
     pub(super) fn new(o: &SitlOptions, cfg: &DaemonConfig, ned: NedFromMap) -> World {
         let s = &o.scenario;
-        let payload: Vec<u16> = s.spare_ids.iter().map(|i| i.0).collect();
+        let payload = module_ids(s);
         World {
             vehicle: SimVehicle::new(VehicleConfig {
                 flavour: o.autopilot,
@@ -60,6 +81,7 @@ impl World {
                 .collect(),
             port_gone_until: f64::NEG_INFINITY,
             link_down_until: f64::NEG_INFINITY,
+            join_delay_s: o.join_delay_s.max(0.0),
         }
     }
 
@@ -86,6 +108,11 @@ impl World {
             FaultKind::RejectMode => self.vehicle.reject_next_mode = true,
             // The next `times` releases answer FAILED.
             FaultKind::ReleaseFails { times } => self.vehicle.fail_releases = *times,
+            FaultKind::DoubleRelease { id, offset_m } => {
+                if let Some(id) = parse_id(id) {
+                    self.vehicle.extra_release = Some((id, *offset_m));
+                }
+            }
             FaultKind::Wind {
                 east_m_s,
                 north_m_s,
@@ -210,6 +237,7 @@ impl World {
             .vehicle
             .released()
             .iter()
+            .filter(|r| now >= r.t + self.join_delay_s)
             .map(|r| (r.id, [r.pos.x, r.pos.y, 0.0]))
             .collect();
         for r in released {

@@ -513,10 +513,27 @@ fn anchor_reports(scen: &Scenario, events: &[&Event]) -> (Vec<AnchorReport>, usi
     let mut corrected = 0usize;
     let mut dropped = 0usize;
     for e in events {
-        let Event::Dropped { t, id, estimate } = e else {
+        let Event::Dropped {
+            t,
+            id: label,
+            estimate,
+            ..
+        } = e
+        else {
             continue;
         };
         dropped += 1;
+        // The address it answered to: learned (bound by its drop estimate) or re-bound.
+        let id = events
+            .iter()
+            .find_map(|b| match b {
+                Event::AnchorBound {
+                    id, estimate: at, ..
+                } if at == estimate => Some(id),
+                Event::AnchorRebound { listed, id, .. } if listed == label => Some(id),
+                _ => None,
+            })
+            .unwrap_or(label);
         let (ex, ey) = (estimate[0], estimate[1]);
         let corr = events.iter().find_map(|c| match c {
             Event::OffsetCorrected { id: cid, delta, .. } if cid == id => {
