@@ -139,6 +139,9 @@ enum Command {
         /// Timed faults (see sitl/faults/; restart and serial_vanish do not apply).
         #[arg(long)]
         faults: Option<PathBuf>,
+        /// An autopilot parameter unlike the README's settings, NAME=VALUE (repeatable).
+        #[arg(long = "param", value_parser = parse_param)]
+        params: Vec<(String, f64)>,
         /// Report and scenario copy go here.
         #[arg(long, default_value = "sitl-logs")]
         log_dir: PathBuf,
@@ -191,6 +194,16 @@ enum Command {
         /// Start a new mission even though the state file is corrupt (a copy is kept).
         #[arg(long)]
         fresh: bool,
+    },
+    /// Preflight check: configuration, mission, the DWM1001 on the serial port, the autopilot's
+    /// heartbeat and parameters. One line per check; exit 0 ok, 1 a check failed, 78 bad config.
+    Check {
+        /// Configuration file (default /etc/ganpd/ganpd.toml when present).
+        #[arg(long)]
+        config: Option<PathBuf>,
+        /// Seconds to wait for the autopilot's heartbeat.
+        #[arg(long, default_value_t = 10.0)]
+        heartbeat_wait: f64,
     },
     /// Fit the ranging model (bias = a + b d, sigma) from surveyed samples.
     Calibrate {
@@ -315,6 +328,17 @@ fn main() -> ExitCode {
             }
         };
     }
+    if let Command::Check {
+        config,
+        heartbeat_wait,
+    } = &cli.command
+    {
+        let waits = ganpd::daemon::check::Waits {
+            heartbeat_s: heartbeat_wait.clamp(0.5, 600.0),
+            ..Default::default()
+        };
+        return ExitCode::from(ganpd::daemon::check::main(config.as_deref(), waits));
+    }
     tracing_subscriber::fmt()
         .with_env_filter(
             tracing_subscriber::EnvFilter::try_from_default_env()
@@ -355,7 +379,7 @@ fn dispatch(cli: Cli) -> Result<()> {
             json,
         } => run_tune(scenario, selection, seeds, json),
         Command::Heatmap { mission, out } => run_heatmap(mission, out),
-        Command::Run { .. } => unreachable!("handled in main"),
+        Command::Run { .. } | Command::Check { .. } => unreachable!("handled in main"),
         Command::Export { log, csv } => {
             let n = ganpd::tools::review::export_csv(&log, &csv).map_err(anyhow::Error::msg)?;
             println!(
@@ -413,6 +437,7 @@ fn dispatch(cli: Cli) -> Result<()> {
             join_delay,
             json,
         } => run_sitl(SitlArgs {
+            params: Vec::new(),
             external_port: None,
             scenario,
             autopilot,
@@ -435,8 +460,10 @@ fn dispatch(cli: Cli) -> Result<()> {
             log_dir,
             seed,
             join_delay,
+            params,
             json,
         } => run_sitl(SitlArgs {
+            params,
             external_port: Some(port),
             scenario,
             autopilot,
@@ -543,7 +570,25 @@ struct SitlArgs {
     log_dir: PathBuf,
     seed: u64,
     join_delay: f64,
+    params: Vec<(String, f64)>,
     json: Option<PathBuf>,
+}
+
+/// `NAME=VALUE` of `sim-vehicle --param`.
+fn parse_param(s: &str) -> Result<(String, f64), String> {
+    let (n, v) = s
+        .split_once('=')
+        .ok_or_else(|| format!("`{s}`: expected NAME=VALUE"))?;
+    let v: f64 = v
+        .trim()
+        .parse()
+        .map_err(|_| format!("`{s}`: `{v}` is not a number"))?;
+    if n.is_empty() || n.len() > 16 || !v.is_finite() {
+        return Err(format!(
+            "`{s}`: a name of 1 to 16 characters and a finite value"
+        ));
+    }
+    Ok((n.to_string(), v))
 }
 
 fn run_sitl(a: SitlArgs) -> Result<()> {
@@ -557,6 +602,7 @@ fn run_sitl(a: SitlArgs) -> Result<()> {
         log_dir,
         seed,
         join_delay,
+        params,
         json,
     } = a;
     if !(join_delay.is_finite() && (0.0..=60.0).contains(&join_delay)) {
@@ -587,6 +633,7 @@ fn run_sitl(a: SitlArgs) -> Result<()> {
         interface,
         external_port,
         join_delay_s: join_delay,
+        params,
     };
     let report = ganpd::sitl::run::run_sitl(&opts).map_err(anyhow::Error::msg)?;
     print!("{}", ganpd::sitl::run::summary(&report));

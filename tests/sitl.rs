@@ -151,6 +151,26 @@ fn judge_report(r: &SitlReport, tag: &str) {
     );
 }
 
+/// A pilot takeover: paused and said so; handed back; resumed where it stood (the same
+/// target as before the takeover) and said so.
+fn judge_takeover(r: &SitlReport, tag: &str) {
+    assert!(!r.daemon.takeovers.is_empty(), "{tag}");
+    for t in &r.daemon.takeovers {
+        assert!(t.handback_s.is_some(), "{tag}: never handed back: {t:?}");
+        let (b, a) = (t.before.unwrap(), t.after.unwrap());
+        assert!(
+            (b[0] - a[0]).hypot(b[1] - a[1]) < 0.01,
+            "{tag}: the mission did not resume where it stood: {t:?}"
+        );
+    }
+    for word in ["ganpd paused", "ganpd resumed"] {
+        assert!(
+            r.daemon.statustext.iter().any(|t| t.contains(word)),
+            "{tag}: no `{word}` STATUSTEXT"
+        );
+    }
+}
+
 #[test]
 fn every_shipped_scenario_flies_with_px4() {
     let mut dir: Vec<PathBuf> = std::fs::read_dir(root().join("sitl/scenarios"))
@@ -186,6 +206,13 @@ fn ardupilot_flies_the_corridor_and_the_l_corridor() {
         let r = fly(&p, Autopilot::Ardupilot, None, &tag);
         judge(&r, &tag);
     }
+    // The pilot takes an ArduPilot vehicle into LOITER and gives GUIDED back 8 s later.
+    let p = root().join("sitl/scenarios/corridor-60m.toml");
+    let f = root().join("sitl/faults/pilot-takeover.toml");
+    let tag = "ardupilot-pilot-takeover";
+    let r = fly(&p, Autopilot::Ardupilot, Some(&f), tag);
+    judge(&r, tag);
+    judge_takeover(&r, tag);
     // The generic TLV interface (dwm_loc_get polling) instead of the shell's lec stream, with
     // the spares' addresses listed (the modules carry them): taken as given, each confirmed
     // when heard, none learned.
@@ -222,7 +249,7 @@ fn every_shipped_fault_file() {
         .filter(|p| p.extension().is_some_and(|x| x == "toml"))
         .collect();
     files.sort();
-    assert!(files.len() >= 10);
+    assert!(files.len() >= 11);
     let corridor = root().join("sitl/scenarios/corridor-60m.toml");
     for f in &files {
         let tag = f.file_stem().unwrap().to_string_lossy().to_string();
@@ -251,6 +278,7 @@ fn every_shipped_fault_file() {
                         .count();
                     assert_eq!(lost, 1, "{tag}: one anchor lost");
                 }
+                FaultKind::PilotTakeover { .. } => judge_takeover(&r, &tag),
                 FaultKind::DoubleRelease { id, .. } => {
                     // Two new ids in one window: neither bound, both named, kept for fusion.
                     let mut amb = r.daemon.ambiguous_ids.clone();

@@ -526,6 +526,17 @@ impl Core {
                 let text = format!("ganpd paused: {reason}");
                 self.status(MavSeverity::MAV_SEVERITY_WARNING, &text);
             }
+            LinkEvent::PhaseChanged {
+                from: Phase::Paused { .. },
+                to: Phase::Flying,
+            } => {
+                let text = format!(
+                    "ganpd resumed: {} from q_{}",
+                    self.mission.state().name(),
+                    self.mission.last_reached()
+                );
+                self.status(MavSeverity::MAV_SEVERITY_NOTICE, &text);
+            }
             _ => {}
         }
         self.record(Record::Link {

@@ -1,5 +1,6 @@
 //! The onboard daemon (`ganpd run`).
 //!
+//! - [`check`]: `ganpd check`, the preflight check (DWM1001, heartbeat, parameters);
 //! - [`core`]: the sans-IO autonomy core (fusion, mission, autopilot link, failsafes);
 //! - [`failsafe`]: the failsafes (holds, hysteresis, escalation, the return route);
 //! - [`run`]: the tokio drivers that move bytes between endpoints and the core;
@@ -7,6 +8,7 @@
 //! - [`state`]: the persisted anchor map and mission progress;
 //! - [`clock`]: the core's clock as the drivers read it (wall, or SITL's pausing clock).
 
+pub mod check;
 pub mod clock;
 pub mod core;
 pub mod failsafe;

@@ -154,7 +154,7 @@ async fn serial_task(
     }
 }
 
-enum Mav {
+pub(super) enum Mav {
     Udp {
         sock: UdpSocket,
         peer: Option<std::net::SocketAddr>,
@@ -167,7 +167,7 @@ enum Mav {
     },
 }
 
-async fn open_mavlink(addr: &Address) -> io::Result<Mav> {
+pub(super) async fn open_mavlink(addr: &Address) -> io::Result<Mav> {
     match addr {
         Address::UdpIn(a) => Ok(Mav::Udp {
             sock: UdpSocket::bind(a).await?,
@@ -330,17 +330,7 @@ pub async fn run(
                 Output::Received(b) => logs.tlog(b.clone()),
                 Output::Mavlink(b) => {
                     logs.tlog(b.clone());
-                    match &mut mav {
-                        Mav::Udp { sock, peer, .. } => {
-                            if let Some(p) = peer {
-                                // A full socket buffer drops the frame rather than blocking the loop.
-                                let _ = sock.try_send_to(&b, *p);
-                            }
-                        }
-                        Mav::Stream { tx, .. } => {
-                            let _ = tx.send(b);
-                        }
-                    }
+                    send_mav(&mut mav, b);
                 }
                 Output::Plan { id, request } => {
                     let (tx, rx) = oneshot::channel();
@@ -532,7 +522,22 @@ fn open_append(p: &std::path::Path) -> io::Result<std::io::BufWriter<std::fs::Fi
     Ok(std::io::BufWriter::new(f))
 }
 
-async fn recv_mav(mav: &mut Mav, buf: &mut [u8]) -> io::Result<Option<usize>> {
+/// Send one frame: to the UDP peer once known (a full socket buffer drops it rather than
+/// blocking), or down the stream.
+pub(super) fn send_mav(mav: &mut Mav, b: Vec<u8>) {
+    match mav {
+        Mav::Udp { sock, peer, .. } => {
+            if let Some(p) = peer {
+                let _ = sock.try_send_to(&b, *p);
+            }
+        }
+        Mav::Stream { tx, .. } => {
+            let _ = tx.send(b);
+        }
+    }
+}
+
+pub(super) async fn recv_mav(mav: &mut Mav, buf: &mut [u8]) -> io::Result<Option<usize>> {
     match mav {
         Mav::Udp { sock, peer, fixed } => {
             let (n, from) = sock.recv_from(buf).await?;

@@ -1,11 +1,12 @@
 //! MAVLink for a companion computer, without I/O: frames ([`codec`]), the autopilot link state
 //! machine ([`autopilot`]), the map-to-NED transform ([`frame`]) and message signing
-//! ([`signing`]), the endpoint addresses ([`link`]) and the
-//! vision position messages ([`vision`]).
+//! ([`signing`]), the endpoint addresses ([`link`]), the
+//! vision position messages ([`vision`]) and the preflight parameter checks ([`preflight`]).
 
 pub mod autopilot;
 pub mod codec;
 pub mod frame;
 pub mod link;
+pub mod preflight;
 pub mod signing;
 pub mod vision;

@@ -12,6 +12,7 @@
 //! `serial_garbage` (bytes), `serial_vanish` (duration_s), `link_loss` (duration_s),
 //! `reject_mode` (the next OFFBOARD/GUIDED request is refused once), `release_fails` (times),
 //! `double_release` (id, offset_m: a second module falls with the next anchor),
+//! `pilot_takeover` (duration_s: the pilot switches to position hold, then back),
 //! `wind` (east_m_s, north_m_s), `restart` (down_s: the daemon is killed and started again from
 //! its state file).
 
@@ -48,6 +49,8 @@ pub enum FaultKind {
     /// The next release lets a second module fall too: `id` (not aboard the daemon's list),
     /// landing `offset_m` east of the first. Both are heard in one window.
     DoubleRelease { id: String, offset_m: f64 },
+    /// The pilot takes the vehicle (position hold) and gives it back after `duration_s`.
+    PilotTakeover { duration_s: f64 },
     /// Wind drift from now on.
     Wind { east_m_s: f64, north_m_s: f64 },
     /// The daemon is killed, and started again after `down_s`.

@@ -97,6 +97,33 @@ pub(super) fn report(o: &SitlOptions, w: &World, e: Ended) -> Result<SitlReport,
         .iter()
         .all(|r| dropped.iter().any(|d| parse_id(&d.id) == Some(r.id)));
     let (bound_right, wrong_bindings, ambiguous_ids) = bindings(&dropped, v.released());
+    let in_force = |t: f64| {
+        v.setpoint_changes
+            .iter()
+            .take_while(|(at, _)| *at <= t)
+            .last()
+            .map(|(_, q)| *q)
+    };
+    let takeovers = o
+        .faults
+        .iter()
+        .filter_map(|f| match f.kind {
+            FaultKind::PilotTakeover { duration_s } => {
+                let handback = v
+                    .handback_times
+                    .iter()
+                    .copied()
+                    .find(|t| *t >= f.at_s + duration_s);
+                Some(super::run::Takeover {
+                    at_s: f.at_s,
+                    handback_s: handback,
+                    before: in_force(f.at_s - 1e-6),
+                    after: handback.and_then(|t| in_force(t + 1.5)),
+                })
+            }
+            _ => None,
+        })
+        .collect();
     let log = crate::record::read_file(&flight_log).unwrap_or_else(|_| crate::record::Log {
         records: Vec::new(),
         unread: Vec::new(),
@@ -229,6 +256,7 @@ pub(super) fn report(o: &SitlOptions, w: &World, e: Ended) -> Result<SitlReport,
             bound_right,
             wrong_bindings,
             ambiguous_ids,
+            takeovers,
             statustext: v.statustext.iter().map(|(_, t)| t.clone()).collect(),
             flight_log: flight_log.display().to_string(),
             wall_s,

@@ -52,6 +52,9 @@ pub struct SitlOptions {
     /// A released module joins the UWB network (the tag can range to it) this long after it
     /// leaves the drone, seconds: the reference says "plan for seconds".
     pub join_delay_s: f64,
+    /// Autopilot parameters that differ from the README's settings (NAME, value): a
+    /// misconfigured vehicle for `ganpd check`.
+    pub params: Vec<(String, f64)>,
 }
 
 impl SitlOptions {
@@ -70,8 +73,22 @@ impl SitlOptions {
             interface: crate::dwm::Interface::Shell,
             external_port: None,
             join_delay_s: 2.0,
+            params: Vec::new(),
         }
     }
+}
+
+/// A pilot takeover and what the companion asked for around it.
+#[derive(Debug, Clone, Serialize)]
+pub struct Takeover {
+    /// The pilot took the vehicle, simulated seconds.
+    pub at_s: f64,
+    /// The pilot gave it back, if it did.
+    pub handback_s: Option<f64>,
+    /// The horizontal setpoint in force just before the takeover (map frame).
+    pub before: Option<[f64; 2]>,
+    /// The one in force 1.5 s after the handback.
+    pub after: Option<[f64; 2]>,
 }
 
 /// The daemon's own figures, beside the truth.
@@ -110,6 +127,9 @@ pub struct DaemonFigures {
     pub wrong_bindings: Vec<String>,
     /// Ids the daemon kept as an ambiguous release (used by fusion, bound to no drop).
     pub ambiguous_ids: Vec<String>,
+    /// Each pilot takeover of the fault script: the companion's target before it and in force
+    /// 1.5 s after the handback (the daemon hears the mode in the 1 Hz heartbeat).
+    pub takeovers: Vec<Takeover>,
     /// STATUSTEXT lines the vehicle received.
     pub statustext: Vec<String>,
     /// The flight log.

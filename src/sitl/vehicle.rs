@@ -84,6 +84,14 @@ pub struct SimVehicle {
     nav_error: Vec2,
     /// Setpoints received: their times.
     pub setpoint_times: Vec<f64>,
+    /// Every change of the horizontal setpoint (time, map x, y).
+    pub setpoint_changes: Vec<(f64, [f64; 2])>,
+    /// When the scripted pilot handed the vehicle back to the companion.
+    pub handback_times: Vec<f64>,
+    /// The pilot has the vehicle (a takeover) until then: no handback before.
+    pub pilot_until: f64,
+    /// The parameters it answers PARAM_REQUEST_READ with: the README's settings.
+    pub params: Vec<(String, f64, MavParamType)>,
     /// NAMED_VALUE_FLOAT STATE from the companion, latest.
     pub companion_state: Option<crate::mission::State>,
     /// STATUSTEXT lines received.
@@ -107,6 +115,34 @@ const PX4_OFFBOARD: u32 = 6 << 16;
 const PX4_AUTO_LAND: u32 = (4 << 16) | (6 << 24);
 const AP_STABILIZE: u32 = 0;
 const AP_GUIDED: u32 = 4;
+const AP_LOITER: u32 = 5;
+
+/// The parameters the README tells users to set, as a configured autopilot holds them.
+fn readme_params(flavour: Flavour) -> Vec<(String, f64, MavParamType)> {
+    let int = MavParamType::MAV_PARAM_TYPE_INT32;
+    let real = MavParamType::MAV_PARAM_TYPE_REAL32;
+    let p: &[(&str, f64, MavParamType)] = match flavour {
+        Flavour::Px4 => &[
+            ("EKF2_EV_CTRL", 1.0, int),
+            ("EKF2_HGT_REF", 0.0, int),
+            ("EKF2_GPS_CTRL", 0.0, int),
+            ("EKF2_EV_DELAY", 100.0, real),
+            ("COM_OF_LOSS_T", 1.0, real),
+            ("COM_OBL_RC_ACT", 0.0, int),
+            ("COM_RC_IN_MODE", 0.0, int),
+        ],
+        Flavour::Ardupilot => &[
+            ("VISO_TYPE", 1.0, MavParamType::MAV_PARAM_TYPE_INT8),
+            ("EK3_SRC1_POSXY", 6.0, MavParamType::MAV_PARAM_TYPE_INT8),
+            ("EK3_SRC1_VELXY", 0.0, MavParamType::MAV_PARAM_TYPE_INT8),
+            ("EK3_SRC1_POSZ", 1.0, MavParamType::MAV_PARAM_TYPE_INT8),
+            ("GPS1_TYPE", 0.0, MavParamType::MAV_PARAM_TYPE_INT8),
+            ("GUID_TIMEOUT", 3.0, real),
+            ("FS_GCS_ENABLE", 0.0, MavParamType::MAV_PARAM_TYPE_INT8),
+        ],
+    };
+    p.iter().map(|(n, v, t)| (n.to_string(), *v, *t)).collect()
+}
 const AP_LAND: u32 = 9;
 
 impl SimVehicle {
@@ -136,6 +172,10 @@ impl SimVehicle {
             vision_samples: Vec::new(),
             nav_error: Vec2::zeros(),
             setpoint_times: Vec::new(),
+            setpoint_changes: Vec::new(),
+            handback_times: Vec::new(),
+            pilot_until: f64::NEG_INFINITY,
+            params: readme_params(c.flavour),
             companion_state: None,
             statustext: Vec::new(),
             fail_releases: 0,
@@ -190,14 +230,31 @@ impl SimVehicle {
         };
     }
 
+    /// The pilot takes the vehicle at `now` (position hold: POSCTL / LOITER) and keeps it for
+    /// `duration_s` before handing it back.
+    pub fn pilot_takeover(&mut self, now: f64, duration_s: f64) {
+        self.custom_mode = match self.c.flavour {
+            Flavour::Px4 => PX4_POSCTL,
+            Flavour::Ardupilot => AP_LOITER,
+        };
+        self.pilot_until = now + duration_s;
+    }
+
     /// The scripted pilot: a vehicle in the air that has dropped out of OFFBOARD/GUIDED (link
     /// loss, a companion restart) while the companion streams setpoints again is handed back
     /// after `after_s` of steady stream, as a pilot watching the GCS would. True when it did.
     pub fn scripted_pilot(&mut self, now: f64, after_s: f64) -> bool {
         let streaming =
             now - self.last_setpoint < 0.2 && self.stream_since.is_some_and(|s| now - s >= after_s);
-        if self.armed && !self.landed() && !self.landing && !self.offboard() && streaming {
+        if self.armed
+            && !self.landed()
+            && !self.landing
+            && !self.offboard()
+            && streaming
+            && now >= self.pilot_until
+        {
             self.operator_selects_offboard();
+            self.handback_times.push(now);
             return true;
         }
         false
@@ -242,6 +299,10 @@ impl SimVehicle {
                         .ned
                         .inverse_point([f64::from(sp.x), f64::from(sp.y), f64::from(sp.z)]);
                 self.setpoint = Some([p.x, p.y, hgt]);
+                let xy = [p.x, p.y];
+                if self.setpoint_changes.last().is_none_or(|(_, q)| *q != xy) {
+                    self.setpoint_changes.push((now, xy));
+                }
                 if now - self.last_setpoint > 0.5 {
                     self.stream_since = Some(now);
                 }
@@ -275,6 +336,28 @@ impl SimVehicle {
             }
             MavMessage::COMMAND_LONG(c) if c.target_system == self.c.system_id => {
                 self.command(now, h, c)
+            }
+            MavMessage::PARAM_REQUEST_READ(r) if r.target_system == self.c.system_id => {
+                let name = r.param_id.to_str().unwrap_or("").trim_end_matches('\0');
+                let k = if r.param_index >= 0 {
+                    Some(r.param_index as usize)
+                } else {
+                    self.params.iter().position(|(n, _, _)| *n == name)
+                };
+                if let Some((n, v, ty)) = k.and_then(|k| self.params.get(k)) {
+                    self.out
+                        .push_back(MavMessage::PARAM_VALUE(PARAM_VALUE_DATA {
+                            param_value: crate::mav::preflight::encode_value(
+                                self.c.flavour,
+                                *v,
+                                *ty,
+                            ),
+                            param_count: self.params.len() as u16,
+                            param_index: k.unwrap_or(0) as u16,
+                            param_id: n.as_str().into(),
+                            param_type: *ty,
+                        }));
+                }
             }
             _ => {}
         }

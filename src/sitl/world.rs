@@ -54,7 +54,7 @@ impl World {
     pub(super) fn new(o: &SitlOptions, cfg: &DaemonConfig, ned: NedFromMap) -> World {
         let s = &o.scenario;
         let payload = module_ids(s);
-        World {
+        let mut w = World {
             vehicle: SimVehicle::new(VehicleConfig {
                 flavour: o.autopilot,
                 system_id: cfg.mavlink.system_id,
@@ -82,7 +82,18 @@ impl World {
             port_gone_until: f64::NEG_INFINITY,
             link_down_until: f64::NEG_INFINITY,
             join_delay_s: o.join_delay_s.max(0.0),
+        };
+        for (name, v) in &o.params {
+            match w.vehicle.params.iter_mut().find(|(n, _, _)| n == name) {
+                Some(p) => p.1 = *v,
+                None => w.vehicle.params.push((
+                    name.clone(),
+                    *v,
+                    mavlink::dialects::common::MavParamType::MAV_PARAM_TYPE_REAL32,
+                )),
+            }
         }
+        w
     }
 
     /// Apply fault `f` at `now`. Returns what the runner itself must do.
@@ -108,6 +119,9 @@ impl World {
             FaultKind::RejectMode => self.vehicle.reject_next_mode = true,
             // The next `times` releases answer FAILED.
             FaultKind::ReleaseFails { times } => self.vehicle.fail_releases = *times,
+            FaultKind::PilotTakeover { duration_s } => {
+                self.vehicle.pilot_takeover(now, *duration_s);
+            }
             FaultKind::DoubleRelease { id, offset_m } => {
                 if let Some(id) = parse_id(id) {
                     self.vehicle.extra_release = Some((id, *offset_m));
