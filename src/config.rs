@@ -40,6 +40,17 @@ pub enum FailsafeAction {
     Land,
 }
 
+/// Where the exploration path comes from.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
+#[serde(rename_all = "snake_case")]
+pub enum PathSource {
+    /// The scenario's `[path]`.
+    #[default]
+    Scenario,
+    /// The mission uploaded to the autopilot (QGroundControl), downloaded before take-off.
+    Autopilot,
+}
+
 /// End of the path.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case")]
@@ -127,6 +138,9 @@ pub struct MissionSection {
     pub climb_rate_m_s: f64,
     /// Seed of the planner (each call adds its number).
     pub seed: u64,
+    /// Where the path comes from: the scenario's `[path]`, or the autopilot's mission.
+    #[serde(default)]
+    pub path_source: PathSource,
 }
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -218,6 +232,11 @@ pub struct FrameSection {
     /// ArduPilot: EKF origin sent with SET_GPS_GLOBAL_ORIGIN on latching (any fixed point;
     /// the site's real coordinates make logs georeferenced). Degrees, degrees, metres AMSL.
     pub ekf_origin: Option<[f64; 3]>,
+    /// The geographic origin of the autopilot's local NED (latitude, longitude degrees,
+    /// altitude m) for a mission downloaded when the autopilot sends no GPS_GLOBAL_ORIGIN;
+    /// `ekf_origin` when unset.
+    #[serde(default)]
+    pub geo_origin: Option<[f64; 3]>,
 }
 
 impl From<&FrameSection> for NedFromMap {

@@ -120,6 +120,10 @@ enum Command {
         /// Seconds from a release until the tag can range to the new module.
         #[arg(long, default_value_t = 2.0)]
         join_delay: f64,
+        /// The vehicle serves the scenario's path as its mission (the daemon downloads it:
+        /// mission.path_source = "autopilot").
+        #[arg(long)]
+        serve_mission: bool,
         /// Write the report (the `simulate` contract plus `daemon`) as JSON.
         #[arg(long)]
         json: Option<PathBuf>,
@@ -151,6 +155,10 @@ enum Command {
         /// Seconds from a release until the tag can range to the new module.
         #[arg(long, default_value_t = 2.0)]
         join_delay: f64,
+        /// The vehicle serves the scenario's path as its mission (the daemon downloads it:
+        /// mission.path_source = "autopilot").
+        #[arg(long)]
+        serve_mission: bool,
         /// Write the report as JSON at the end.
         #[arg(long)]
         json: Option<PathBuf>,
@@ -435,8 +443,10 @@ fn dispatch(cli: Cli) -> Result<()> {
             log_dir,
             seed,
             join_delay,
+            serve_mission,
             json,
         } => run_sitl(SitlArgs {
+            serve_mission,
             params: Vec::new(),
             external_port: None,
             scenario,
@@ -460,9 +470,11 @@ fn dispatch(cli: Cli) -> Result<()> {
             log_dir,
             seed,
             join_delay,
+            serve_mission,
             params,
             json,
         } => run_sitl(SitlArgs {
+            serve_mission,
             params,
             external_port: Some(port),
             scenario,
@@ -570,6 +582,7 @@ struct SitlArgs {
     log_dir: PathBuf,
     seed: u64,
     join_delay: f64,
+    serve_mission: bool,
     params: Vec<(String, f64)>,
     json: Option<PathBuf>,
 }
@@ -602,6 +615,7 @@ fn run_sitl(a: SitlArgs) -> Result<()> {
         log_dir,
         seed,
         join_delay,
+        serve_mission,
         params,
         json,
     } = a;
@@ -634,6 +648,7 @@ fn run_sitl(a: SitlArgs) -> Result<()> {
         external_port,
         join_delay_s: join_delay,
         params,
+        serve_mission,
     };
     let report = ganpd::sitl::run::run_sitl(&opts).map_err(anyhow::Error::msg)?;
     print!("{}", ganpd::sitl::run::summary(&report));

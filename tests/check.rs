@@ -110,6 +110,28 @@ fn all_ok_against_sim_vehicle_px4() {
 }
 
 #[test]
+fn the_autopilots_mission_is_checked_when_it_is_the_path() {
+    let d = dir("mission");
+    let (mut sim, dev, port) = sim_vehicle(&d, &["--serve-mission"]);
+    let cfg = config(&d, &dev, port, "");
+    let text = std::fs::read_to_string(&cfg).unwrap();
+    std::fs::write(
+        &cfg,
+        text.replace("[mission]\n", "[mission]\npath_source = \"autopilot\"\n"),
+    )
+    .unwrap();
+    let (code, text) = check(&cfg, "10");
+    let _ = sim.kill();
+    let _ = sim.wait();
+    assert_eq!(code, 0, "{text}");
+    let l = line(&text, "ok", "autopilot").expect(&text);
+    assert!(l.contains("5 items, 2 waypoints, 60.0 m"), "{l}");
+    assert!(l.contains("GPS_GLOBAL_ORIGIN"), "{l}");
+    assert!(text.contains("DO_CHANGE_SPEED skipped"), "{text}");
+    let _ = std::fs::remove_dir_all(d);
+}
+
+#[test]
 fn a_misconfigured_ardupilot_fails_the_parameter_and_names_the_fix() {
     let d = dir("ap");
     let (mut sim, dev, port) = sim_vehicle(
@@ -153,5 +175,42 @@ fn a_missing_port_fails_naming_the_device_and_a_bad_key_exits_78() {
     assert_eq!(code, 78, "{text}");
     let l = line(&text, "failed", "configuration").expect(&text);
     assert!(l.contains("mavlink.setpoint_rate_hz"), "{l}");
+    let _ = std::fs::remove_dir_all(d);
+}
+
+#[test]
+fn ganpd_run_without_a_mission_on_the_autopilot_exits_69_and_says_why() {
+    // mission.path_source = "autopilot" but nothing uploaded: MISSION_COUNT 0.
+    let d = dir("nomission");
+    let (mut sim, dev, port) = sim_vehicle(&d, &[]);
+    let cfg = config(
+        &d,
+        &dev,
+        port,
+        &format!(
+            "[state]\ndir = \"{}\"\n[log]\ndir = \"{}\"\n",
+            d.join("state").display(),
+            d.join("log").display()
+        ),
+    );
+    let text = std::fs::read_to_string(&cfg).unwrap();
+    std::fs::write(
+        &cfg,
+        text.replace("[mission]\n", "[mission]\npath_source = \"autopilot\"\n"),
+    )
+    .unwrap();
+    let out = Command::new(env!("CARGO_BIN_EXE_ganpd"))
+        .args(["run", "--config"])
+        .arg(&cfg)
+        .output()
+        .unwrap();
+    let _ = sim.kill();
+    let _ = sim.wait();
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert_eq!(out.status.code(), Some(69), "{err}");
+    assert!(
+        err.contains("path_source") && err.contains("0 usable NAV_WAYPOINT(s) of 0 items"),
+        "{err}"
+    );
     let _ = std::fs::remove_dir_all(d);
 }

@@ -1,6 +1,9 @@
 //! `ganpd sim-vehicle` serves the simulated vehicle and DWM1001 to a `ganpd run` started
 //! separately, as a user would with their own config: a pty for the serial port and a UDP
-//! port on loopback. The two real binaries fly a short mission to the end, in real time.
+//! port on loopback. The two real binaries fly a short mission to the end, in real time, as a
+//! field user would: the path drawn as the autopilot's mission (`--serve-mission`, downloaded
+//! with `mission.path_source = "autopilot"`; the daemon's scenario has no `[path]`) and the
+//! spares' addresses learned in flight.
 
 use std::io::{BufRead, BufReader};
 use std::process::{Command, Stdio};
@@ -42,6 +45,9 @@ fn ganpd_run_flies_against_ganpd_sim_vehicle() {
     std::fs::create_dir_all(&dir).unwrap();
     let scen = dir.join("mission.toml");
     std::fs::write(&scen, SHORT).unwrap();
+    let pathless = dir.join("mission-without-path.toml");
+    let cut = SHORT.find("[path]").unwrap();
+    std::fs::write(&pathless, &SHORT[..cut]).unwrap();
     // A free port: bind, read it, release it.
     let port = std::net::UdpSocket::bind("127.0.0.1:0")
         .unwrap()
@@ -50,7 +56,13 @@ fn ganpd_run_flies_against_ganpd_sim_vehicle() {
         .port();
     let report = dir.join("report.json");
     let mut sim = Command::new(env!("CARGO_BIN_EXE_ganpd"))
-        .args(["sim-vehicle", "--port", &port.to_string(), "--scenario"])
+        .args([
+            "sim-vehicle",
+            "--serve-mission",
+            "--port",
+            &port.to_string(),
+            "--scenario",
+        ])
         .arg(&scen)
         .arg("--json")
         .arg(&report)
@@ -74,8 +86,8 @@ fn ganpd_run_flies_against_ganpd_sim_vehicle() {
     std::fs::write(
         &cfg,
         format!(
-            "[mission]\nscenario = \"{}\"\n[serial]\nport = \"{serial}\"\n[mavlink]\naddress = \"udpout:127.0.0.1:{port}\"\nstart = \"auto\"\n[state]\ndir = \"{}\"\n[log]\ndir = \"{}\"\n",
-            scen.display(),
+            "[mission]\nscenario = \"{}\"\npath_source = \"autopilot\"\n[serial]\nport = \"{serial}\"\n[mavlink]\naddress = \"udpout:127.0.0.1:{port}\"\nstart = \"auto\"\n[state]\ndir = \"{}\"\n[log]\ndir = \"{}\"\n",
+            pathless.display(),
             dir.join("state").display(),
             dir.join("log").display()
         ),
@@ -113,6 +125,32 @@ fn ganpd_run_flies_against_ganpd_sim_vehicle() {
     assert!(r["metrics"]["max_pdop"].as_f64().unwrap() <= 1.5);
     assert!(r["daemon"]["vision_messages"].as_u64().unwrap() > 100);
     assert!(r["daemon"]["setpoint_max_gap_s"].as_f64().unwrap() < 1.0);
+    // The path came from the mission; every address was learned and bound right.
+    let st: Vec<&str> = r["daemon"]["statustext"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .filter_map(|v| v.as_str())
+        .collect();
+    assert!(
+        st.iter()
+            .any(|t| t.contains("path from the autopilot: 2 waypoints")),
+        "{st:?}"
+    );
+    // The simulated modules are 5001, 5002... in release order: drop k must be bound to 500k
+    // (the daemon's own state is not the simulator's to read; its STATUSTEXT is).
+    let bound: Vec<&str> = st
+        .iter()
+        .copied()
+        .filter(|t| t.contains(" = drop "))
+        .collect();
+    let deployed = r["metrics"]["anchors_deployed"].as_u64().unwrap() as usize;
+    assert!(deployed >= 1, "no anchor dropped");
+    assert_eq!(bound.len(), deployed, "{st:?}");
+    for (k, t) in bound.iter().enumerate() {
+        let want = format!("ganpd: anchor {:04X} = drop {} at", 0x5001 + k, k + 1);
+        assert!(t.starts_with(&want), "{t} (want {want})");
+    }
     eprintln!(
         "sim-vehicle + run: {} anchors, {:.0} s of mission, vision error RMS {:.3} m",
         r["metrics"]["anchors_deployed"],

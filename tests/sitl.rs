@@ -35,6 +35,19 @@ fn fly_with(
     fault_file: Option<&Path>,
     tag: &str,
 ) -> SitlReport {
+    fly_opts(scenario, autopilot, interface, fault_file, tag, false)
+}
+
+/// As [`fly_with`]; `serve_mission`: the vehicle serves the path as its mission and the
+/// daemon, given the scenario without `[path]`, downloads it.
+fn fly_opts(
+    scenario: &Path,
+    autopilot: Autopilot,
+    interface: Interface,
+    fault_file: Option<&Path>,
+    tag: &str,
+    serve_mission: bool,
+) -> SitlReport {
     let s = Scenario::load(scenario).unwrap();
     let faults = fault_file
         .map(|f| faults::load(f).unwrap())
@@ -47,6 +60,7 @@ fn fly_with(
         speedup: SPEEDUP,
         faults,
         interface,
+        serve_mission,
         ..SitlOptions::new(s, Some(scenario.to_path_buf()), log_dir.clone())
     })
     .unwrap();
@@ -172,6 +186,36 @@ fn judge_takeover(r: &SitlReport, tag: &str) {
 }
 
 #[test]
+fn the_path_comes_only_from_the_autopilots_mission() {
+    // The daemon reads the scenario without `[path]`; the vehicle serves the L-corridor's path
+    // as a mission (TAKEOFF, 3 waypoints with a DO_CHANGE_SPEED after the first, LAND) around
+    // its GPS_GLOBAL_ORIGIN. The flight is judged on the scenario's path (the truth).
+    for (autopilot, tag) in [
+        (Autopilot::Px4, "px4-mission-download"),
+        (Autopilot::Ardupilot, "ardupilot-mission-download"),
+    ] {
+        let p = root().join("sitl/scenarios/l-corridor.toml");
+        let r = fly_opts(&p, autopilot, Interface::Shell, None, tag, true);
+        judge(&r, tag);
+        let st = &r.daemon.statustext;
+        assert!(
+            st.iter()
+                .any(|t| t.contains("path from the autopilot: 3 waypoints")),
+            "{tag}: {st:?}"
+        );
+        assert!(
+            st.iter().any(|t| t.contains("DO_CHANGE_SPEED")),
+            "{tag}: the skipped item was not named: {st:?}"
+        );
+        let flown = r.sim.trajectory.last().map(|p| (p[1], p[2])).unwrap();
+        assert!(
+            (flown.0 - 42.5).hypot(flown.1 - 42.5) < 1.0,
+            "{tag}: ended at {flown:?}, not at the path's end"
+        );
+    }
+}
+
+#[test]
 fn every_shipped_scenario_flies_with_px4() {
     let mut dir: Vec<PathBuf> = std::fs::read_dir(root().join("sitl/scenarios"))
         .unwrap()
@@ -249,17 +293,26 @@ fn every_shipped_fault_file() {
         .filter(|p| p.extension().is_some_and(|x| x == "toml"))
         .collect();
     files.sort();
-    assert!(files.len() >= 11);
+    assert!(files.len() >= 12);
     let corridor = root().join("sitl/scenarios/corridor-60m.toml");
     for f in &files {
         let tag = f.file_stem().unwrap().to_string_lossy().to_string();
-        let r = fly(&corridor, Autopilot::Px4, Some(f), &tag);
-        judge(&r, &tag);
         let kinds: Vec<FaultKind> = faults::load(f)
             .unwrap()
             .into_iter()
             .map(|x| x.kind)
             .collect();
+        // A mission uploaded in flight needs a mission downloaded before it.
+        let serve = kinds.contains(&FaultKind::MissionUpload);
+        let r = fly_opts(
+            &corridor,
+            Autopilot::Px4,
+            Interface::Shell,
+            Some(f),
+            &tag,
+            serve,
+        );
+        judge(&r, &tag);
         for k in kinds {
             match k {
                 FaultKind::Restart { .. } => {
@@ -279,6 +332,16 @@ fn every_shipped_fault_file() {
                     assert_eq!(lost, 1, "{tag}: one anchor lost");
                 }
                 FaultKind::PilotTakeover { .. } => judge_takeover(&r, &tag),
+                FaultKind::MissionUpload => {
+                    // Said once; the downloaded path flown to its end regardless (judged).
+                    let said = r
+                        .daemon
+                        .statustext
+                        .iter()
+                        .filter(|t| t.contains("mission changed"))
+                        .count();
+                    assert_eq!(said, 1, "{tag}: {:?}", r.daemon.statustext);
+                }
                 FaultKind::DoubleRelease { id, .. } => {
                     // Two new ids in one window: neither bound, both named, kept for fusion.
                     let mut amb = r.daemon.ambiguous_ids.clone();

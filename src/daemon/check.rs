@@ -7,7 +7,7 @@
 
 use super::run::{Mav, open_mavlink, recv_mav, send_mav, serial_port_opener};
 use super::service::prepare;
-use crate::config::{Autopilot, DaemonConfig, EX_CONFIG};
+use crate::config::{Autopilot, DaemonConfig, EX_CONFIG, PathSource};
 use crate::dwm::session::{Session, SessionEvent, SessionSettings};
 use crate::dwm::shell::SessionTiming;
 use crate::mav::autopilot::Flavour;
@@ -80,7 +80,13 @@ pub fn main(config_file: Option<&Path>, waits: Waits) -> u8 {
     };
     let serial = rt.block_on(check_serial(&cfg, &scenario, waits.serial_s));
     serial.iter().for_each(|l| println!("{l}"));
-    let autopilot = rt.block_on(check_autopilot(&cfg, waits.heartbeat_s));
+    let mut autopilot = rt.block_on(check_autopilot(&cfg, waits.heartbeat_s));
+    let heard = autopilot
+        .iter()
+        .any(|l| l.what == "heartbeat" && l.level == Level::Ok);
+    if cfg.mission.path_source == PathSource::Autopilot && heard {
+        autopilot.extend(rt.block_on(check_mission(&cfg)));
+    }
     autopilot.iter().for_each(|l| println!("{l}"));
     lines.extend(serial);
     lines.extend(autopilot);
@@ -95,7 +101,48 @@ pub fn main(config_file: Option<&Path>, waits: Waits) -> u8 {
     u8::from(failed > 0)
 }
 
+/// `mission.path_source = "autopilot"`: the mission downloads and gives a path, as it will at
+/// start-up.
+async fn check_mission(cfg: &DaemonConfig) -> Vec<Finding> {
+    let clock = super::clock::Clock::wall();
+    match super::download::download_path(cfg, &clock, 20.0).await {
+        Ok(d) => {
+            let w = &d.path.waypoints;
+            let len = crate::math::geometry::arc_length(w);
+            let mut out = vec![Finding::new(
+                Level::Ok,
+                "autopilot path",
+                format!(
+                    "{} items, {} waypoints, {len:.1} m in the map frame (origin from {})",
+                    d.items,
+                    w.len(),
+                    d.origin_source
+                ),
+            )];
+            out.extend(
+                d.path
+                    .warnings
+                    .iter()
+                    .map(|x| Finding::new(Level::Warning, "autopilot path", x.clone())),
+            );
+            out
+        }
+        Err(e) => vec![Finding::new(
+            Level::Failed,
+            "autopilot path",
+            format!(
+                "{e}; upload the mission (QGroundControl) or set mission.path_source = \"scenario\""
+            ),
+        )],
+    }
+}
+
 fn mission_line(cfg: &DaemonConfig, s: &Scenario) -> Finding {
+    let waypoints = if cfg.mission.path_source == PathSource::Autopilot {
+        "path from the autopilot's mission".to_string()
+    } else {
+        format!("{} waypoints", s.waypoints.len())
+    };
     let ids = if s.spare_ids_listed {
         "addresses listed"
     } else {
@@ -105,13 +152,12 @@ fn mission_line(cfg: &DaemonConfig, s: &Scenario) -> Finding {
         Level::Ok,
         "mission",
         format!(
-            "{}: {} surveyed anchors, {} spares ({ids}), p^m {}, rho^m {} m, {} waypoints ({})",
+            "{}: {} surveyed anchors, {} spares ({ids}), p^m {}, rho^m {} m, {waypoints} ({})",
             s.name,
             s.anchors.len(),
             s.spare_ids.len(),
             s.pdop_max,
             s.range_max_m,
-            s.waypoints.len(),
             cfg.mission.scenario.display()
         ),
     )

@@ -99,6 +99,22 @@ pub struct Core {
     next_signing_persist: f64,
     vision_resets: u8,
     height_default_warned: bool,
+    /// The downloaded mission (its items and id) to watch for changes, and whether a change
+    /// was said.
+    mission_watch: Option<(usize, u32, bool)>,
+    /// STATUSTEXT said before the autopilot is latched, sent when it is.
+    early_status: Vec<(MavSeverity, String)>,
+}
+
+/// The path of a mission downloaded from the autopilot, for [`Core::path_downloaded`].
+#[derive(Debug, Clone)]
+pub struct PathFromAutopilot {
+    pub items: usize,
+    pub opaque_id: u32,
+    pub waypoints: Vec<[f64; 2]>,
+    pub skipped: Vec<String>,
+    pub origin: Option<[f64; 3]>,
+    pub origin_source: String,
 }
 
 impl Core {
@@ -197,6 +213,8 @@ impl Core {
             next_signing_persist: 0.0,
             vision_resets: 0,
             height_default_warned: false,
+            mission_watch: None,
+            early_status: Vec::new(),
             last_anchor_rows: Vec::new(),
             cfg,
         };
@@ -215,6 +233,60 @@ impl Core {
         }
         core.persist_if_changed();
         Ok(core)
+    }
+
+    /// The path came from the autopilot's mission: record it (the waypoints flown, the items
+    /// skipped, the origin), tell the pilot, and watch for a mission changed later.
+    pub fn path_downloaded(&mut self, now: f64, d: PathFromAutopilot) {
+        self.now = now;
+        self.mission_watch = Some((d.items, d.opaque_id, false));
+        let len = crate::math::geometry::arc_length(self.mission.path());
+        let text = format!(
+            "ganpd: path from the autopilot: {} waypoints, {len:.0} m",
+            d.waypoints.len()
+        );
+        // Said once the link is latched (a ground station hears the vehicle's system then).
+        self.early_status
+            .push((MavSeverity::MAV_SEVERITY_INFO, text));
+        for w in d.skipped.iter().take(3) {
+            let text = format!("ganpd: mission {w}");
+            self.early_status
+                .push((MavSeverity::MAV_SEVERITY_WARNING, text));
+        }
+        self.record(Record::PathDownloaded {
+            t: now,
+            items: d.items,
+            opaque_id: d.opaque_id,
+            waypoints: d.waypoints,
+            skipped: d.skipped,
+            origin: d.origin,
+            origin_source: d.origin_source,
+        });
+    }
+
+    /// A MISSION_CURRENT after the download: a different mission id or item count means the
+    /// operator uploaded another mission; it is not flown, and said once.
+    fn watch_mission(&mut self, now: f64, m: &mavlink::dialects::common::MISSION_CURRENT_DATA) {
+        let Some((items, id, told)) = self.mission_watch else {
+            return;
+        };
+        if told {
+            return;
+        }
+        let other_id = id != 0 && m.mission_id != 0 && m.mission_id != id;
+        let other_count = m.total != u16::MAX && usize::from(m.total) != items;
+        if other_id || other_count {
+            self.mission_watch = Some((items, id, true));
+            let what = format!(
+                "now {} items (id {}), downloaded {items} (id {id})",
+                m.total, m.mission_id
+            );
+            self.status(
+                MavSeverity::MAV_SEVERITY_WARNING,
+                "ganpd: mission changed on the autopilot; ignored",
+            );
+            self.record(Record::MissionChanged { t: now, what });
+        }
     }
 
     /// Sign every frame sent and check every frame received; `base` is the signing timestamp
@@ -460,6 +532,11 @@ impl Core {
                             continue;
                         }
                     }
+                    if let mavlink::dialects::common::MavMessage::MISSION_CURRENT(m) = &f.msg {
+                        if f.header.system_id == u32::from(self.cfg.mavlink.system_id) {
+                            self.watch_mission(now, m);
+                        }
+                    }
                     self.link.handle_frame(now, &f.header, &f.msg)
                 }
                 Decoded::Error(e) => self.record(Record::MavlinkInput {
@@ -512,6 +589,11 @@ impl Core {
                 to: Phase::Landed, ..
             } => {
                 self.on_landed(now);
+            }
+            LinkEvent::Latched { .. } => {
+                for (sev, text) in std::mem::take(&mut self.early_status) {
+                    self.status(sev, &text);
+                }
             }
             LinkEvent::HeartbeatLost => {
                 self.status(

@@ -254,6 +254,21 @@ fn log_record(r: &Record) {
         Record::Airborne { height_m, .. } => tracing::info!(height_m, "airborne"),
         Record::DropFailed { id, detail, .. } => tracing::warn!(%id, %detail, "drop failed"),
         Record::BecameAnchor { id, x, y, .. } => tracing::info!(?id, x, y, "became an anchor"),
+        Record::PathDownloaded {
+            items,
+            waypoints,
+            skipped,
+            origin_source,
+            ..
+        } => {
+            tracing::info!(items, waypoints = ?waypoints, origin = %origin_source, "path downloaded from the autopilot");
+            for w in skipped {
+                tracing::warn!("mission {w}");
+            }
+        }
+        Record::MissionChanged { what, .. } => {
+            tracing::warn!(%what, "autopilot mission changed; ignored")
+        }
         Record::Start { seed, resumed, .. } => {
             tracing::info!(seed, resumed, "flight record started")
         }

@@ -7,13 +7,18 @@
 use super::core::Core;
 use super::run::{self, DriverSettings, Sinks};
 use super::state::{self, Loaded};
-use crate::config::{self, DaemonConfig, EX_CONFIG, EndChoice, LogFormat};
+use crate::config::{self, DaemonConfig, EX_CONFIG, EndChoice, LogFormat, PathSource};
 use crate::mav::signing;
 use crate::mission::scenario::Scenario;
 use std::path::{Path, PathBuf};
 
 /// `sysexits.h` EX_DATAERR: the state file is corrupt.
 pub const EX_DATAERR: u8 = 65;
+/// `sysexits.h` EX_UNAVAILABLE: the autopilot gave no mission to fly.
+pub const EX_UNAVAILABLE: u8 = 69;
+/// How long start-up waits for the autopilot's mission (`mission.path_source = "autopilot"`),
+/// seconds: under systemd's 90 s start timeout, so a failure is an exit that names it.
+pub const DOWNLOAD_WITHIN_S: f64 = 60.0;
 /// `sysexits.h` EX_IOERR: an endpoint could not be opened or written.
 pub const EX_IOERR: u8 = 74;
 
@@ -119,8 +124,11 @@ pub type Prepared = (DaemonConfig, Scenario, Option<Vec<[f64; 2]>>);
 pub fn prepare(config_file: Option<&Path>) -> Result<Prepared, Stop> {
     let cfg = config::load(&config::Sources::standard(config_file))
         .map_err(|e| stop(EX_CONFIG, e.to_string()))?;
-    let scenario = Scenario::load(&cfg.mission.scenario)
-        .map_err(|e| stop(EX_CONFIG, format!("mission.scenario: {e}")))?;
+    let scenario = match cfg.mission.path_source {
+        PathSource::Scenario => Scenario::load(&cfg.mission.scenario),
+        PathSource::Autopilot => Scenario::load_without_path(&cfg.mission.scenario),
+    }
+    .map_err(|e| stop(EX_CONFIG, format!("mission.scenario: {e}")))?;
     let next = match (&cfg.mission.end_action, &cfg.mission.next_path) {
         (EndChoice::Continue, Some(p)) => Some(
             load_next_path(p).map_err(|e| stop(EX_CONFIG, format!("mission.next_path: {e}")))?,
@@ -170,8 +178,54 @@ pub fn main(config_file: Option<PathBuf>, fresh: bool) -> Result<(), Stop> {
         }
         Err(e) => return Err(stop(EX_IOERR, format!("{}: {e}", state_file.display()))),
     };
+    let rt = tokio::runtime::Builder::new_current_thread()
+        .enable_all()
+        .build()
+        .map_err(|e| stop(EX_IOERR, format!("tokio runtime: {e}")))?;
+    let mut scenario = scenario;
+    let mut downloaded = None;
+    if cfg.mission.path_source == PathSource::Autopilot {
+        match restored.as_ref().filter(|s| s.progress.path.len() >= 2) {
+            Some(s) => {
+                // Resumed: the path downloaded before the restart, never a newer mission.
+                scenario.waypoints = s
+                    .progress
+                    .path
+                    .iter()
+                    .map(|q| crate::math::geometry::Vec2::new(q[0], q[1]))
+                    .collect();
+                tracing::info!("path from the state file (downloaded before the restart)");
+            }
+            None => {
+                let clock = crate::daemon::clock::Clock::wall();
+                let d = rt
+                    .block_on(super::download::download_path(
+                        &cfg,
+                        &clock,
+                        DOWNLOAD_WITHIN_S,
+                    ))
+                    .map_err(|e| {
+                        stop(
+                            EX_UNAVAILABLE,
+                            format!("mission.path_source = \"autopilot\": {e}"),
+                        )
+                    })?;
+                scenario.waypoints = d.path.waypoints.clone();
+                scenario.check_start().map_err(|(_, why)| {
+                    stop(
+                        EX_UNAVAILABLE,
+                        format!("mission.path_source = \"autopilot\": the mission's first waypoint: {why}"),
+                    )
+                })?;
+                downloaded = Some(d);
+            }
+        }
+    }
     let mut core = Core::new(cfg.clone(), &scenario, next, restored.as_ref())
         .map_err(|e| stop(EX_DATAERR, format!("{}: {e}", state_file.display())))?;
+    if let Some(d) = &downloaded {
+        core.path_downloaded(0.0, d.for_core());
+    }
     if let Some(path) = &cfg.mavlink.signing_key_file {
         let key = signing::key_from_file(path)
             .map_err(|e| stop(EX_CONFIG, format!("key `mavlink.signing_key_file`: {e}")))?;
@@ -222,10 +276,6 @@ pub fn main(config_file: Option<PathBuf>, fresh: bool) -> Result<(), Stop> {
         clock: std::sync::Arc::new(crate::daemon::clock::Clock::wall()),
     };
     let serial = run::serial_port_opener(cfg.serial.port.clone(), cfg.serial.baud);
-    let rt = tokio::runtime::Builder::new_current_thread()
-        .enable_all()
-        .build()
-        .map_err(|e| stop(EX_IOERR, format!("tokio runtime: {e}")))?;
     let result = rt.block_on(async move {
         let shutdown = async {
             let mut term =

@@ -127,7 +127,8 @@ struct RawScenario {
     spare_anchors: usize,
     spare_ids: Option<Vec<String>>,
     anchor: Vec<RawAnchor>,
-    path: RawPath,
+    #[serde(default)]
+    path: Option<RawPath>,
     #[serde(default)]
     path_spacing_m: Option<f64>,
     #[serde(default)]
@@ -165,7 +166,8 @@ struct ScenarioToml {
     tie_margin_m: f64,
     ranging: crate::math::ranging::RangeCalibration,
     anchor: Vec<AnchorToml>,
-    path: PathToml,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    path: Option<PathToml>,
 }
 
 #[derive(Serialize)]
@@ -208,9 +210,9 @@ impl From<&Scenario> for ScenarioToml {
                     z: a.z,
                 })
                 .collect(),
-            path: PathToml {
+            path: (!s.waypoints.is_empty()).then(|| PathToml {
                 waypoints: s.waypoints.iter().map(|p| [p.x, p.y]).collect(),
-            },
+            }),
         }
     }
 }
@@ -380,6 +382,14 @@ impl Scenario {
     pub fn to_toml(&self) -> String {
         toml::to_string(&ScenarioToml::from(self)).expect("plain data serialises")
     }
+
+    /// As [`Scenario::to_toml`] without `[path]`: what a daemon that downloads its path from
+    /// the autopilot reads.
+    pub fn to_toml_without_path(&self) -> String {
+        let mut t = ScenarioToml::from(self);
+        t.path = None;
+        toml::to_string(&t).expect("plain data serialises")
+    }
 }
 
 /// A short address: exactly 4 hex digits; returned upper case.
@@ -396,6 +406,22 @@ impl Scenario {
 
     /// Parse and validate scenario TOML; `file` names the source in errors.
     pub fn parse(file: &str, text: &str) -> Result<Self, ScenarioError> {
+        Self::parse_with(file, text, true)
+    }
+
+    /// Read a scenario whose `[path]` may be missing: the daemon with
+    /// `mission.path_source = "autopilot"` downloads the path and sets `waypoints` (empty until
+    /// then).
+    pub fn load_without_path(path: &Path) -> Result<Self, ScenarioError> {
+        let file = path.display().to_string();
+        let text = std::fs::read_to_string(path).map_err(|e| ScenarioError::Io {
+            file: file.clone(),
+            message: e.to_string(),
+        })?;
+        Self::parse_with(&file, &text, false)
+    }
+
+    fn parse_with(file: &str, text: &str, path_required: bool) -> Result<Self, ScenarioError> {
         let raw: RawScenario = toml::from_str(text).map_err(|e| ScenarioError::Parse {
             file: file.to_string(),
             message: e.to_string().trim_end().to_string(),
@@ -446,7 +472,16 @@ impl Scenario {
         let anchors = surveyed_anchors(&raw.anchor, &mut seen, &bad)?;
         let spare_ids_listed = raw.spare_ids.is_some();
         let spare_ids = spare_ids(raw.spare_ids, raw.spare_anchors, &mut seen, &bad)?;
-        let waypoints = waypoints(raw.path, &bad)?;
+        let waypoints = match raw.path {
+            Some(p) => waypoints(p, &bad)?,
+            None if !path_required => Vec::new(),
+            None => {
+                return Err(bad(
+                    "path",
+                    "missing: give `[path] waypoints` or `rrt`".into(),
+                ));
+            }
+        };
         let g = raw.ganp;
         check_ganp(&g, pdop_max, &bad)?;
         if let Some((key, hint)) = raw.greedy.invalid() {
@@ -494,11 +529,23 @@ impl Scenario {
             tie_margin_m,
             ranging,
         };
-        let start = s.waypoints[0];
-        let a0 = s.anchor_positions();
-        let p0 = selected_pdop(&a0, start, s.range_max_m, s.selection);
-        if p0 > s.pdop_max {
-            return Err(bad(
+        if !s.waypoints.is_empty() {
+            s.check_start()
+                .map_err(|(key, message)| bad(key, message))?;
+        }
+        Ok(s)
+    }
+
+    /// The path's start must be covered by the surveyed anchors (PDoP within p^m): the key and
+    /// the reason when it is not. Checked on load, and on a path downloaded later.
+    pub fn check_start(&self) -> Result<(), (&'static str, String)> {
+        let Some(&start) = self.waypoints.first() else {
+            return Err(("path", "no path".into()));
+        };
+        let a0 = self.anchor_positions();
+        let p0 = selected_pdop(&a0, start, self.range_max_m, self.selection);
+        if p0 > self.pdop_max {
+            return Err((
                 "path.waypoints[0]",
                 format!(
                     "the start ({:.2}, {:.2}) is not covered by the surveyed anchors: PDoP {} > pdop_max {}",
@@ -509,11 +556,11 @@ impl Scenario {
                     } else {
                         "inf (fewer than 4 in range)".into()
                     },
-                    s.pdop_max
+                    self.pdop_max
                 ),
             ));
         }
-        Ok(s)
+        Ok(())
     }
 
     /// Map positions of the surveyed anchors.

@@ -180,6 +180,19 @@ pub enum Record {
         x: f64,
         y: f64,
     },
+    /// The exploration path came from the autopilot's mission (`mission.path_source =
+    /// "autopilot"`): the waypoints flown (map frame), the items skipped, the origin used.
+    PathDownloaded {
+        t: f64,
+        items: usize,
+        opaque_id: u32,
+        waypoints: Vec<[f64; 2]>,
+        skipped: Vec<String>,
+        origin: Option<[f64; 3]>,
+        origin_source: String,
+    },
+    /// The autopilot's mission changed after the path was downloaded: ignored.
+    MissionChanged { t: f64, what: String },
 }
 
 impl Record {
@@ -204,6 +217,8 @@ impl Record {
             Record::PlanRequest { .. } => "plan_request",
             Record::PlanResult { .. } => "plan_result",
             Record::BecameAnchor { .. } => "became_anchor",
+            Record::PathDownloaded { .. } => "path_downloaded",
+            Record::MissionChanged { .. } => "mission_changed",
         }
     }
 
@@ -227,7 +242,9 @@ impl Record {
             | Record::Failsafe { t, .. }
             | Record::PlanRequest { t, .. }
             | Record::PlanResult { t, .. }
-            | Record::BecameAnchor { t, .. } => Some(*t),
+            | Record::BecameAnchor { t, .. }
+            | Record::PathDownloaded { t, .. }
+            | Record::MissionChanged { t, .. } => Some(*t),
         }
     }
 

@@ -13,6 +13,7 @@
 //! `reject_mode` (the next OFFBOARD/GUIDED request is refused once), `release_fails` (times),
 //! `double_release` (id, offset_m: a second module falls with the next anchor),
 //! `pilot_takeover` (duration_s: the pilot switches to position hold, then back),
+//! `mission_upload` (another mission on the autopilot; with `--serve-mission`),
 //! `wind` (east_m_s, north_m_s), `restart` (down_s: the daemon is killed and started again from
 //! its state file).
 
@@ -51,6 +52,8 @@ pub enum FaultKind {
     DoubleRelease { id: String, offset_m: f64 },
     /// The pilot takes the vehicle (position hold) and gives it back after `duration_s`.
     PilotTakeover { duration_s: f64 },
+    /// The operator uploads another mission to the autopilot (a new mission id).
+    MissionUpload,
     /// Wind drift from now on.
     Wind { east_m_s: f64, north_m_s: f64 },
     /// The daemon is killed, and started again after `down_s`.

@@ -55,6 +55,10 @@ pub struct SitlOptions {
     /// Autopilot parameters that differ from the README's settings (NAME, value): a
     /// misconfigured vehicle for `ganpd check`.
     pub params: Vec<(String, f64)>,
+    /// The vehicle serves the scenario's path as its mission (global frame around its
+    /// GPS_GLOBAL_ORIGIN) and the daemon, given the scenario without `[path]` and
+    /// `mission.path_source = "autopilot"`, downloads it.
+    pub serve_mission: bool,
 }
 
 impl SitlOptions {
@@ -74,6 +78,7 @@ impl SitlOptions {
             external_port: None,
             join_delay_s: 2.0,
             params: Vec::new(),
+            serve_mission: false,
         }
     }
 }
@@ -347,6 +352,9 @@ fn daemon_config(o: &SitlOptions, scenario_path: &Path, vehicle_port: u16) -> Da
     c.state.dir = o.log_dir.join("state");
     c.log.dir = o.log_dir.clone();
     c.failsafe.action_after_s = 10.0;
+    if o.serve_mission {
+        c.mission.path_source = crate::config::PathSource::Autopilot;
+    }
     c
 }
 
@@ -354,6 +362,12 @@ fn daemon_config(o: &SitlOptions, scenario_path: &Path, vehicle_port: u16) -> Da
 pub fn run_sitl(o: &SitlOptions) -> Result<SitlReport, String> {
     std::fs::create_dir_all(&o.log_dir).map_err(|e| format!("{}: {e}", o.log_dir.display()))?;
     let scen_path = match &o.scenario_path {
+        _ if o.serve_mission => {
+            let p = o.log_dir.join("scenario-without-path.toml");
+            let text = o.scenario.to_toml_without_path();
+            std::fs::write(&p, text).map_err(|e| format!("{}: {e}", p.display()))?;
+            p
+        }
         Some(p) => p.clone(),
         None => {
             let p = o.log_dir.join("scenario.toml");
@@ -398,18 +412,39 @@ async fn fly(o: &SitlOptions, scen_path: &Path) -> Result<SitlReport, String> {
         clock: clock.clone(),
     };
     let start_daemon = |restored: Option<Snapshot>| -> Result<Daemon, String> {
-        let core = Core::new(cfg.clone(), s, None, restored.as_ref())?;
         let (stop_tx, stop_rx) = tokio::sync::oneshot::channel::<()>();
         let opener = serial_opener(clock.clone(), world.clone(), port_tx.clone());
-        let h = tokio::spawn(run::run(
-            core,
-            opener,
-            drivers.clone(),
-            sinks.clone(),
-            async move {
-                let _ = stop_rx.await;
-            },
-        ));
+        let stop = async move {
+            let _ = stop_rx.await;
+        };
+        let resumed_path = restored
+            .as_ref()
+            .filter(|r| r.progress.path.len() >= 2)
+            .map(|r| r.progress.path.clone());
+        if !o.serve_mission || resumed_path.is_some() {
+            // A restart of a downloaded flight resumes its stored path, as `ganpd run` does.
+            let mut s = s.clone();
+            if let Some(p) = resumed_path.filter(|_| o.serve_mission) {
+                s.waypoints = p.iter().map(|q| Vec2::new(q[0], q[1])).collect();
+            }
+            let core = Core::new(cfg.clone(), &s, None, restored.as_ref())?;
+            let h = tokio::spawn(run::run(core, opener, drivers.clone(), sinks.clone(), stop));
+            return Ok((h, stop_tx));
+        }
+        // The path from the vehicle's mission first, then the core, as `ganpd run` does.
+        let (cfg, mut s, clock) = (cfg.clone(), s.clone(), clock.clone());
+        let (drivers, sinks) = (drivers.clone(), sinks.clone());
+        let h = tokio::spawn(async move {
+            let io = |e: String| std::io::Error::other(e);
+            let d = crate::daemon::download::download_path(&cfg, &clock, 60.0)
+                .await
+                .map_err(io)?;
+            s.waypoints = d.path.waypoints.clone();
+            s.check_start().map_err(|(_, why)| io(why))?;
+            let mut core = Core::new(cfg, &s, None, restored.as_ref()).map_err(io)?;
+            core.path_downloaded(clock.now(), d.for_core());
+            run::run(core, opener, drivers, sinks, stop).await
+        });
         Ok((h, stop_tx))
     };
     // In process: start the daemon. External: a pty for its serial port, and wait for it.

@@ -92,6 +92,13 @@ pub struct SimVehicle {
     pub pilot_until: f64,
     /// The parameters it answers PARAM_REQUEST_READ with: the README's settings.
     pub params: Vec<(String, f64, MavParamType)>,
+    /// The mission it serves (MISSION_REQUEST_LIST / _INT), its id, and its geographic
+    /// origin (GPS_GLOBAL_ORIGIN): [`SimVehicle::serve_mission`].
+    pub mission: Vec<MISSION_ITEM_INT_DATA>,
+    pub mission_id: u32,
+    pub geo_origin: crate::mav::mission::Geo,
+    /// The companion acknowledged a complete download.
+    pub mission_acked: bool,
     /// NAMED_VALUE_FLOAT STATE from the companion, latest.
     pub companion_state: Option<crate::mission::State>,
     /// STATUSTEXT lines received.
@@ -176,6 +183,14 @@ impl SimVehicle {
             handback_times: Vec::new(),
             pilot_until: f64::NEG_INFINITY,
             params: readme_params(c.flavour),
+            mission: Vec::new(),
+            mission_id: 0,
+            geo_origin: crate::mav::mission::Geo {
+                lat_deg: 46.0667,
+                lon_deg: 11.15,
+                alt_m: 194.0,
+            },
+            mission_acked: false,
             companion_state: None,
             statustext: Vec::new(),
             fail_releases: 0,
@@ -228,6 +243,53 @@ impl SimVehicle {
             Flavour::Px4 => PX4_OFFBOARD,
             Flavour::Ardupilot => AP_GUIDED,
         };
+    }
+
+    /// Serve `waypoints` (map frame) as the mission an operator uploaded: NAV_TAKEOFF, a
+    /// NAV_WAYPOINT each (global frame, relative altitude, around [`SimVehicle::geo_origin`]),
+    /// a DO_CHANGE_SPEED after the first (which the companion must skip and name), NAV_LAND.
+    pub fn serve_mission(&mut self, waypoints: &[Vec2], height_m: f64, mission_id: u32) {
+        let item = |seq: usize, command: MavCmd, p: Option<Vec2>| {
+            let (x, y) = match p {
+                Some(p) => {
+                    let [n, e, _] = self.c.ned.point(p, height_m);
+                    let (lat, lon) = self.geo_origin.lat_lon(n, e);
+                    ((lat * 1e7).round() as i32, (lon * 1e7).round() as i32)
+                }
+                None => (0, 0),
+            };
+            MISSION_ITEM_INT_DATA {
+                param1: if command == MavCmd::MAV_CMD_DO_CHANGE_SPEED {
+                    1.0
+                } else {
+                    0.0
+                },
+                param2: 0.0,
+                param3: 0.0,
+                param4: 0.0,
+                x,
+                y,
+                z: height_m as f32,
+                seq: seq as u16,
+                command,
+                target_system: 0,
+                target_component: 0,
+                frame: MavFrame::MAV_FRAME_GLOBAL_RELATIVE_ALT,
+                current: u8::from(seq == 0),
+                autocontinue: 1,
+                mission_type: MavMissionType::MAV_MISSION_TYPE_MISSION,
+            }
+        };
+        let mut m = vec![item(0, MavCmd::MAV_CMD_NAV_TAKEOFF, None)];
+        for (k, p) in waypoints.iter().enumerate() {
+            m.push(item(m.len(), MavCmd::MAV_CMD_NAV_WAYPOINT, Some(*p)));
+            if k == 0 {
+                m.push(item(m.len(), MavCmd::MAV_CMD_DO_CHANGE_SPEED, None));
+            }
+        }
+        m.push(item(m.len(), MavCmd::MAV_CMD_NAV_LAND, None));
+        self.mission = m;
+        self.mission_id = mission_id;
     }
 
     /// The pilot takes the vehicle at `now` (position hold: POSCTL / LOITER) and keeps it for
@@ -337,6 +399,32 @@ impl SimVehicle {
             MavMessage::COMMAND_LONG(c) if c.target_system == self.c.system_id => {
                 self.command(now, h, c)
             }
+            MavMessage::MISSION_REQUEST_LIST(r)
+                if r.target_system == self.c.system_id
+                    && r.mission_type == MavMissionType::MAV_MISSION_TYPE_MISSION =>
+            {
+                self.out
+                    .push_back(MavMessage::MISSION_COUNT(MISSION_COUNT_DATA {
+                        count: self.mission.len() as u16,
+                        target_system: h.system_id as u8,
+                        target_component: h.component_id,
+                        mission_type: MavMissionType::MAV_MISSION_TYPE_MISSION,
+                        opaque_id: self.mission_id,
+                    }));
+            }
+            MavMessage::MISSION_REQUEST_INT(r) if r.target_system == self.c.system_id => {
+                if let Some(i) = self.mission.get(usize::from(r.seq)) {
+                    self.out
+                        .push_back(MavMessage::MISSION_ITEM_INT(MISSION_ITEM_INT_DATA {
+                            target_system: h.system_id as u8,
+                            target_component: h.component_id,
+                            ..*i
+                        }));
+                }
+            }
+            MavMessage::MISSION_ACK(a) if a.target_system == self.c.system_id => {
+                self.mission_acked = a.mavtype == MavMissionResult::MAV_MISSION_ACCEPTED;
+            }
             MavMessage::PARAM_REQUEST_READ(r) if r.target_system == self.c.system_id => {
                 let name = r.param_id.to_str().unwrap_or("").trim_end_matches('\0');
                 let k = if r.param_index >= 0 {
@@ -431,6 +519,10 @@ impl SimVehicle {
                 Flavour::Ardupilot => MAV_RESULT_FAILED,
                 Flavour::Px4 => MAV_RESULT_UNSUPPORTED,
             },
+            MavCmd::MAV_CMD_REQUEST_MESSAGE if c.param1 == 49.0 => {
+                self.send_origin();
+                MAV_RESULT_ACCEPTED
+            }
             MavCmd::MAV_CMD_NAV_LAND => {
                 self.landing = true;
                 self.custom_mode = match self.c.flavour {
@@ -591,6 +683,17 @@ impl SimVehicle {
         self.telemetry(now);
     }
 
+    fn send_origin(&mut self) {
+        let g = self.geo_origin;
+        self.out
+            .push_back(MavMessage::GPS_GLOBAL_ORIGIN(GPS_GLOBAL_ORIGIN_DATA {
+                latitude: (g.lat_deg * 1e7).round() as i32,
+                longitude: (g.lon_deg * 1e7).round() as i32,
+                altitude: (g.alt_m * 1e3).round() as i32,
+                time_usec: 0,
+            }));
+    }
+
     fn telemetry(&mut self, now: f64) {
         if now >= self.next_fast {
             self.next_fast = now + 0.1;
@@ -632,6 +735,15 @@ impl SimVehicle {
             };
             if self.armed {
                 base |= MavModeFlag::MAV_MODE_FLAG_SAFETY_ARMED;
+            }
+            if !self.mission.is_empty() {
+                self.out
+                    .push_back(MavMessage::MISSION_CURRENT(MISSION_CURRENT_DATA {
+                        seq: 0,
+                        total: self.mission.len() as u16,
+                        mission_id: self.mission_id,
+                        ..Default::default()
+                    }));
             }
             self.out.push_back(MavMessage::HEARTBEAT(HEARTBEAT_DATA {
                 custom_mode: self.custom_mode,

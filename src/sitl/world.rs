@@ -83,6 +83,9 @@ impl World {
             link_down_until: f64::NEG_INFINITY,
             join_delay_s: o.join_delay_s.max(0.0),
         };
+        if o.serve_mission {
+            w.vehicle.serve_mission(&s.waypoints, s.altitude_m, 0x4D31);
+        }
         for (name, v) in &o.params {
             match w.vehicle.params.iter_mut().find(|(n, _, _)| n == name) {
                 Some(p) => p.1 = *v,
@@ -119,6 +122,12 @@ impl World {
             FaultKind::RejectMode => self.vehicle.reject_next_mode = true,
             // The next `times` releases answer FAILED.
             FaultKind::ReleaseFails { times } => self.vehicle.fail_releases = *times,
+            FaultKind::MissionUpload => {
+                // The operator uploads another mission: two waypoints, a new id.
+                let id = self.vehicle.mission_id.wrapping_add(1);
+                let other = [Vec2::new(0.0, 0.0), Vec2::new(5.0, 0.0)];
+                self.vehicle.serve_mission(&other, 1.5, id);
+            }
             FaultKind::PilotTakeover { duration_s } => {
                 self.vehicle.pilot_takeover(now, *duration_s);
             }
