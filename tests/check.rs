@@ -214,3 +214,33 @@ fn ganpd_run_without_a_mission_on_the_autopilot_exits_69_and_says_why() {
     );
     let _ = std::fs::remove_dir_all(d);
 }
+
+#[test]
+fn the_tlv_interface_and_signed_frames_check_too() {
+    // dwm_loc_get polling instead of the lec stream; MAVLink 2 signing on (a passphrase key):
+    // the check signs its requests and the simulated autopilot still answers them.
+    let d = dir("tlv");
+    let key = d.join("mavlink.key");
+    std::fs::write(&key, "correct horse battery staple\n").unwrap();
+    let (mut sim, dev, port) = sim_vehicle(&d, &[]);
+    let cfg = config(
+        &d,
+        &dev,
+        port,
+        &format!("signing_key_file = \"{}\"\naccept_unsigned = true\n", key.display()),
+    );
+    let text = std::fs::read_to_string(&cfg).unwrap();
+    std::fs::write(
+        &cfg,
+        text.replace("[serial]\n", "[serial]\ninterface = \"tlv\"\n"),
+    )
+    .unwrap();
+    let (code, text) = check(&cfg, "10");
+    let _ = sim.kill();
+    let _ = sim.wait();
+    assert_eq!(code, 0, "{text}");
+    assert!(line(&text, "ok", "serial").unwrap().contains("(tlv)"), "{text}");
+    assert!(line(&text, "ok", "signing").is_some(), "{text}");
+    assert!(line(&text, "ok", "EKF2_EV_CTRL").is_some(), "{text}");
+    let _ = std::fs::remove_dir_all(d);
+}

@@ -105,7 +105,8 @@ pub fn main(config_file: Option<&Path>, waits: Waits) -> u8 {
 /// start-up.
 async fn check_mission(cfg: &DaemonConfig) -> Vec<Finding> {
     let clock = super::clock::Clock::wall();
-    match super::download::download_path(cfg, &clock, 20.0).await {
+    let mut signing = check_signing(cfg).ok().flatten();
+    match super::download::download_path(cfg, &clock, 20.0, signing.as_mut()).await {
         Ok(d) => {
             let w = &d.path.waypoints;
             let len = crate::math::geometry::arc_length(w);
@@ -135,6 +136,25 @@ async fn check_mission(cfg: &DaemonConfig) -> Vec<Finding> {
             ),
         )],
     }
+}
+
+/// The signing of `mavlink.signing_key_file` at the wall clock's timestamp, if configured.
+fn check_signing(cfg: &DaemonConfig) -> Result<Option<crate::mav::signing::Signing>, String> {
+    use crate::mav::signing;
+    let Some(path) = &cfg.mavlink.signing_key_file else {
+        return Ok(None);
+    };
+    let key = signing::key_from_file(path).map_err(|e| format!("mavlink.signing_key_file: {e}"))?;
+    let now_us = std::time::SystemTime::now()
+        .duration_since(std::time::UNIX_EPOCH)
+        .map(|d| d.as_micros())
+        .unwrap_or(0);
+    Ok(Some(signing::Signing::new(
+        key,
+        cfg.mavlink.signing_link_id,
+        signing::timestamp_from_unix_us(now_us),
+        cfg.mavlink.accept_unsigned,
+    )))
 }
 
 fn mission_line(cfg: &DaemonConfig, s: &Scenario) -> Finding {
@@ -311,17 +331,28 @@ async fn check_autopilot(cfg: &DaemonConfig, wait_s: f64) -> Vec<Finding> {
         Autopilot::Ardupilot => Flavour::Ardupilot,
     };
     let mut out = Vec::new();
-    if cfg.mavlink.signing_key_file.is_some() {
+    let mut signing = match check_signing(cfg) {
+        Ok(s) => s,
+        Err(e) => {
+            out.push(Finding::new(Level::Failed, "signing", e));
+            None
+        }
+    };
+    if signing.is_some() {
         out.push(Finding::new(
-            Level::Warning,
+            Level::Ok,
             "signing",
-            "on in the config; the check's requests go unsigned, an autopilot that requires signatures will not answer them",
+            "key read; the check's frames are signed",
         ));
     }
     let mut seq = 0u8;
     let mut send = |mav: &mut Mav, m: &MavMessage| {
-        let b = encode(sys, comp, seq, m);
+        let mut b = encode(sys, comp, seq, m);
         seq = seq.wrapping_add(1);
+        if let Some(s) = signing.as_mut() {
+            let ts = s.timestamp();
+            s.sign(&mut b, ts);
+        }
         send_mav(mav, b);
     };
     let hb = MavMessage::HEARTBEAT(HEARTBEAT_DATA {

@@ -10,6 +10,7 @@ use crate::config::DaemonConfig;
 use crate::mav::codec::{Decoded, Decoder, encode};
 use crate::mav::frame::NedFromMap;
 use crate::mav::mission::{Download, Geo, MissionDownload, MissionPath, mission_path};
+use crate::mav::signing::Signing;
 use mavlink::dialects::common::{
     COMMAND_LONG_DATA, HEARTBEAT_DATA, MavAutopilot, MavCmd, MavMessage, MavModeFlag, MavState,
     MavType,
@@ -51,10 +52,12 @@ impl Downloaded {
 }
 
 /// Download the autopilot's mission within `within_s` seconds of `clock`.
+/// With `signing`, every frame sent is signed (and its timestamps carry on into the core's).
 pub async fn download_path(
     cfg: &DaemonConfig,
     clock: &Clock,
     within_s: f64,
+    mut signing: Option<&mut Signing>,
 ) -> Result<Downloaded, String> {
     let addr = &cfg.mavlink.address;
     let mut mav: Mav = open_mavlink(addr)
@@ -63,7 +66,12 @@ pub async fn download_path(
     let (sys, comp) = (cfg.mavlink.system_id, cfg.mavlink.component_id);
     let mut seq = 0u8;
     let mut send = |mav: &mut Mav, m: &MavMessage| {
-        send_mav(mav, encode(sys, comp, seq, m));
+        let mut b = encode(sys, comp, seq, m);
+        if let Some(s) = signing.as_deref_mut() {
+            let ts = s.timestamp();
+            s.sign(&mut b, ts);
+        }
+        send_mav(mav, b);
         seq = seq.wrapping_add(1);
     };
     let hb = MavMessage::HEARTBEAT(HEARTBEAT_DATA {

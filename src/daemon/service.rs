@@ -178,6 +178,40 @@ pub fn main(config_file: Option<PathBuf>, fresh: bool) -> Result<(), Stop> {
         }
         Err(e) => return Err(stop(EX_IOERR, format!("{}: {e}", state_file.display()))),
     };
+    // Signing first: the path download signs its frames too, and the core's timestamps carry
+    // on from the download's.
+    let mut signing = None;
+    if let Some(path) = &cfg.mavlink.signing_key_file {
+        let key = signing::key_from_file(path)
+            .map_err(|e| stop(EX_CONFIG, format!("key `mavlink.signing_key_file`: {e}")))?;
+        let now_us = std::time::SystemTime::now()
+            .duration_since(std::time::UNIX_EPOCH)
+            .map(|d| d.as_micros())
+            .unwrap_or(0);
+        // A companion without a real-time clock can boot in the past: never go below the
+        // persisted timestamp.
+        let base = signing::timestamp_from_unix_us(now_us).max(
+            restored
+                .as_ref()
+                .and_then(|s| s.signing_timestamp)
+                .unwrap_or(0),
+        );
+        tracing::info!(
+            link_id = cfg.mavlink.signing_link_id,
+            accept_unsigned = cfg.mavlink.accept_unsigned,
+            "MAVLink 2 signing on (key from {})",
+            path.display()
+        );
+        signing = Some((
+            signing::Signing::new(
+                key,
+                cfg.mavlink.signing_link_id,
+                base,
+                cfg.mavlink.accept_unsigned,
+            ),
+            base,
+        ));
+    }
     let rt = tokio::runtime::Builder::new_current_thread()
         .enable_all()
         .build()
@@ -203,6 +237,7 @@ pub fn main(config_file: Option<PathBuf>, fresh: bool) -> Result<(), Stop> {
                         &cfg,
                         &clock,
                         DOWNLOAD_WITHIN_S,
+                        signing.as_mut().map(|(s, _)| s),
                     ))
                     .map_err(|e| {
                         stop(
@@ -226,36 +261,8 @@ pub fn main(config_file: Option<PathBuf>, fresh: bool) -> Result<(), Stop> {
     if let Some(d) = &downloaded {
         core.path_downloaded(0.0, d.for_core());
     }
-    if let Some(path) = &cfg.mavlink.signing_key_file {
-        let key = signing::key_from_file(path)
-            .map_err(|e| stop(EX_CONFIG, format!("key `mavlink.signing_key_file`: {e}")))?;
-        let now_us = std::time::SystemTime::now()
-            .duration_since(std::time::UNIX_EPOCH)
-            .map(|d| d.as_micros())
-            .unwrap_or(0);
-        // A companion without a real-time clock can boot in the past: never go below the
-        // persisted timestamp.
-        let base = signing::timestamp_from_unix_us(now_us).max(
-            restored
-                .as_ref()
-                .and_then(|s| s.signing_timestamp)
-                .unwrap_or(0),
-        );
-        tracing::info!(
-            link_id = cfg.mavlink.signing_link_id,
-            accept_unsigned = cfg.mavlink.accept_unsigned,
-            "MAVLink 2 signing on (key from {})",
-            path.display()
-        );
-        core.enable_signing(
-            signing::Signing::new(
-                key,
-                cfg.mavlink.signing_link_id,
-                base,
-                cfg.mavlink.accept_unsigned,
-            ),
-            base,
-        );
+    if let Some((sig, base)) = signing {
+        core.enable_signing(sig, base);
     }
     let mavlink = cfg.mavlink.address.clone();
     let unix = std::time::SystemTime::now()

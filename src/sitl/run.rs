@@ -436,7 +436,7 @@ async fn fly(o: &SitlOptions, scen_path: &Path) -> Result<SitlReport, String> {
         let (drivers, sinks) = (drivers.clone(), sinks.clone());
         let h = tokio::spawn(async move {
             let io = |e: String| std::io::Error::other(e);
-            let d = crate::daemon::download::download_path(&cfg, &clock, 60.0)
+            let d = crate::daemon::download::download_path(&cfg, &clock, 60.0, None)
                 .await
                 .map_err(io)?;
             s.waypoints = d.path.waypoints.clone();
