@@ -227,7 +227,10 @@ fn the_tlv_interface_and_signed_frames_check_too() {
         &d,
         &dev,
         port,
-        &format!("signing_key_file = \"{}\"\naccept_unsigned = true\n", key.display()),
+        &format!(
+            "signing_key_file = \"{}\"\naccept_unsigned = true\n",
+            key.display()
+        ),
     );
     let text = std::fs::read_to_string(&cfg).unwrap();
     std::fs::write(
@@ -239,7 +242,10 @@ fn the_tlv_interface_and_signed_frames_check_too() {
     let _ = sim.kill();
     let _ = sim.wait();
     assert_eq!(code, 0, "{text}");
-    assert!(line(&text, "ok", "serial").unwrap().contains("(tlv)"), "{text}");
+    assert!(
+        line(&text, "ok", "serial").unwrap().contains("(tlv)"),
+        "{text}"
+    );
     assert!(line(&text, "ok", "signing").is_some(), "{text}");
     assert!(line(&text, "ok", "EKF2_EV_CTRL").is_some(), "{text}");
     let _ = std::fs::remove_dir_all(d);

@@ -16,9 +16,7 @@ use crate::mav::link::Address;
 use crate::mav::preflight::{Expect, Finding, Level, ParamReader, judge, parameters};
 use crate::mission::scenario::Scenario;
 use crate::nav::anchors::fmt_id;
-use mavlink::dialects::common::{
-    HEARTBEAT_DATA, MavAutopilot, MavMessage, MavModeFlag, MavState, MavType,
-};
+use mavlink::dialects::common::{MavAutopilot, MavMessage, MavState};
 use std::collections::BTreeSet;
 use std::path::Path;
 use std::time::{Duration, Instant};
@@ -355,14 +353,7 @@ async fn check_autopilot(cfg: &DaemonConfig, wait_s: f64) -> Vec<Finding> {
         }
         send_mav(mav, b);
     };
-    let hb = MavMessage::HEARTBEAT(HEARTBEAT_DATA {
-        custom_mode: 0,
-        mavtype: MavType::MAV_TYPE_ONBOARD_CONTROLLER,
-        autopilot: MavAutopilot::MAV_AUTOPILOT_INVALID,
-        base_mode: MavModeFlag::empty(),
-        system_status: MavState::MAV_STATE_STANDBY,
-        mavlink_version: 3,
-    });
+    let hb = crate::mav::autopilot::companion_heartbeat(MavState::MAV_STATE_STANDBY);
     let t0 = Instant::now();
     let now = || t0.elapsed().as_secs_f64();
     let mut dec = Decoder::new();

@@ -11,10 +11,7 @@ use crate::mav::codec::{Decoded, Decoder, encode};
 use crate::mav::frame::NedFromMap;
 use crate::mav::mission::{Download, Geo, MissionDownload, MissionPath, mission_path};
 use crate::mav::signing::Signing;
-use mavlink::dialects::common::{
-    COMMAND_LONG_DATA, HEARTBEAT_DATA, MavAutopilot, MavCmd, MavMessage, MavModeFlag, MavState,
-    MavType,
-};
+use mavlink::dialects::common::{COMMAND_LONG_DATA, MavAutopilot, MavCmd, MavMessage, MavState};
 use std::time::Duration;
 
 /// GPS_GLOBAL_ORIGIN's message id, for MAV_CMD_REQUEST_MESSAGE.
@@ -74,14 +71,7 @@ pub async fn download_path(
         send_mav(mav, b);
         seq = seq.wrapping_add(1);
     };
-    let hb = MavMessage::HEARTBEAT(HEARTBEAT_DATA {
-        custom_mode: 0,
-        mavtype: MavType::MAV_TYPE_ONBOARD_CONTROLLER,
-        autopilot: MavAutopilot::MAV_AUTOPILOT_INVALID,
-        base_mode: MavModeFlag::empty(),
-        system_status: MavState::MAV_STATE_BOOT,
-        mavlink_version: 3,
-    });
+    let hb = crate::mav::autopilot::companion_heartbeat(MavState::MAV_STATE_BOOT);
     let t0 = clock.now();
     let mut dec = Decoder::new();
     let mut buf = vec![0u8; 65536];

@@ -686,14 +686,7 @@ impl Autopilot {
 
     /// Our HEARTBEAT: an onboard controller with the vehicle's system id.
     pub fn heartbeat(&self, state: MavState) -> MavMessage {
-        MavMessage::HEARTBEAT(HEARTBEAT_DATA {
-            custom_mode: 0,
-            mavtype: MavType::MAV_TYPE_ONBOARD_CONTROLLER,
-            autopilot: MavAutopilot::MAV_AUTOPILOT_INVALID,
-            base_mode: MavModeFlag::empty(),
-            system_status: state,
-            mavlink_version: 3,
-        })
+        companion_heartbeat(state)
     }
 
     /// A position setpoint in local NED (metres), position-only type mask, with yaw.
@@ -753,6 +746,18 @@ impl Autopilot {
             name: name.into(),
         })
     }
+}
+
+/// The companion's HEARTBEAT: an onboard controller, no autopilot of its own.
+pub fn companion_heartbeat(state: MavState) -> MavMessage {
+    MavMessage::HEARTBEAT(HEARTBEAT_DATA {
+        custom_mode: 0,
+        mavtype: MavType::MAV_TYPE_ONBOARD_CONTROLLER,
+        autopilot: MavAutopilot::MAV_AUTOPILOT_INVALID,
+        base_mode: MavModeFlag::empty(),
+        system_status: state,
+        mavlink_version: 3,
+    })
 }
 
 #[cfg(test)]

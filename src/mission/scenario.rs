@@ -217,6 +217,16 @@ impl From<&Scenario> for ScenarioToml {
     }
 }
 
+/// A scenario file's name (for errors) and text.
+fn read(path: &Path) -> Result<(String, String), ScenarioError> {
+    let file = path.display().to_string();
+    let text = std::fs::read_to_string(path).map_err(|e| ScenarioError::Io {
+        file: file.clone(),
+        message: e.to_string(),
+    })?;
+    Ok((file, text))
+}
+
 /// The error-maker of one scenario file: key and message in, a [`ScenarioError`] out.
 type Bad<'a> = dyn Fn(&str, String) -> ScenarioError + 'a;
 
@@ -396,11 +406,7 @@ impl Scenario {
 impl Scenario {
     /// Read and validate a scenario file.
     pub fn load(path: &Path) -> Result<Self, ScenarioError> {
-        let file = path.display().to_string();
-        let text = std::fs::read_to_string(path).map_err(|e| ScenarioError::Io {
-            file: file.clone(),
-            message: e.to_string(),
-        })?;
+        let (file, text) = read(path)?;
         Self::parse(&file, &text)
     }
 
@@ -413,11 +419,7 @@ impl Scenario {
     /// `mission.path_source = "autopilot"` downloads the path and sets `waypoints` (empty until
     /// then).
     pub fn load_without_path(path: &Path) -> Result<Self, ScenarioError> {
-        let file = path.display().to_string();
-        let text = std::fs::read_to_string(path).map_err(|e| ScenarioError::Io {
-            file: file.clone(),
-            message: e.to_string(),
-        })?;
+        let (file, text) = read(path)?;
         Self::parse_with(&file, &text, false)
     }
 
