@@ -560,7 +560,7 @@ impl Mission {
             unsettled: self
                 .binder
                 .as_ref()
-                .map(|b| b.pending().to_vec())
+                .map(Binder::persisted)
                 .unwrap_or_default(),
         }
     }

@@ -81,16 +81,19 @@ pub struct PendingDrop {
     pub label: u16,
     /// The address came from `spare_ids` (the anchor is in the map under `label`).
     pub listed: bool,
-    /// Release time, mission seconds; NaN after a restart until the next epoch reopens the
-    /// window (the daemon's clock starts again with the process).
+    /// Release time, mission seconds (after a restart, the first epoch's: the daemon's clock
+    /// starts again with the process, so the window reopens then).
     pub t: f64,
     /// The drone's estimate at the drop, map frame.
     pub estimate: [f64; 2],
     /// Its covariance, row-major, m^2.
     pub covariance: [f64; 4],
-    /// New ids heard in the window.
-    #[serde(default)]
+    /// New ids heard in the window (not persisted: a restart hears them again).
+    #[serde(skip)]
     pub candidates: Vec<Candidate>,
+    /// Restored after a restart: the window reopens at the next epoch.
+    #[serde(skip)]
+    reopen: bool,
 }
 
 impl PendingDrop {
@@ -111,6 +114,7 @@ impl PendingDrop {
             estimate: [estimate.x, estimate.y],
             covariance: [cov[(0, 0)], cov[(0, 1)], cov[(1, 0)], cov[(1, 1)]],
             candidates: Vec::new(),
+            reopen: false,
         }
     }
 
@@ -160,7 +164,11 @@ impl Binder {
     pub fn new(settings: BindingSettings, pending: Vec<PendingDrop>) -> Self {
         let pending = pending
             .into_iter()
-            .map(|p| PendingDrop { t: f64::NAN, ..p })
+            .map(|p| PendingDrop {
+                reopen: true,
+                candidates: Vec::new(),
+                ..p
+            })
             .collect();
         Self {
             settings,
@@ -185,6 +193,19 @@ impl Binder {
         &self.pending
     }
 
+    /// What a restart needs of the drops still waiting: without the candidates heard so far,
+    /// so that the persisted state changes when a drop is released or settled, not at every
+    /// epoch of its window.
+    pub fn persisted(&self) -> Vec<PendingDrop> {
+        self.pending
+            .iter()
+            .map(|p| PendingDrop {
+                candidates: Vec::new(),
+                ..p.clone()
+            })
+            .collect()
+    }
+
     /// One epoch of ranges at `now`, the tag `altitude_m` above the dropped anchors' plane and,
     /// if known, at `position` (the latest fix). `cal` corrects the ranges' bias.
     pub fn observe(
@@ -199,8 +220,9 @@ impl Binder {
         let s = self.settings;
         let mut out = Vec::new();
         for p in &mut self.pending {
-            if p.t.is_nan() {
+            if p.reopen {
                 p.t = now;
+                p.reopen = false;
             }
         }
         for r in ranges {
@@ -396,7 +418,13 @@ mod tests {
         let site = v2(10.0, 10.0);
         b.expect(drop_at(1, 0xD001, false, 0.0, site));
         let both = [(0x5001, site), (0x7777, site + v2(0.3, 0.0))];
-        let out = fly(&mut b, &m, 0.1, 2.0, site, &both);
+        // Two epochs: both heard, neither yet agreeing 3 times; heard in the window, but not
+        // in what is persisted.
+        let during = fly(&mut b, &m, 0.1, 0.2, site, &both);
+        assert!(during.is_empty(), "{during:?}");
+        assert_eq!(b.pending()[0].candidates.len(), 2);
+        assert!(b.persisted()[0].candidates.is_empty());
+        let out = fly(&mut b, &m, 0.3, 2.0, site, &both);
         assert_eq!(out.len(), 1, "{out:?}");
         let Binding::Ambiguous { ids, .. } = &out[0] else {
             panic!("{out:?}")
@@ -500,6 +528,11 @@ mod tests {
         let site = v2(10.0, 10.0);
         let p = drop_at(1, 0xD001, false, 500.0, site);
         let mut b = Binder::new(BindingSettings::default(), vec![p]);
+        // Persisted again before any epoch: a number, not a NaN (JSON has none), and no
+        // candidates.
+        let text = serde_json::to_string(&b.persisted()).unwrap();
+        let back: Vec<PendingDrop> = serde_json::from_str(&text).unwrap();
+        assert_eq!((back.len(), back[0].t), (1, 500.0), "{text}");
         // The restarted daemon's clock starts again near 0: the window is open from then.
         let out = fly(&mut b, &m, 3.0, 4.5, site, &[(0x5001, site)]);
         assert!(
