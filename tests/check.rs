@@ -61,6 +61,14 @@ fn config(dir: &Path, serial: &str, port: u16, extra: &str) -> PathBuf {
     cfg
 }
 
+/// Add `line` to table `[table]` of the config file `cfg` (which `config` wrote).
+fn add_key(cfg: &Path, table: &str, line: &str) {
+    let text = std::fs::read_to_string(cfg).unwrap();
+    let head = format!("[{table}]\n");
+    assert!(text.contains(&head), "no [{table}] in {}", cfg.display());
+    std::fs::write(cfg, text.replace(&head, &format!("{head}{line}\n"))).unwrap();
+}
+
 fn check(cfg: &Path, wait: &str) -> (i32, String) {
     let out = Command::new(env!("CARGO_BIN_EXE_ganpd"))
         .args(["check", "--heartbeat-wait", wait, "--config"])
@@ -114,12 +122,7 @@ fn the_autopilots_mission_is_checked_when_it_is_the_path() {
     let d = dir("mission");
     let (mut sim, dev, port) = sim_vehicle(&d, &["--serve-mission"]);
     let cfg = config(&d, &dev, port, "");
-    let text = std::fs::read_to_string(&cfg).unwrap();
-    std::fs::write(
-        &cfg,
-        text.replace("[mission]\n", "[mission]\npath_source = \"autopilot\"\n"),
-    )
-    .unwrap();
+    add_key(&cfg, "mission", "path_source = \"autopilot\"");
     let (code, text) = check(&cfg, "10");
     let _ = sim.kill();
     let _ = sim.wait();
@@ -193,12 +196,7 @@ fn ganpd_run_without_a_mission_on_the_autopilot_exits_69_and_says_why() {
             d.join("log").display()
         ),
     );
-    let text = std::fs::read_to_string(&cfg).unwrap();
-    std::fs::write(
-        &cfg,
-        text.replace("[mission]\n", "[mission]\npath_source = \"autopilot\"\n"),
-    )
-    .unwrap();
+    add_key(&cfg, "mission", "path_source = \"autopilot\"");
     let out = Command::new(env!("CARGO_BIN_EXE_ganpd"))
         .args(["run", "--config"])
         .arg(&cfg)
@@ -232,12 +230,7 @@ fn the_tlv_interface_and_signed_frames_check_too() {
             key.display()
         ),
     );
-    let text = std::fs::read_to_string(&cfg).unwrap();
-    std::fs::write(
-        &cfg,
-        text.replace("[serial]\n", "[serial]\ninterface = \"tlv\"\n"),
-    )
-    .unwrap();
+    add_key(&cfg, "serial", "interface = \"tlv\"");
     let (code, text) = check(&cfg, "10");
     let _ = sim.kill();
     let _ = sim.wait();

@@ -6,7 +6,7 @@
 //! 78 for a configuration error (as `ganpd run`).
 
 use super::run::{Mav, open_mavlink, recv_mav, send_mav, serial_port_opener};
-use super::service::prepare;
+use super::service::{prepare, signing_from_config};
 use crate::config::{Autopilot, DaemonConfig, EX_CONFIG, PathSource};
 use crate::dwm::session::{Session, SessionEvent, SessionSettings};
 use crate::dwm::shell::SessionTiming;
@@ -138,21 +138,9 @@ async fn check_mission(cfg: &DaemonConfig) -> Vec<Finding> {
 
 /// The signing of `mavlink.signing_key_file` at the wall clock's timestamp, if configured.
 fn check_signing(cfg: &DaemonConfig) -> Result<Option<crate::mav::signing::Signing>, String> {
-    use crate::mav::signing;
-    let Some(path) = &cfg.mavlink.signing_key_file else {
-        return Ok(None);
-    };
-    let key = signing::key_from_file(path).map_err(|e| format!("mavlink.signing_key_file: {e}"))?;
-    let now_us = std::time::SystemTime::now()
-        .duration_since(std::time::UNIX_EPOCH)
-        .map(|d| d.as_micros())
-        .unwrap_or(0);
-    Ok(Some(signing::Signing::new(
-        key,
-        cfg.mavlink.signing_link_id,
-        signing::timestamp_from_unix_us(now_us),
-        cfg.mavlink.accept_unsigned,
-    )))
+    signing_from_config(cfg, None)
+        .map(|s| s.map(|(s, _)| s))
+        .map_err(|e| format!("mavlink.signing_key_file: {e}"))
 }
 
 fn mission_line(cfg: &DaemonConfig, s: &Scenario) -> Finding {

@@ -48,6 +48,43 @@ impl Downloaded {
     }
 }
 
+/// The path a daemon of `cfg` flies, set in `scenario.waypoints`: the scenario's own; with
+/// `mission.path_source = "autopilot"` the path stored in `restored` (a restart resumes the
+/// mission it downloaded, never a newer one), else the mission downloaded now (within
+/// `within_s`), whose start the surveyed anchors must cover. Returns the download, for
+/// [`super::core::Core::path_downloaded`]; errors name the key.
+pub async fn prepare_path(
+    cfg: &DaemonConfig,
+    scenario: &mut crate::mission::scenario::Scenario,
+    restored: Option<&super::state::Snapshot>,
+    clock: &Clock,
+    within_s: f64,
+    signing: Option<&mut Signing>,
+) -> Result<Option<Downloaded>, String> {
+    if cfg.mission.path_source == crate::config::PathSource::Scenario {
+        return Ok(None);
+    }
+    if let Some(s) = restored.filter(|s| s.progress.path.len() >= 2) {
+        scenario.waypoints = s
+            .progress
+            .path
+            .iter()
+            .map(|q| crate::math::geometry::Vec2::new(q[0], q[1]))
+            .collect();
+        tracing::info!("path from the state file (downloaded before the restart)");
+        return Ok(None);
+    }
+    let key = "mission.path_source = \"autopilot\"";
+    let d = download_path(cfg, clock, within_s, signing)
+        .await
+        .map_err(|e| format!("{key}: {e}"))?;
+    scenario.waypoints = d.path.waypoints.clone();
+    scenario
+        .check_start()
+        .map_err(|(_, why)| format!("{key}: the mission's first waypoint: {why}"))?;
+    Ok(Some(d))
+}
+
 /// Download the autopilot's mission within `within_s` seconds of `clock`.
 /// With `signing`, every frame sent is signed (and its timestamps carry on into the core's).
 pub async fn download_path(

@@ -138,6 +138,30 @@ pub fn prepare(config_file: Option<&Path>) -> Result<Prepared, Stop> {
     Ok((cfg, scenario, next))
 }
 
+/// The signing `mavlink.signing_key_file` asks for (`None` without a key), starting at the
+/// wall clock's timestamp and never below `floor`; with that start.
+pub fn signing_from_config(
+    cfg: &DaemonConfig,
+    floor: Option<u64>,
+) -> Result<Option<(signing::Signing, u64)>, String> {
+    let Some(path) = &cfg.mavlink.signing_key_file else {
+        return Ok(None);
+    };
+    let key = signing::key_from_file(path)?;
+    let now_us = std::time::SystemTime::now()
+        .duration_since(std::time::UNIX_EPOCH)
+        .map(|d| d.as_micros())
+        .unwrap_or(0);
+    let base = signing::timestamp_from_unix_us(now_us).max(floor.unwrap_or(0));
+    let s = signing::Signing::new(
+        key,
+        cfg.mavlink.signing_link_id,
+        base,
+        cfg.mavlink.accept_unsigned,
+    );
+    Ok(Some((s, base)))
+}
+
 /// Run the service until SIGINT/SIGTERM.
 pub fn main(config_file: Option<PathBuf>, fresh: bool) -> Result<(), Stop> {
     let (cfg, scenario, next) = prepare(config_file.as_deref())?;
@@ -180,82 +204,35 @@ pub fn main(config_file: Option<PathBuf>, fresh: bool) -> Result<(), Stop> {
     };
     // Signing first: the path download signs its frames too, and the core's timestamps carry
     // on from the download's.
-    let mut signing = None;
+    // A companion without a real-time clock can boot in the past: never go below the
+    // persisted timestamp.
+    let floor = restored.as_ref().and_then(|s| s.signing_timestamp);
+    let mut signing = signing_from_config(&cfg, floor)
+        .map_err(|e| stop(EX_CONFIG, format!("key `mavlink.signing_key_file`: {e}")))?;
     if let Some(path) = &cfg.mavlink.signing_key_file {
-        let key = signing::key_from_file(path)
-            .map_err(|e| stop(EX_CONFIG, format!("key `mavlink.signing_key_file`: {e}")))?;
-        let now_us = std::time::SystemTime::now()
-            .duration_since(std::time::UNIX_EPOCH)
-            .map(|d| d.as_micros())
-            .unwrap_or(0);
-        // A companion without a real-time clock can boot in the past: never go below the
-        // persisted timestamp.
-        let base = signing::timestamp_from_unix_us(now_us).max(
-            restored
-                .as_ref()
-                .and_then(|s| s.signing_timestamp)
-                .unwrap_or(0),
-        );
         tracing::info!(
             link_id = cfg.mavlink.signing_link_id,
             accept_unsigned = cfg.mavlink.accept_unsigned,
             "MAVLink 2 signing on (key from {})",
             path.display()
         );
-        signing = Some((
-            signing::Signing::new(
-                key,
-                cfg.mavlink.signing_link_id,
-                base,
-                cfg.mavlink.accept_unsigned,
-            ),
-            base,
-        ));
     }
     let rt = tokio::runtime::Builder::new_current_thread()
         .enable_all()
         .build()
         .map_err(|e| stop(EX_IOERR, format!("tokio runtime: {e}")))?;
     let mut scenario = scenario;
-    let mut downloaded = None;
-    if cfg.mission.path_source == PathSource::Autopilot {
-        match restored.as_ref().filter(|s| s.progress.path.len() >= 2) {
-            Some(s) => {
-                // Resumed: the path downloaded before the restart, never a newer mission.
-                scenario.waypoints = s
-                    .progress
-                    .path
-                    .iter()
-                    .map(|q| crate::math::geometry::Vec2::new(q[0], q[1]))
-                    .collect();
-                tracing::info!("path from the state file (downloaded before the restart)");
-            }
-            None => {
-                let clock = crate::daemon::clock::Clock::wall();
-                let d = rt
-                    .block_on(super::download::download_path(
-                        &cfg,
-                        &clock,
-                        DOWNLOAD_WITHIN_S,
-                        signing.as_mut().map(|(s, _)| s),
-                    ))
-                    .map_err(|e| {
-                        stop(
-                            EX_UNAVAILABLE,
-                            format!("mission.path_source = \"autopilot\": {e}"),
-                        )
-                    })?;
-                scenario.waypoints = d.path.waypoints.clone();
-                scenario.check_start().map_err(|(_, why)| {
-                    stop(
-                        EX_UNAVAILABLE,
-                        format!("mission.path_source = \"autopilot\": the mission's first waypoint: {why}"),
-                    )
-                })?;
-                downloaded = Some(d);
-            }
-        }
-    }
+    let clock = crate::daemon::clock::Clock::wall();
+    let downloaded = rt
+        .block_on(super::download::prepare_path(
+            &cfg,
+            &mut scenario,
+            restored.as_ref(),
+            &clock,
+            DOWNLOAD_WITHIN_S,
+            signing.as_mut().map(|(s, _)| s),
+        ))
+        .map_err(|e| stop(EX_UNAVAILABLE, e))?;
     let mut core = Core::new(cfg.clone(), &scenario, next, restored.as_ref())
         .map_err(|e| stop(EX_DATAERR, format!("{}: {e}", state_file.display())))?;
     if let Some(d) = &downloaded {

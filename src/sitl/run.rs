@@ -417,32 +417,31 @@ async fn fly(o: &SitlOptions, scen_path: &Path) -> Result<SitlReport, String> {
         let stop = async move {
             let _ = stop_rx.await;
         };
-        let resumed_path = restored
-            .as_ref()
-            .filter(|r| r.progress.path.len() >= 2)
-            .map(|r| r.progress.path.clone());
-        if !o.serve_mission || resumed_path.is_some() {
-            // A restart of a downloaded flight resumes its stored path, as `ganpd run` does.
-            let mut s = s.clone();
-            if let Some(p) = resumed_path.filter(|_| o.serve_mission) {
-                s.waypoints = p.iter().map(|q| Vec2::new(q[0], q[1])).collect();
-            }
-            let core = Core::new(cfg.clone(), &s, None, restored.as_ref())?;
+        if !o.serve_mission {
+            let core = Core::new(cfg.clone(), s, None, restored.as_ref())?;
             let h = tokio::spawn(run::run(core, opener, drivers.clone(), sinks.clone(), stop));
             return Ok((h, stop_tx));
         }
-        // The path from the vehicle's mission first, then the core, as `ganpd run` does.
+        // The path from the vehicle's mission (or the state file's on a restart), then the
+        // core, as `ganpd run` does.
         let (cfg, mut s, clock) = (cfg.clone(), s.clone(), clock.clone());
         let (drivers, sinks) = (drivers.clone(), sinks.clone());
         let h = tokio::spawn(async move {
             let io = |e: String| std::io::Error::other(e);
-            let d = crate::daemon::download::download_path(&cfg, &clock, 60.0, None)
-                .await
-                .map_err(io)?;
-            s.waypoints = d.path.waypoints.clone();
-            s.check_start().map_err(|(_, why)| io(why))?;
+            let d = crate::daemon::download::prepare_path(
+                &cfg,
+                &mut s,
+                restored.as_ref(),
+                &clock,
+                60.0,
+                None,
+            )
+            .await
+            .map_err(io)?;
             let mut core = Core::new(cfg, &s, None, restored.as_ref()).map_err(io)?;
-            core.path_downloaded(clock.now(), d.for_core());
+            if let Some(d) = d {
+                core.path_downloaded(clock.now(), d.for_core());
+            }
             run::run(core, opener, drivers, sinks, stop).await
         });
         Ok((h, stop_tx))
