@@ -207,7 +207,9 @@ impl PlanOutcome {
             PlanOutcome::Plan(p) => format!(
                 "plan of {} anchors{}",
                 p.manoeuvre.anchor_count(),
-                if p.stats.margin_relaxed {
+                if p.stats.detour_relaxed {
+                    " (margin and detour limit relaxed to p^m)"
+                } else if p.stats.margin_relaxed {
                     " (margin relaxed to p^m)"
                 } else {
                     ""
@@ -270,10 +272,53 @@ pub struct PlanStats {
     pub generations: u32,
     /// No placement met margin * p^m, so the plan holds the horizon to p^m itself.
     pub margin_relaxed: bool,
+    /// No placement kept its detours within p* either, so the plan holds path and detours to
+    /// p^m itself (the last step before infeasible; see [`plan`]).
+    pub detour_relaxed: bool,
 }
 
 /// Run the planner the request names.
+///
+/// The searching planners (GANP, greedy, lookahead) relax the path margin to p^m themselves.
+/// When they still find nothing and the detours are held under p* < p^m, the request is
+/// asked once more with path and detours both held to p^m: p* is the paper's reserve on the
+/// detours, p^m the limit the drone must never cross, and a plan within p^m is better than
+/// holding on the no-placement failsafe. That happens when the drone already stands where
+/// the map's PDoP is above p* (two modules released at one site take two of the tag's nearest
+/// 4 there, say): every detour starts above p*. The plan says so (`detour_relaxed`).
 pub fn plan(req: &PlanRequest) -> PlanOutcome {
+    let first = plan_as_given(req);
+    let searching = matches!(
+        req.planner,
+        PlannerKind::Ganp(_) | PlannerKind::Greedy(_) | PlannerKind::Lookahead(_)
+    );
+    let PlanOutcome::Infeasible { stats, .. } = &first else {
+        return first;
+    };
+    if !searching || req.budget == 0 || req.limits.detour_factor >= 1.0 {
+        return first;
+    }
+    let mut relaxed = req.clone();
+    relaxed.limits.margin = 1.0;
+    relaxed.limits.detour_factor = 1.0;
+    if let PlannerKind::Ganp(g) = &mut relaxed.planner {
+        g.margin = 1.0;
+        g.detour_factor = 1.0;
+    }
+    match plan_as_given(&relaxed) {
+        PlanOutcome::Plan(mut p) => {
+            p.stats.evaluations += stats.evaluations;
+            p.stats.ga_runs += stats.ga_runs;
+            p.stats.generations += stats.generations;
+            p.stats.margin_relaxed = true;
+            p.stats.detour_relaxed = true;
+            PlanOutcome::Plan(p)
+        }
+        _ => first,
+    }
+}
+
+fn plan_as_given(req: &PlanRequest) -> PlanOutcome {
     match &req.planner {
         PlannerKind::Ganp(settings) => ganp::plan(req, settings),
         PlannerKind::Greedy(settings) => greedy::plan(req, settings),
@@ -292,5 +337,119 @@ pub fn needs_plan(req: &PlanRequest) -> bool {
         PlannerKind::Lookahead(settings) => greedy::needs_plan(req, &settings.greedy),
         PlannerKind::Trivial { .. } => trivial::triggered(req),
         PlannerKind::Offline { sites } => offline::next_site_due(req, sites).is_some(),
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::math::geometry::v2;
+    use crate::math::pdop::Selection;
+
+    /// The request a SITL flight made after two modules fell at one site (the daemon keeps
+    /// both at the drop estimate): under the nearest 4 they take two places at q_7, where the
+    /// drone stands at PDoP 1.67 in the map, so every detour starts above p* = 1.425.
+    fn pair_at_one_site(planner: PlannerKind) -> PlanRequest {
+        let pair = v2(10.267686332215717, 3.0629926455955285);
+        let mut limits = Limits::new(1.5, 60.0, &GanpSettings::default());
+        limits.selection = Selection::Nearest;
+        limits.range_margin_m = 1.0;
+        limits.tie_margin_m = 0.3;
+        PlanRequest {
+            anchors: vec![
+                v2(0.0, 0.0),
+                v2(5.0, 0.0),
+                v2(5.0, 5.0),
+                v2(0.0, 5.0),
+                v2(4.07002412105535, -3.2426402087264448),
+                pair,
+                pair,
+            ],
+            path: (0..61).map(|k| v2(2.5 + k as f64, 2.5)).collect(),
+            index: 7,
+            budget: 18,
+            limits,
+            seed: 3,
+            planner,
+            pattern_start: 0,
+            verified_until: None,
+        }
+    }
+
+    #[test]
+    fn a_drone_already_above_p_star_gets_a_plan_within_p_m() {
+        let req = pair_at_one_site(PlannerKind::Lookahead(LookaheadSettings::default()));
+        assert!(req.limits.pdop(&req.anchors, req.path[7]) > req.limits.detour_limit());
+        // As given, nothing fits: every detour starts above p*.
+        assert!(matches!(
+            plan_as_given(&req),
+            PlanOutcome::Infeasible { .. }
+        ));
+        let PlanOutcome::Plan(p) = plan(&req) else {
+            panic!("no plan within p^m")
+        };
+        assert!(p.stats.detour_relaxed && p.stats.margin_relaxed);
+        assert!(
+            plan(&req)
+                .label()
+                .ends_with("(margin and detour limit relaxed to p^m)")
+        );
+        // The whole flown timeline (detours included; sampled at the planner's 0.5 m, since
+        // the drone stands above p^m at q_7 and the first few decimetres of any way out are
+        // where it already is) within p^m, and past the blocking point q_8.
+        assert!(
+            p.predicted_max_pdop <= req.limits.pdop_max,
+            "{}",
+            p.predicted_max_pdop
+        );
+        assert!(p.horizon_end > 8, "{}", p.horizon_end);
+        let check = manoeuvre::Timeline::for_limits(&req.limits).check(
+            &req.anchors,
+            &req.path,
+            req.index,
+            p.horizon_end,
+            &p.manoeuvre,
+            &req.limits,
+            0.5,
+            None,
+        );
+        assert!(
+            check.max_pdop <= req.limits.pdop_max + 1e-9,
+            "{}",
+            check.max_pdop
+        );
+    }
+
+    #[test]
+    fn the_detour_is_relaxed_only_when_nothing_fits_as_given() {
+        // An ordinary request is planned as given: no relaxation flagged.
+        let req = greedy::corridor_request(
+            Selection::Nearest,
+            120,
+            PlannerKind::Lookahead(LookaheadSettings::default()),
+        );
+        let PlanOutcome::Plan(p) = plan(&req) else {
+            panic!("no plan")
+        };
+        assert!(!p.stats.detour_relaxed);
+        let same = |a: &PlanOutcome, b: &PlanOutcome| {
+            a.label() == b.label()
+                && match (a, b) {
+                    (PlanOutcome::Plan(x), PlanOutcome::Plan(y)) => {
+                        x.manoeuvre == y.manoeuvre && x.horizon_end == y.horizon_end
+                    }
+                    _ => true,
+                }
+        };
+        assert!(same(&plan(&req), &plan_as_given(&req)));
+        // A rule-based planner is never relaxed, nor a request with p* = p^m already.
+        let mut flat = pair_at_one_site(PlannerKind::Lookahead(LookaheadSettings::default()));
+        flat.limits.detour_factor = 1.0;
+        assert!(same(&plan(&flat), &plan_as_given(&flat)));
+        assert!(matches!(plan(&flat), PlanOutcome::Plan(_)));
+        // With no spare, infeasible stays infeasible.
+        let mut empty = pair_at_one_site(PlannerKind::Greedy(GreedySettings::default()));
+        empty.budget = 0;
+        assert!(matches!(plan(&empty), PlanOutcome::Infeasible { .. }));
     }
 }
