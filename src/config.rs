@@ -361,6 +361,7 @@ impl DaemonConfig {
             residual_gate: self.ranging.residual_gate,
             range_max_m: s.range_max_m,
             refine: true,
+            ..FusionSettings::default()
         };
         m
     }

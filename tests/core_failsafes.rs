@@ -378,13 +378,15 @@ fn pdop_above_the_limit_holds_at_the_last_good_point() {
     let mut r = Rig::new(config(), SCENARIO);
     r.flying();
     r.run(1.0);
-    // A gust carries the vehicle far down the corridor, beyond what the anchors cover.
+    // The vehicle is put far down the corridor, beyond what the anchors cover. No vehicle
+    // flies 40 m in a step, so the fusion refuses the fixes there for its jump window
+    // (0.5 s, `fusion::plausible_step`) before it takes them.
     r.pos[0] = 45.0;
     r.target = None;
-    // Not at once: the map's PDoP must stay above p^m for failsafe.pdop_hold_s (1 s).
+    // Not at once: the map's PDoP must then stay above p^m for failsafe.pdop_hold_s (1 s).
     r.run(0.5);
     assert!(!r.failsafes().iter().any(|f| f.starts_with("PdopHigh")));
-    r.run(1.0);
+    r.run(1.5);
     assert!(
         r.failsafes().iter().any(|f| f.starts_with("PdopHigh")),
         "{:?}",

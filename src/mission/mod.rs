@@ -366,6 +366,8 @@ pub struct Mission {
     verified_until: Option<usize>,
     plan_calls: u64,
     fix: Option<FusedFix>,
+    /// When `fix` was accepted.
+    fix_t: Option<f64>,
     target: Option<Vec2>,
     route: Vec<Vec2>,
     outputs: VecDeque<Output>,
@@ -415,6 +417,7 @@ impl Mission {
             verified_until: None,
             plan_calls: 0,
             fix: None,
+            fix_t: None,
             target: None,
             route: Vec::new(),
             outputs: VecDeque::new(),
@@ -543,8 +546,12 @@ impl Mission {
         let prior = self.fix.as_ref().map(|f| f.fix.position);
         self.observe_bindings(ranges, altitude_m, prior);
         let fused = fuse(&self.map, ranges, altitude_m, prior, None, &self.cfg.fusion)?;
+        if let (Some(p), Some(t0)) = (prior, self.fix_t) {
+            crate::nav::fusion::plausible_step(&self.cfg.fusion, p, fused.fix.position, now - t0)?;
+        }
         self.observe_offsets(ranges, altitude_m, fused.fix.position);
         self.fix = Some(fused);
+        self.fix_t = Some(now);
         Ok(())
     }
 
@@ -595,7 +602,16 @@ impl Mission {
     /// Offset observations: for each uncorrected dropped anchor heard, a fix without it and
     /// the horizontal range to it.
     fn observe_offsets(&mut self, ranges: &[RangeSample], altitude_m: f64, prior: Vec2) {
-        if !self.cfg.offset.enabled {
+        // Off by default for bound anchors (3-anchor fixes of a 4-anchor tag are no better than
+        // their drop estimate); always on for the ids of an ambiguous release, which sit at the
+        // drop estimate though one of them fell elsewhere (0.8 m in the SITL fault), and whose
+        // error otherwise passes into every drop placed after them.
+        let any_ambiguous = self
+            .map
+            .anchors()
+            .iter()
+            .any(|a| a.dropped.as_ref().is_some_and(|d| d.ambiguous));
+        if !self.cfg.offset.enabled && !any_ambiguous {
             return;
         }
         let candidates: Vec<(usize, f64)> = ranges
@@ -603,7 +619,8 @@ impl Mission {
             .filter_map(|r| {
                 let k = self.map.index_of(r.id)?;
                 let a = &self.map.anchors()[k];
-                if !a.uncorrected() {
+                let ambiguous = a.dropped.as_ref().is_some_and(|d| d.ambiguous);
+                if !a.uncorrected() || !(self.cfg.offset.enabled || ambiguous) {
                     return None;
                 }
                 let cal = a.calibration.unwrap_or(self.cfg.fusion.calibration);

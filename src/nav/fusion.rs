@@ -38,6 +38,20 @@ pub struct FusionSettings {
     /// side of the tag (a corridor); the refinement recovers the range-domain precision
     /// sigma * PDoP.
     pub refine: bool,
+    /// When a range is left out, the subsets are compared by their chi-square plus the
+    /// squared distance of their fix from the prior in units of this, metres: with 4 ranges
+    /// a subset of 3 can absorb a long range by moving the fix, and the fix 0.1 s before
+    /// tells that jump from the truth. Loose enough (1 m at 10 Hz against 0.2 m of flight
+    /// per epoch) that a stale prior does not override the ranges.
+    pub jump_sigma_m: f64,
+    /// The fastest the vehicle flies, m/s: a fix farther from the last accepted one than it
+    /// can have flown (plus `jump_floor_m`) is refused ([`plausible_step`]).
+    pub max_speed_m_s: f64,
+    /// Slack on that distance for the fixes' own noise, metres.
+    pub jump_floor_m: f64,
+    /// After this long without an accepted fix, seconds, the next fix is taken whatever it is
+    /// (shorter than the UWB-loss failsafe's 1 s, so refusals alone never trigger it).
+    pub jump_window_s: f64,
 }
 
 impl Default for FusionSettings {
@@ -49,6 +63,10 @@ impl Default for FusionSettings {
             residual_gate: 13.8,
             range_max_m: 60.0,
             refine: true,
+            jump_sigma_m: 1.0,
+            max_speed_m_s: 10.0,
+            jump_floor_m: 0.5,
+            jump_window_s: 0.5,
         }
     }
 }
@@ -80,9 +98,44 @@ pub enum FusionError {
     /// singled out).
     #[error("{ranges} ranges fail the residual test (chi-square {chi2:.1})")]
     Inconsistent { chi2: f64, ranges: usize },
+    /// The fix is farther from the last one than the vehicle can have flown (three ranges,
+    /// one of them long, fit a position metres away within the gate: three ranges leave one
+    /// degree of freedom and cannot single the long one out).
+    #[error(
+        "the fix jumped {distance_m:.2} m in {dt_s:.2} s (at most {allowed_m:.2} m is flyable): refused"
+    )]
+    Jump {
+        distance_m: f64,
+        dt_s: f64,
+        allowed_m: f64,
+    },
     /// The estimator failed.
     #[error(transparent)]
     Position(#[from] PositionError),
+}
+
+/// Whether a fix at `to` can follow the accepted fix at `from`, `dt_s` earlier: at most
+/// `max_speed_m_s * dt_s + jump_floor_m` away. Past `jump_window_s` without an accepted fix
+/// any fix is taken (a refused truth must not lock the estimate out for good).
+pub fn plausible_step(
+    settings: &FusionSettings,
+    from: Vec2,
+    to: Vec2,
+    dt_s: f64,
+) -> Result<(), FusionError> {
+    if !(dt_s >= 0.0 && dt_s < settings.jump_window_s) {
+        return Ok(());
+    }
+    let allowed_m = settings.max_speed_m_s * dt_s + settings.jump_floor_m;
+    let distance_m = (to - from).norm();
+    if distance_m > allowed_m {
+        return Err(FusionError::Jump {
+            distance_m,
+            dt_s,
+            allowed_m,
+        });
+    }
+    Ok(())
 }
 
 /// A usable range: map index, horizontal range, sigma.
@@ -159,14 +212,16 @@ pub fn fuse(
         settings.refine,
         settings.residual_gate,
     )?;
-    // Residual test: leave each used range out in turn, keep the subset that fits best, and
+    // Residual test: leave each used range out in turn, keep the subset that fits best (with
+    // its fix's jump from the prior counted, see `jump_sigma_m`), and
     // repeat while the fit fails the gate. The range-domain refinement leaves one degree of
     // freedom even with 3 ranges, so a tag that hears only 4 anchors (a DWM1001) can still
     // single out one long range. A fit that still fails the gate is refused, not returned:
     // a biased position would become the position of the next dropped anchor.
     let min_ranges = if settings.refine { 4 } else { 5 };
     while chi2 > settings.residual_gate && usable.len() >= min_ranges {
-        let mut best: Option<(usize, Fix, Vec<usize>, f64)> = None;
+        // (left out, fix, used, chi-square, chi-square + jump from the prior)
+        let mut best: Option<(usize, Fix, Vec<usize>, f64, f64)> = None;
         for &k in &used {
             let mut rest = usable.clone();
             rest.remove(k);
@@ -177,12 +232,15 @@ pub fn fuse(
                 settings.refine,
                 settings.residual_gate,
             ) {
-                if best.as_ref().is_none_or(|b| c < b.3) {
-                    best = Some((k, f, u, c));
+                let jump = prior.map_or(0.0, |p| {
+                    ((f.position - p).norm() / settings.jump_sigma_m.max(1e-3)).powi(2)
+                });
+                if best.as_ref().is_none_or(|b| c + jump < b.4) {
+                    best = Some((k, f, u, c, c + jump));
                 }
             }
         }
-        let Some((k, f, u, c)) = best else { break };
+        let Some((k, f, u, c, _)) = best else { break };
         rejected.push(usable[k].index);
         usable.remove(k);
         (fix, used, chi2) = (f, u, c);
@@ -370,6 +428,82 @@ mod tests {
             "{:?} from the prior {prior:?}",
             f.fix.position
         );
+    }
+
+    /// The four surveyed anchors of the SITL corridor (a 5 m square).
+    fn nlos_square() -> AnchorMap {
+        AnchorMap::surveyed([
+            (0x1001, v2(0.0, 0.0), 0.0),
+            (0x1002, v2(5.0, 0.0), 0.0),
+            (0x1003, v2(5.0, 5.0), 0.0),
+            (0x1004, v2(0.0, 5.0), 0.0),
+        ])
+    }
+
+    /// A SITL flight with the nlos-burst fault (2026-12-15, t = 21.57 s): the tag inside the
+    /// square of the four surveyed anchors, the range to 1003 1.6 m long. Leaving 1003 out fits
+    /// within the gate, but so does leaving 1001 out with the fix moved 1.6 m: three ranges
+    /// leave one degree of freedom, and the long range was absorbed. The fix 0.1 s before
+    /// (the prior) tells them apart; the flight took the wrong one, a 1.65 m fix jump.
+    #[test]
+    fn a_long_range_is_not_absorbed_by_a_jump_away_from_the_prior() {
+        let m = nlos_square();
+        let st = FusionSettings::default();
+        let r: Vec<RangeSample> = [
+            (0x1003, 4.79),
+            (0x1002, 3.62),
+            (0x1004, 4.51),
+            (0x1001, 4.75),
+        ]
+        .into_iter()
+        .map(|(id, range_m)| RangeSample { id, range_m })
+        .collect();
+        let (prior, truth) = (v2(3.3957, 2.6581), v2(3.4309, 2.7040));
+        let f = fuse(&m, &r, 1.5, Some(prior), None, &st).unwrap();
+        assert_eq!(f.rejected, vec![2], "1003 (map index 2) is the long one");
+        assert!(
+            (f.fix.position - truth).norm() < 0.15,
+            "{:?}, the truth {truth:?}",
+            f.fix.position
+        );
+    }
+
+    /// The same flight later (t = 20.50 s): one range lost, so three, and the one to 1003 long
+    /// by 1.6 m. The three fit a position 3.3 m from the fix 0.12 s before within the gate;
+    /// the step test refuses it, and takes a fix again once the refusals outlast its window.
+    #[test]
+    fn a_jump_no_vehicle_can_fly_is_refused() {
+        let m = nlos_square();
+        let st = FusionSettings::default();
+        let r: Vec<RangeSample> = [(0x1002, 2.5), (0x1003, 5.52)]
+            .into_iter()
+            .map(|(id, range_m)| RangeSample { id, range_m })
+            .collect();
+        let mut m = m;
+        m.add_dropped(
+            0x5001,
+            0.0,
+            v2(4.0829, -3.2541),
+            nalgebra::Matrix2::identity() * 1e-3,
+            0.0,
+        );
+        let r: Vec<RangeSample> = r
+            .into_iter()
+            .chain([RangeSample {
+                id: 0x5001,
+                range_m: 4.75,
+            }])
+            .collect();
+        let prior = v2(3.5739, 0.8371);
+        let f = fuse(&m, &r, 1.5, Some(prior), None, &st).unwrap();
+        let jump = (f.fix.position - prior).norm();
+        assert!(jump > 3.0, "the three ranges fit {:?}", f.fix.position);
+        let e = plausible_step(&st, prior, f.fix.position, 0.12).unwrap_err();
+        assert!(matches!(e, FusionError::Jump { .. }), "{e}");
+        assert!(e.to_string().contains("refused"), "{e}");
+        // A flyable step passes; so does anything after the window.
+        assert!(plausible_step(&st, prior, prior + v2(0.5, 0.3), 0.12).is_ok());
+        assert!(plausible_step(&st, prior, f.fix.position, st.jump_window_s).is_ok());
     }
 
     #[test]
