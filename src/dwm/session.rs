@@ -261,6 +261,11 @@ impl Session {
                                 "{dropped} bytes without a newline dropped at byte {offset}"
                             )))
                         }
+                        ShellEvent::Garbled { offset, bytes } => {
+                            events.push_back(SessionEvent::Unusable(format!(
+                                "{bytes} bytes of line noise (no location) at byte {offset}"
+                            )))
+                        }
                         _ => {}
                     }
                 }

@@ -39,6 +39,9 @@ pub enum ShellEvent {
     },
     /// More than [`MAX_LINE`] bytes without a newline were dropped from `offset` on.
     Overflow { offset: u64, dropped: usize },
+    /// A line with no location in it and bytes the shell never prints (control bytes other
+    /// than tab and CR, or anything above 0x7E): line noise, `bytes` long from `offset`.
+    Garbled { offset: u64, bytes: usize },
 }
 
 /// Byte-in, event-out decoder of the shell's output.
@@ -131,6 +134,15 @@ fn classify(raw: &[u8], offset: u64) -> Option<ShellEvent> {
         return prompt.then_some(ShellEvent::Prompt);
     }
     let starts: Vec<usize> = line.match_indices("DIST,").map(|(i, _)| i).collect();
+    let noise = raw
+        .iter()
+        .any(|&b| (b < 0x20 && b != b'\t' && b != b'\r' && b != 0) || b > 0x7E);
+    if starts.is_empty() && noise {
+        return Some(ShellEvent::Garbled {
+            offset,
+            bytes: raw.len() + 1,
+        });
+    }
     if starts.is_empty() {
         if line.starts_with('[') && line.contains(']') {
             return Some(ShellEvent::Log(line.to_string()));
@@ -494,6 +506,38 @@ mod tests {
             .unwrap();
         assert_eq!(m.0, LINE.len() as u64 + 2);
         assert!(!m.1.is_empty());
+    }
+
+    #[test]
+    fn line_noise_is_reported_with_its_offset_and_the_stream_survives() {
+        // Binary noise with a newline in it between two good lines (the SITL garbage fault's
+        // pattern), then a plain text line, which is not noise.
+        let noise: Vec<u8> = (0..200u8)
+            .map(|k| k.wrapping_mul(37).wrapping_add(11))
+            .collect();
+        let cut = noise.iter().position(|&b| b == b'\n').unwrap();
+        let mut bytes = format!("{LINE}\r\n").into_bytes();
+        bytes.extend_from_slice(&noise);
+        bytes.extend_from_slice(b"\r\n");
+        bytes.extend_from_slice(format!("{LINE}\r\nlec\r\n").as_bytes());
+        let evs = events(&bytes);
+        assert_eq!(locations(&evs).len(), 2, "{evs:?}");
+        let garbled: Vec<(u64, usize)> = evs
+            .iter()
+            .filter_map(|e| match e {
+                ShellEvent::Garbled { offset, bytes } => Some((*offset, *bytes)),
+                _ => None,
+            })
+            .collect();
+        let start = LINE.len() as u64 + 2;
+        assert_eq!(
+            garbled,
+            vec![
+                (start, cut + 1),
+                (start + cut as u64 + 1, noise.len() - cut - 1 + 2)
+            ]
+        );
+        assert!(evs.contains(&ShellEvent::Text("lec".into())));
     }
 
     #[test]

@@ -191,6 +191,18 @@ impl TlvDecoder {
                         self.skip(1);
                         continue 'answers;
                     }
+                    // dwm_loc_get answers a position and then the range list, always (with a
+                    // count of 0 when nothing is in range): a position followed by anything else,
+                    // or a range list whose length or contents do not hold together, is a
+                    // damaged answer, dropped like a cut one (from its first byte, the rest
+                    // scanned again), never read as an answer without ranges.
+                    Item::Invalid | Item::Found(T_STATUS, _) | Item::Incomplete
+                        if position.is_some()
+                            || matches!(rest.first(), Some(&(T_RANGES_TAG | T_RANGES_ANCHOR))) =>
+                    {
+                        self.skip(1);
+                        continue 'answers;
+                    }
                     Item::Incomplete | Item::Invalid | Item::Found(T_STATUS, _) => break,
                     Item::Found(T_POS, v) => {
                         position = Some((
@@ -226,8 +238,11 @@ impl TlvDecoder {
                     Item::Found(T_RANGES_ANCHOR, v) => {
                         let cnt = v[0] as usize;
                         let stride = (v.len() - 1).checked_div(cnt).unwrap_or(7);
-                        if stride < 7 || (cnt > 0 && (v.len() - 1) % cnt != 0) {
-                            break;
+                        // Entries of a 2-byte or an 8-byte address, a 4-byte distance and a
+                        // quality: 7 or 13 bytes, nothing else.
+                        if !matches!(stride, 7 | 13) || v.len() != 1 + stride * cnt {
+                            self.skip(1);
+                            continue 'answers;
                         }
                         let aw = stride - 5; // address width: 2 or 8 bytes
                         ranges = Some(
