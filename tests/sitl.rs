@@ -1,13 +1,17 @@
 //! `ganpd sitl` flies every shipped scenario and every shipped fault file with the real daemon
 //! (core and drivers) against the simulated PX4/ArduPilot and DWM1001, 10 times faster than
-//! real time. Judged on the simulator's truth: the mission completes, the true PDoP (best 4
-//! of the anchors on the ground) stays within p^m along the flown trajectory, every released
-//! anchor is in the daemon's state file (across a restart too), and the setpoint stream never
-//! gaps beyond PX4's 1 s offboard-loss timeout outside a link-loss or restart window.
+//! real time. Judged on the simulator's truth, not on the daemon's word: every point of the
+//! resampled path reached by the true trajectory, the true PDoP of the 4 anchors the tag
+//! really ranges to (its nearest 4 within rho^m) within p^m on every airborne row, the vision
+//! error against the true position bounded, every released anchor in the daemon's state file
+//! (across a restart too) under its module's address, the setpoint stream never gapping
+//! beyond PX4's 1 s offboard-loss timeout outside a link-loss or restart window; and every
+//! fault of a fault file shown to have fired and to have had its effect.
 
 use ganpd::config::Autopilot;
 use ganpd::dwm::Interface;
 use ganpd::mission::scenario::Scenario;
+use ganpd::record::Record;
 use ganpd::sitl::faults::{self, FaultKind};
 use ganpd::sitl::run::{SitlOptions, SitlReport, run_sitl};
 use std::path::{Path, PathBuf};
@@ -65,6 +69,23 @@ fn fly_opts(
     })
     .unwrap();
     eprintln!(
+        "{tag}: truth: {}/{} path points within {:.2} m (worst {:.2} m), nearest-4 max {:.3} ({} rows above), vision error p95 {:.3} m max {:.3} m (beyond the drift {:.3} m; own map {:.3} m); faults {:?}",
+        r.truth.path_points - r.truth.path_points_missed,
+        r.truth.path_points,
+        r.truth.acceptance_m,
+        r.truth.worst_approach_m,
+        r.daemon.max_pdop_nearest4,
+        r.truth.nearest4_rows_above,
+        r.truth.vision_error_p95_m,
+        r.truth.vision_error_max_m,
+        r.truth.vision_error_beyond_drift_max_m,
+        r.truth.vision_error_own_map_max_m,
+        r.faults
+            .iter()
+            .map(|f| format!("{}: {}", f.kind, f.evidence))
+            .collect::<Vec<_>>()
+    );
+    eprintln!(
         "{tag}: completed {} anchors {} max PDoP {:.3} gap {:.3} s at {:.1} s wall {:.1} s (paused {:.2} s) starts {} handbacks {} vision RMS {:.3} m (own map {:.3} m)",
         r.sim.metrics.completed,
         r.sim.metrics.anchors_deployed,
@@ -87,6 +108,12 @@ fn fly_opts(
 static FLOWN_LOGS: std::sync::Mutex<Vec<PathBuf>> = std::sync::Mutex::new(Vec::new());
 
 fn judge(r: &SitlReport, tag: &str) {
+    judge_allowing(r, tag, &[]);
+}
+
+/// [`judge`], with windows `(from, to)` of simulated time in which the tag's nearest 4 may be
+/// above p^m because a fault put the vehicle there (two modules falling where it hovers).
+fn judge_allowing(r: &SitlReport, tag: &str, nearest4_allowed: &[(f64, f64)]) {
     let log_dir = FLOWN_LOGS
         .lock()
         .unwrap()
@@ -103,15 +130,93 @@ fn judge(r: &SitlReport, tag: &str) {
             .as_ref()
             .map_or("?".into(), |d| d.display().to_string())
     );
-    judge_report(r, tag);
+    judge_report(r, tag, nearest4_allowed);
     if let Some(d) = log_dir {
         let _ = std::fs::remove_dir_all(d);
     }
 }
 
-fn judge_report(r: &SitlReport, tag: &str) {
+/// The largest vision position error against the true position any flight may show, metres,
+/// and its 95th percentile. Measured on the shipped flights (2026-12-15): max 0.17-0.53 m, p95
+/// 0.07-0.35 m (the most after two modules fell at one site); a fix that absorbs an NLOS range jumps by metres (1.65 m and 3.46 m in flights
+/// before the fusion weighed and bounded the jump from the prior).
+const VISION_ERROR_MAX_M: f64 = 0.8;
+const VISION_ERROR_P95_M: f64 = ganpd::sitl::run::TRUTH_SLACK_M;
+// (Judged beyond the drift, see `judge_report`.)
+
+/// Path points the true trajectory never came within `radius` of, judged from the report's
+/// 10 Hz trajectory rows alone (not the runner's own count): a flight that stops half way
+/// while the daemon claims success fails here.
+fn missed_points(r: &SitlReport, radius: f64) -> Vec<usize> {
+    r.sim
+        .path
+        .iter()
+        .enumerate()
+        .filter(|(_, q)| {
+            !r.sim
+                .trajectory
+                .iter()
+                .any(|p| (p[1] - q[0]).hypot(p[2] - q[1]) <= radius)
+        })
+        .map(|(k, _)| k)
+        .collect()
+}
+
+fn judge_report(r: &SitlReport, tag: &str, nearest4_allowed: &[(f64, f64)]) {
     let m = &r.sim.metrics;
     assert!(m.completed, "{tag}: {:?}", r.sim.reason);
+    // The truth: every point of the resampled path, reached in the air (the runner, every
+    // 2 ms step) and by the trajectory rows (here; 0.2 m apart at 2 m/s, so 0.1 m more).
+    assert_eq!(
+        r.truth.path_points_missed, 0,
+        "{tag}: {} of {} path points never reached within {:.2} m, the first {:?} (index, closest m)",
+        r.truth.path_points_missed, r.truth.path_points, r.truth.acceptance_m, r.truth.first_missed
+    );
+    let missed = missed_points(r, r.truth.acceptance_m + 0.1);
+    assert!(
+        missed.is_empty(),
+        "{tag}: path points {missed:?} of {} not on the true trajectory",
+        r.sim.path.len()
+    );
+    // The truth: the PDoP of what the tag really ranges to, its nearest 4.
+    let above: Vec<f64> = r
+        .truth
+        .nearest4_above_at
+        .iter()
+        .copied()
+        .filter(|t| !nearest4_allowed.iter().any(|(a, b)| t >= a && t <= b))
+        .collect();
+    assert!(
+        above.is_empty() && (r.truth.nearest4_rows_above == r.truth.nearest4_above_at.len()),
+        "{tag}: the tag's nearest 4 above p^m on {} airborne rows (first {:?}), {} outside the allowed windows {nearest4_allowed:?}, at {:?}",
+        r.truth.nearest4_rows_above,
+        r.truth.nearest4_first_above,
+        above.len(),
+        &above[..above.len().min(10)]
+    );
+    // The truth: the vision position against the true position, less the map's slow drift
+    // along a chain of drops (1 cm per metre from the surveyed anchors; bounding the drift
+    // itself is the map-accuracy issue's), and the fusion's own error in its map: a fix jump
+    // fails both.
+    assert!(
+        r.truth.vision_error_beyond_drift_max_m <= VISION_ERROR_MAX_M
+            && r.truth.vision_error_beyond_drift_p95_m <= VISION_ERROR_P95_M
+            && r.truth.vision_error_own_map_max_m <= VISION_ERROR_MAX_M,
+        "{tag}: vision error beyond the drift up to {:.3} m (p95 {:.3} m; raw max {:.3} m, RMS {:.3} m), in the daemon's own map up to {:.3} m",
+        r.truth.vision_error_beyond_drift_max_m,
+        r.truth.vision_error_beyond_drift_p95_m,
+        r.truth.vision_error_max_m,
+        r.daemon.vision_error_rms_m,
+        r.truth.vision_error_own_map_max_m
+    );
+    // Every fault fired.
+    for f in &r.faults {
+        assert!(
+            f.fired,
+            "{tag}: fault {} at {} s never fired: {}",
+            f.kind, f.at_s, f.evidence
+        );
+    }
     // The truth: the best 4 of the anchors on the ground at the vehicle's true position,
     // every 0.1 s of flight, never above p^m (the planner holds its belief under 0.95 p^m).
     assert_eq!(
@@ -163,6 +268,156 @@ fn judge_report(r: &SitlReport, tag: &str) {
         r.daemon.vision_error_own_map_rms_m,
         r.daemon.vision_error_rms_m
     );
+}
+
+/// The true position at `t`, interpolated between the report's trajectory rows.
+fn truth_at(r: &SitlReport, t: f64) -> (f64, f64) {
+    let tr = &r.sim.trajectory;
+    let k = tr.partition_point(|p| p[0] <= t).clamp(1, tr.len() - 1);
+    let (a, b) = (tr[k - 1], tr[k]);
+    let w = ((t - a[0]) / (b[0] - a[0]).max(1e-9)).clamp(0.0, 1.0);
+    (a[1] + w * (b[1] - a[1]), a[2] + w * (b[2] - a[2]))
+}
+
+/// The fixes of the record in `[from, to]`: (t, error against the truth m, ranges rejected).
+fn fixes_in(
+    r: &SitlReport,
+    log: &ganpd::record::Log,
+    from: f64,
+    to: f64,
+) -> Vec<(f64, f64, usize)> {
+    log.iter()
+        .filter_map(|x| match x {
+            Record::Fix {
+                t, x, y, rejected, ..
+            } if *t >= from && *t <= to => {
+                let (tx, ty) = truth_at(r, *t);
+                Some((*t, (x - tx).hypot(y - ty), *rejected))
+            }
+            _ => None,
+        })
+        .collect()
+}
+
+/// What each fault must have done, from the flight record and the vehicle (the faults with
+/// other assertions of their own in [`every_shipped_fault_file`] pass here).
+fn judge_fault_effect(r: &SitlReport, log: &ganpd::record::Log, tag: &str, f: &faults::Fault) {
+    let at = f.at_s;
+    match &f.kind {
+        FaultKind::SerialVanish { duration_s } => {
+            // The port's loss noticed, the gap recorded, the port reopened, fixes resumed.
+            let lost = log.iter().find_map(|x| match x {
+                Record::Serial {
+                    t,
+                    connected: false,
+                    ..
+                } if *t >= at => Some(*t),
+                _ => None,
+            });
+            let lost = lost.unwrap_or_else(|| panic!("{tag}: the port's loss was not recorded"));
+            assert!(
+                lost <= at + duration_s + 3.0,
+                "{tag}: loss noticed at {lost:.1} s"
+            );
+            let back = log.iter().find_map(|x| match x {
+                Record::Serial {
+                    t,
+                    connected: true,
+                    gap_s: Some(g),
+                } if *t > lost => Some((*t, *g)),
+                _ => None,
+            });
+            let (back, gap) = back.unwrap_or_else(|| panic!("{tag}: never reconnected"));
+            assert!(
+                gap > 0.0 && back < at + duration_s + 10.0,
+                "{tag}: back at {back:.1} s, gap {gap:.2} s"
+            );
+            assert!(
+                !fixes_in(r, log, back, back + 2.0).is_empty(),
+                "{tag}: no fix within 2 s of the reconnect"
+            );
+        }
+        FaultKind::NlosBurst { anchor, duration_s } => {
+            // The long ranges refused at the residual gate, and no fix jump meanwhile.
+            let end = at + duration_s;
+            let heard = log
+                .iter()
+                .filter(|x| match x {
+                    Record::Ranges { t, ranges } => {
+                        *t >= at
+                            && *t <= end
+                            && ranges.iter().any(|(id, _)| id.to_string() == *anchor)
+                    }
+                    _ => false,
+                })
+                .count();
+            let fixes = fixes_in(r, log, at, end);
+            let refused = fixes.iter().filter(|x| x.2 > 0).count();
+            assert!(
+                heard >= 20,
+                "{tag}: {anchor} ranged {heard} times in the burst"
+            );
+            assert!(
+                refused as f64 >= 0.8 * heard as f64,
+                "{tag}: {refused} fixes refused a range of {heard} epochs that ranged {anchor}"
+            );
+            let worst = fixes.iter().map(|x| x.1).fold(0.0, f64::max);
+            assert!(
+                worst < 0.3,
+                "{tag}: a fix {worst:.2} m off the truth in the burst"
+            );
+        }
+        FaultKind::SerialGarbage { .. } => {
+            // The noise reported as unusable input with its offset, and fixes within 2 s.
+            let noted = log
+                .iter()
+                .filter(|x| matches!(x, Record::SerialInput { t, what } if *t >= at && *t <= at + 2.0 && what.contains("at byte")))
+                .count();
+            assert!(noted >= 1, "{tag}: the garbage at {at} s was not reported");
+            assert!(
+                !fixes_in(r, log, at + 0.5, at + 2.0).is_empty(),
+                "{tag}: no fix within 2 s of the garbage at {at} s"
+            );
+        }
+        FaultKind::RejectMode => {
+            // Refused once, asked again until accepted, then never asked again: no mode fight.
+            let req = &r.daemon.mode_requests;
+            let first_ok = req.iter().position(|x| x.1);
+            let first_ok = first_ok.unwrap_or_else(|| panic!("{tag}: never accepted: {req:?}"));
+            assert!(first_ok >= 1 && !req[0].1, "{tag}: {req:?}");
+            assert_eq!(
+                req.len(),
+                first_ok + 1,
+                "{tag}: mode asked again after it was granted: {req:?}"
+            );
+        }
+        FaultKind::Wind { .. } => {
+            // Blowing the whole flight; every drop within the acceptance radius (and slack) of a
+            // planned site despite it.
+            let sites: Vec<[f64; 2]> = log
+                .iter()
+                .filter_map(|x| match x {
+                    Record::PlanResult { sites, .. } => Some(sites.clone()),
+                    _ => None,
+                })
+                .flatten()
+                .collect();
+            let dropped: Vec<_> = r.sim.anchors.iter().filter(|a| a.t.is_some()).collect();
+            assert!(!dropped.is_empty(), "{tag}");
+            for a in dropped {
+                let off = sites
+                    .iter()
+                    .map(|q| (q[0] - a.x).hypot(q[1] - a.y))
+                    .fold(f64::INFINITY, f64::min);
+                assert!(
+                    off <= r.truth.acceptance_m,
+                    "{tag}: {} fell {off:.2} m from its planned site",
+                    a.id
+                );
+            }
+        }
+        _ => {}
+    }
 }
 
 /// A pilot takeover: paused and said so; handed back; resumed where it stood (the same
@@ -312,7 +567,29 @@ fn every_shipped_fault_file() {
             &tag,
             serve,
         );
-        judge(&r, &tag);
+        // The record is read before the judgement (a passed flight's logs are removed).
+        let log = ganpd::record::read_file(Path::new(&r.daemon.flight_log)).unwrap();
+        let timed = faults::load(f).unwrap();
+        // Two modules falling where the vehicle hovers put two of the tag's nearest 4 on one
+        // spot under it: nothing can prevent that, so the nearest-4 judgement allows the 30 s
+        // after such a release (the best 4 are judged throughout).
+        let allowed: Vec<(f64, f64)> = timed
+            .iter()
+            .filter_map(|x| match &x.kind {
+                FaultKind::DoubleRelease { id, .. } => r
+                    .sim
+                    .anchors
+                    .iter()
+                    .find(|a| a.id == *id)
+                    .and_then(|a| a.t)
+                    .map(|t| (t, t + 30.0)),
+                _ => None,
+            })
+            .collect();
+        judge_allowing(&r, &tag, &allowed);
+        for fault in &timed {
+            judge_fault_effect(&r, &log, &tag, fault);
+        }
         for k in kinds {
             match k {
                 FaultKind::Restart { .. } => {
@@ -359,6 +636,17 @@ fn every_shipped_fault_file() {
                         .filter(|e| matches!(e, ganpd::mission::Event::BindingAmbiguous { .. }))
                         .count();
                     assert_eq!(amb_events, 1, "{tag}");
+                    // The stranger fell 0.8 m from the drop estimate both ids start at: its
+                    // position is estimated from the ranges to it, so its error does not pass
+                    // into every drop placed after it.
+                    let a = r.sim.anchors.iter().find(|a| a.id == id).unwrap();
+                    let (x, y) = (a.x_corr.or(a.x_est).unwrap(), a.y_corr.or(a.y_est).unwrap());
+                    assert!(
+                        (x - a.x).hypot(y - a.y) < 0.3,
+                        "{tag}: {id} believed at {x:.2},{y:.2}, truly at {:.2},{:.2}",
+                        a.x,
+                        a.y
+                    );
                 }
                 FaultKind::UwbDropout { .. } => {
                     assert!(

@@ -51,6 +51,10 @@ pub struct TruthTrack {
     max_second_raw: f64,
     /// Airborne rows above p^m.
     pub rows_above: usize,
+    /// Airborne rows whose second selection (the tag's nearest 4) is above p^m.
+    pub second_rows_above: usize,
+    /// The first such row: (time, PDoP).
+    pub second_first_above: Option<(f64, f64)>,
     /// Airborne time above p^m, seconds (each row counts the time since the previous one).
     pub time_above_s: f64,
     last_xy: Option<Vec2>,
@@ -66,6 +70,8 @@ impl TruthTrack {
             max_raw: 0.0,
             max_second_raw: 0.0,
             rows_above: 0,
+            second_rows_above: 0,
+            second_first_above: None,
             time_above_s: 0.0,
             last_xy: None,
             last_t: None,
@@ -96,6 +102,10 @@ impl TruthTrack {
         }
         self.max_raw = self.max_raw.max(pdop);
         self.max_second_raw = self.max_second_raw.max(second);
+        if second > self.pdop_max {
+            self.second_rows_above += 1;
+            self.second_first_above = self.second_first_above.or(Some((t, second)));
+        }
         if pdop > self.pdop_max {
             self.rows_above += 1;
             self.time_above_s += dt;
@@ -136,6 +146,8 @@ mod tests {
         t.row(0.3, true, 1.6, 2.0); // 0.2 s above
         t.row(0.4, true, f64::INFINITY, 1.4); // undefined: above, capped in the report
         assert_eq!(t.rows_above, 2);
+        assert_eq!(t.second_rows_above, 1);
+        assert_eq!(t.second_first_above, Some((0.3, 2.0)));
         assert!((t.time_above_s - 0.3).abs() < 1e-12);
         assert_eq!(t.max_pdop(), 99.0);
         assert_eq!(t.max_second_pdop(), 2.0);

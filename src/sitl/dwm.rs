@@ -62,6 +62,14 @@ pub struct DwmEmulator {
     nlos_until: HashMap<u16, f64>,
     /// No measurement at all until this time (fault: UWB dropout).
     pub silent_until: f64,
+    /// Measurement epochs the UWB dropout silenced.
+    pub epochs_silenced: u64,
+    /// Ranges an NLOS burst lengthened.
+    pub nlos_ranges: u64,
+    /// Injected garbage bytes in the output not yet polled.
+    garbage_queued: u64,
+    /// Injected garbage bytes handed to the port by [`DwmEmulator::poll_output`].
+    pub garbage_polled: u64,
     /// The anchor position configured (millimetres).
     pub anchor_at: Option<[i32; 3]>,
     /// The node was reset into anchor mode: it no longer ranges as a tag.
@@ -88,6 +96,10 @@ impl DwmEmulator {
             anchor_cfg: false,
             nlos_until: HashMap::new(),
             silent_until: f64::NEG_INFINITY,
+            epochs_silenced: 0,
+            nlos_ranges: 0,
+            garbage_queued: 0,
+            garbage_polled: 0,
             anchor_at: None,
             is_anchor: false,
             c,
@@ -96,12 +108,14 @@ impl DwmEmulator {
 
     /// Bytes for the port, if any.
     pub fn poll_output(&mut self) -> Option<Vec<u8>> {
+        self.garbage_polled += std::mem::take(&mut self.garbage_queued);
         (!self.out.is_empty()).then(|| std::mem::take(&mut self.out))
     }
 
     /// Inject bytes into the output (fault: serial garbage).
     pub fn inject(&mut self, bytes: &[u8]) {
         self.out.extend_from_slice(bytes);
+        self.garbage_queued += bytes.len() as u64;
     }
 
     /// Long non-line-of-sight errors on anchor `id` until `until`.
@@ -239,6 +253,7 @@ impl DwmEmulator {
         }
         self.next_update = now + 1.0 / self.c.update_hz;
         if now < self.silent_until {
+            self.epochs_silenced += 1;
             return;
         }
         let mut near: Vec<(f64, u16, [f64; 3])> = anchors
@@ -262,6 +277,7 @@ impl DwmEmulator {
             if self.nlos_until.get(&id).is_some_and(|&u| now < u) {
                 // Reflections: always long, by 1 to 3 m, and noisier.
                 r += self.rng.random_range(1.0..3.0) + 0.3 * self.rng.random_range(-1.0..1.0);
+                self.nlos_ranges += 1;
             }
             ranges.push(AnchorRange {
                 id,

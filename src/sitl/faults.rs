@@ -67,6 +67,26 @@ struct FaultFile {
     fault: Vec<toml::Table>,
 }
 
+impl FaultKind {
+    /// The fault file's `kind`.
+    pub fn name(&self) -> &'static str {
+        match self {
+            FaultKind::UwbDropout { .. } => "uwb_dropout",
+            FaultKind::NlosBurst { .. } => "nlos_burst",
+            FaultKind::SerialGarbage { .. } => "serial_garbage",
+            FaultKind::SerialVanish { .. } => "serial_vanish",
+            FaultKind::LinkLoss { .. } => "link_loss",
+            FaultKind::RejectMode => "reject_mode",
+            FaultKind::ReleaseFails { .. } => "release_fails",
+            FaultKind::DoubleRelease { .. } => "double_release",
+            FaultKind::PilotTakeover { .. } => "pilot_takeover",
+            FaultKind::MissionUpload => "mission_upload",
+            FaultKind::Wind { .. } => "wind",
+            FaultKind::Restart { .. } => "restart",
+        }
+    }
+}
+
 /// Parse a faults file; errors name the file and the key (`fault[k].field`).
 pub fn parse(name: &str, text: &str) -> Result<Vec<Fault>, String> {
     let f: FaultFile = toml::from_str(text).map_err(|e| format!("{name}: {e}"))?;
@@ -125,6 +145,11 @@ down_s = 2
 "#;
         let f = parse("f.toml", t).unwrap();
         assert_eq!(f.len(), 4);
+        // `name` is the file's `kind`.
+        for x in &f {
+            let v = serde_json::to_value(&x.kind).unwrap();
+            assert_eq!(v["kind"], x.kind.name());
+        }
         assert_eq!(f[3].kind, FaultKind::Restart { down_s: 2.0 });
         let e = parse("f.toml", "[[fault]]\nat_s = 1\nkind = \"meteor\"\n").unwrap_err();
         assert!(e.contains("f.toml") && e.contains("meteor"), "{e}");

@@ -29,6 +29,8 @@ pub(super) struct Ended {
     pub(super) paused_wall_s: f64,
     pub(super) speedup: f64,
     pub(super) wall_s: f64,
+    /// The daemon's acceptance radius, metres.
+    pub(super) acceptance_m: f64,
 }
 
 /// The report of a flight: the simulator's truth against the daemon's belief and record.
@@ -47,6 +49,7 @@ pub(super) fn report(o: &SitlOptions, w: &World, e: Ended) -> Result<SitlReport,
         paused_wall_s,
         speedup,
         wall_s,
+        acceptance_m,
     } = e;
     let s = &o.scenario;
     let v = &w.vehicle;
@@ -201,6 +204,15 @@ pub(super) fn report(o: &SitlOptions, w: &World, e: Ended) -> Result<SitlReport,
     );
     let mut own_map = Rms::default();
     own_map_err.iter().for_each(|e| own_map.add(*e));
+    let surveyed: Vec<Vec2> = s.anchors.iter().map(|a| a.position).collect();
+    let truth = truth_figures(
+        &rows,
+        &v.vision_samples,
+        &surveyed,
+        &own_map_err,
+        acceptance_m,
+    );
+    let fired = fired_faults(o, w);
     write_truth(
         &flight_log.with_extension("truth.jsonl"),
         &rows.trajectory,
@@ -242,6 +254,8 @@ pub(super) fn report(o: &SitlOptions, w: &World, e: Ended) -> Result<SitlReport,
     };
     Ok(SitlReport {
         sim,
+        truth,
+        faults: fired,
         daemon: DaemonFigures {
             setpoint_max_gap_s: max_gap,
             setpoint_max_gap_at_s: max_gap_at,
@@ -258,12 +272,155 @@ pub(super) fn report(o: &SitlOptions, w: &World, e: Ended) -> Result<SitlReport,
             ambiguous_ids,
             takeovers,
             statustext: v.statustext.iter().map(|(_, t)| t.clone()).collect(),
+            mode_requests: v.mode_requests.clone(),
             flight_log: flight_log.display().to_string(),
             wall_s,
             paused_wall_s,
             events,
         },
     })
+}
+
+/// The flight judged on the truth: path points reached, the tag's nearest 4, vision error.
+fn truth_figures(
+    rows: &TruthRows,
+    vision: &[(f64, Vec2, Vec2)],
+    surveyed: &[Vec2],
+    own_map_err: &[f64],
+    acceptance_m: f64,
+) -> super::run::TruthFigures {
+    let radius = acceptance_m + super::run::TRUTH_SLACK_M;
+    let missed: Vec<(usize, f64)> = rows
+        .closest
+        .iter()
+        .copied()
+        .enumerate()
+        .filter(|(_, d)| *d > radius)
+        .collect();
+    let p95_max = |mut v: Vec<f64>| -> (f64, f64) {
+        v.sort_by(f64::total_cmp);
+        let p95 = v
+            .get(((v.len() as f64 * 0.95).ceil() as usize).saturating_sub(1))
+            .copied()
+            .unwrap_or(0.0);
+        (p95, v.last().copied().unwrap_or(0.0))
+    };
+    let (p95, max) = p95_max(vision.iter().map(|(_, e, t)| (e - t).norm()).collect());
+    let (beyond_p95, beyond_max) = p95_max(
+        vision
+            .iter()
+            .map(|(_, e, t)| {
+                let d = surveyed
+                    .iter()
+                    .map(|a| (a - t).norm())
+                    .fold(f64::INFINITY, f64::min);
+                ((e - t).norm() - super::run::DRIFT_PER_M * d).max(0.0)
+            })
+            .collect(),
+    );
+    super::run::TruthFigures {
+        acceptance_m: radius,
+        path_points: rows.closest.len(),
+        path_points_missed: missed.len(),
+        first_missed: missed.first().copied(),
+        worst_approach_m: rows.closest.iter().copied().fold(0.0, f64::max),
+        nearest4_rows_above: rows.track.second_rows_above,
+        nearest4_first_above: rows.track.second_first_above,
+        nearest4_above_at: rows.nearest4_above_at.clone(),
+        vision_error_p95_m: p95,
+        vision_error_max_m: max,
+        vision_error_beyond_drift_p95_m: beyond_p95,
+        vision_error_beyond_drift_max_m: beyond_max,
+        vision_error_own_map_max_m: own_map_err.iter().copied().fold(0.0, f64::max),
+    }
+}
+
+/// Each fault of the script with the proof that it fired: the counters of the module, the
+/// vehicle and the runner for its kind, against what the script asked for.
+fn fired_faults(o: &SitlOptions, w: &World) -> Vec<super::run::FiredFault> {
+    let (v, r, d) = (&w.vehicle.evidence, &w.evidence, &w.dwm);
+    // How many faults of a kind the script holds (the counters are per kind).
+    let count = |pick: fn(&FaultKind) -> u64| o.faults.iter().map(|f| pick(&f.kind)).sum::<u64>();
+    o.faults
+        .iter()
+        .map(|f| {
+            let (fired, evidence) = match &f.kind {
+                FaultKind::UwbDropout { .. } => (
+                    d.epochs_silenced > 0,
+                    format!("{} measurement epochs silenced", d.epochs_silenced),
+                ),
+                FaultKind::NlosBurst { .. } => (
+                    d.nlos_ranges > 0,
+                    format!("{} ranges lengthened", d.nlos_ranges),
+                ),
+                FaultKind::SerialGarbage { .. } => {
+                    let asked = count(|k| match k {
+                        FaultKind::SerialGarbage { bytes } => *bytes as u64,
+                        _ => 0,
+                    });
+                    (
+                        r.garbage_delivered >= asked,
+                        format!(
+                            "{} of {asked} garbage bytes written to the port",
+                            r.garbage_delivered
+                        ),
+                    )
+                }
+                FaultKind::SerialVanish { .. } => (
+                    r.serial_closed
+                        >= count(|k| u64::from(matches!(k, FaultKind::SerialVanish { .. }))),
+                    format!("{} serial ports closed under the daemon", r.serial_closed),
+                ),
+                FaultKind::LinkLoss { .. } => (
+                    r.datagrams_lost > 0,
+                    format!("{} datagrams from the daemon lost", r.datagrams_lost),
+                ),
+                FaultKind::RejectMode => (
+                    v.modes_rejected >= count(|k| u64::from(matches!(k, FaultKind::RejectMode))),
+                    format!("{} mode requests refused", v.modes_rejected),
+                ),
+                FaultKind::ReleaseFails { .. } => {
+                    let asked = count(|k| match k {
+                        FaultKind::ReleaseFails { times } => u64::from(*times),
+                        _ => 0,
+                    });
+                    (
+                        v.releases_failed >= asked,
+                        format!("{} of {asked} releases answered FAILED", v.releases_failed),
+                    )
+                }
+                FaultKind::DoubleRelease { .. } => (
+                    v.extra_released
+                        >= count(|k| u64::from(matches!(k, FaultKind::DoubleRelease { .. }))),
+                    format!("{} second modules released", v.extra_released),
+                ),
+                FaultKind::PilotTakeover { .. } => (
+                    v.takeovers
+                        >= count(|k| u64::from(matches!(k, FaultKind::PilotTakeover { .. }))),
+                    format!("{} takeovers in the air", v.takeovers),
+                ),
+                FaultKind::MissionUpload => (
+                    r.missions_uploaded > 0,
+                    format!("{} missions uploaded", r.missions_uploaded),
+                ),
+                FaultKind::Wind { .. } => (
+                    v.wind_airborne_s > 1.0,
+                    format!("{:.1} s in the air with wind", v.wind_airborne_s),
+                ),
+                FaultKind::Restart { .. } => (
+                    r.daemons_killed
+                        >= count(|k| u64::from(matches!(k, FaultKind::Restart { .. }))),
+                    format!("{} daemons killed", r.daemons_killed),
+                ),
+            };
+            super::run::FiredFault {
+                at_s: f.at_s,
+                kind: f.kind.name().into(),
+                fired,
+                evidence,
+            }
+        })
+        .collect()
 }
 
 /// The daemon's addresses against the modules': each dropped anchor of the map (ambiguous

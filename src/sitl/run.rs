@@ -137,6 +137,8 @@ pub struct DaemonFigures {
     pub takeovers: Vec<Takeover>,
     /// STATUSTEXT lines the vehicle received.
     pub statustext: Vec<String>,
+    /// Every OFFBOARD/GUIDED request at the vehicle: (time, accepted).
+    pub mode_requests: Vec<(f64, bool)>,
     /// The flight log.
     pub flight_log: String,
     /// Wall-clock duration, seconds.
@@ -148,12 +150,70 @@ pub struct DaemonFigures {
     pub events: Vec<crate::mission::Event>,
 }
 
-/// The `--json` contract: `ganpd simulate`'s, plus `daemon`.
+/// The `--json` contract: `ganpd simulate`'s, plus `daemon`, `truth` and `faults`.
 #[derive(Debug, Clone, Serialize)]
 pub struct SitlReport {
     #[serde(flatten)]
     pub sim: SimReport,
     pub daemon: DaemonFigures,
+    pub truth: TruthFigures,
+    pub faults: Vec<FiredFault>,
+}
+
+/// The flight judged on the simulator's truth alone (nothing the daemon says counts).
+#[derive(Debug, Clone, Serialize)]
+pub struct TruthFigures {
+    /// A path point is reached when the vehicle, in the air, came this close to it: the
+    /// daemon's acceptance radius plus [`TRUTH_SLACK_M`] for its own position error.
+    pub acceptance_m: f64,
+    /// Points of the resampled path (what the daemon flies, not only the waypoints).
+    pub path_points: usize,
+    /// Points the vehicle never came within `acceptance_m` of.
+    pub path_points_missed: usize,
+    /// The first of them: index and the closest the vehicle came, metres.
+    pub first_missed: Option<(usize, f64)>,
+    /// The farthest closest approach over all points, metres.
+    pub worst_approach_m: f64,
+    /// Airborne rows (every 0.1 s) where the 4 anchors the tag really ranges to (its nearest 4
+    /// within rho^m, true positions) are above p^m.
+    pub nearest4_rows_above: usize,
+    /// The first of them: time and PDoP.
+    pub nearest4_first_above: Option<(f64, f64)>,
+    /// The times of the first 1000 of them.
+    pub nearest4_above_at: Vec<f64>,
+    /// 95th percentile and largest vision position error against the true position, metres.
+    pub vision_error_p95_m: f64,
+    pub vision_error_max_m: f64,
+    /// The same less [`DRIFT_PER_M`] times the vehicle's distance from the nearest surveyed
+    /// anchor (never below 0): what a fix jump shows, with the slow drift of the map along a
+    /// chain of drops (not yet bounded; a rotation of 0.8 degrees, 4 m at 300 m, was seen on
+    /// the tunnel) taken out.
+    pub vision_error_beyond_drift_p95_m: f64,
+    pub vision_error_beyond_drift_max_m: f64,
+    /// Largest vision error in the daemon's own map (the fusion's error, no map drift), metres.
+    pub vision_error_own_map_max_m: f64,
+}
+
+/// The drift of the map along a chain of drops the truth judgement allows, metres per metre
+/// from the nearest surveyed anchor.
+pub const DRIFT_PER_M: f64 = 0.01;
+
+/// Slack on the daemon's acceptance radius when the truth judges a path point reached: the
+/// daemon counts a point reached by its own estimate, which is off the truth by its position
+/// error (p95 0.07-0.35 m in the shipped flights, the most after two modules fell at one
+/// site), so the slack is the bound the suite puts on that error's 95th percentile.
+pub const TRUTH_SLACK_M: f64 = 0.5;
+
+/// One fault of the script and the proof that it fired: what it did to the world.
+#[derive(Debug, Clone, Serialize)]
+pub struct FiredFault {
+    pub at_s: f64,
+    /// The fault file's `kind`.
+    pub kind: String,
+    /// Whether the world shows its effect (a fault whose trigger never matched: false).
+    pub fired: bool,
+    /// What it did, counted.
+    pub evidence: String,
 }
 
 /// The emulator's side of the serial line: where it writes, and what the daemon wrote.
@@ -466,7 +526,7 @@ async fn fly(o: &SitlOptions, scen_path: &Path) -> Result<SitlReport, String> {
 
     let mut link = VehicleLink::new(sock);
     let mut device: Option<Device> = None;
-    let mut rows = TruthRows::new(s.pdop_max, s.waypoints[0]);
+    let mut rows = TruthRows::new(s.pdop_max, s.waypoints[0], path_pts.len());
     let mut last_t = 0.0;
     let mut next_status = Instant::now();
     let mut pending_restart: Option<f64> = None;
@@ -488,9 +548,15 @@ async fn fly(o: &SitlOptions, scen_path: &Path) -> Result<SitlReport, String> {
         }
         // Faults due now.
         while let Some(f) = script.due(now) {
-            match world.lock().expect("world").apply(f, now) {
+            // The lock is released before the arms, which take it again.
+            let effect = world.lock().expect("world").apply(f, now);
+            match effect {
                 FaultEffect::None => {}
-                FaultEffect::CloseSerial => device = None,
+                FaultEffect::CloseSerial => {
+                    if device.take().is_some() {
+                        world.lock().expect("world").evidence.serial_closed += 1;
+                    }
+                }
                 FaultEffect::RestartAt(at) => pending_restart = Some(at),
             }
         }
@@ -499,6 +565,7 @@ async fn fly(o: &SitlOptions, scen_path: &Path) -> Result<SitlReport, String> {
                 if !d.is_finished() && stop.as_ref().is_some_and(stop_is_open) {
                     // Killed: the task is dropped without a graceful stop.
                     d.abort();
+                    world.lock().expect("world").evidence.daemons_killed += 1;
                     device = None;
                 }
             }
@@ -527,11 +594,14 @@ async fn fly(o: &SitlOptions, scen_path: &Path) -> Result<SitlReport, String> {
             flew,
             armed,
             handback,
+            garbage,
         } = world.lock().expect("world").step(now, dt);
         handbacks += usize::from(handback);
         if let (Some(b), Some((wr, _))) = (serial_out, device.as_mut()) {
             if wr.write_all(&b).await.is_err() {
                 device = None;
+            } else {
+                world.lock().expect("world").evidence.garbage_delivered += garbage;
             }
         }
         if let Some((_, rx)) = device.as_mut() {
@@ -599,6 +669,7 @@ async fn fly(o: &SitlOptions, scen_path: &Path) -> Result<SitlReport, String> {
             paused_wall_s: clock.skipped_s(),
             speedup: clock.speedup(),
             wall_s: wall0.elapsed().as_secs_f64(),
+            acceptance_m: cfg.mission.acceptance_radius_m,
         },
     )
 }
@@ -612,7 +683,7 @@ pub fn summary(r: &SitlReport) -> String {
     let m = &r.sim.metrics;
     let d = &r.daemon;
     format!(
-        "sitl {} ({}): {}\n  anchors dropped {}   distance {:.1} m   mission time {:.1} s (wall {:.1} s, machine paused {:.2} s)\n  max PDoP (true, best 4) {:.3} (limit {:.2})   rows above the limit {}   nearest-4 max {:.2}\n  planning: {} calls, worst {:.1} ms\n  vision error RMS {:.3} m (in the daemon's own map {:.3} m) over {} messages; drop error RMS {:.3} m, map error {:.3} m ({} corrected)\n  setpoints {:.1} Hz, longest gap {:.3} s; daemon starts {}; every dropped anchor in the state file: {}\n  addresses: {} bound to the module released there, {} wrong{}, {} ambiguous\n  flight log {}\n",
+        "sitl {} ({}): {}\n  anchors dropped {}   distance {:.1} m   mission time {:.1} s (wall {:.1} s, machine paused {:.2} s)\n  max PDoP (true, best 4) {:.3} (limit {:.2})   rows above the limit {}   nearest-4 max {:.2}\n  planning: {} calls, worst {:.1} ms\n  vision error RMS {:.3} m (in the daemon's own map {:.3} m) over {} messages; drop error RMS {:.3} m, map error {:.3} m ({} corrected)\n  setpoints {:.1} Hz, longest gap {:.3} s; daemon starts {}; every dropped anchor in the state file: {}\n  addresses: {} bound to the module released there, {} wrong{}, {} ambiguous\n  truth: {} of {} path points reached within {:.2} m (worst {:.2} m); nearest-4 rows above p^m {}; vision error p95 {:.3} m, max {:.3} m\n{}  flight log {}\n",
         r.sim.scenario,
         r.sim.planner,
         if m.completed {
@@ -649,6 +720,23 @@ pub fn summary(r: &SitlReport) -> String {
             format!(" ({})", d.wrong_bindings.join("; "))
         },
         d.ambiguous_ids.len(),
+        r.truth.path_points - r.truth.path_points_missed,
+        r.truth.path_points,
+        r.truth.acceptance_m,
+        r.truth.worst_approach_m,
+        r.truth.nearest4_rows_above,
+        r.truth.vision_error_p95_m,
+        r.truth.vision_error_max_m,
+        r.faults
+            .iter()
+            .map(|f| format!(
+                "  fault {} at {:.1} s: {} ({})\n",
+                f.kind,
+                f.at_s,
+                if f.fired { "fired" } else { "NEVER FIRED" },
+                f.evidence
+            ))
+            .collect::<String>(),
         d.flight_log
     )
 }

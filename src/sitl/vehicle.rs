@@ -44,6 +44,22 @@ pub struct VehicleConfig {
     pub endurance_s: f64,
 }
 
+/// What the injected faults did at the vehicle: each counter is the proof that a fault of
+/// that kind fired (a fault whose trigger never matches leaves its counter at 0).
+#[derive(Debug, Clone, Copy, Default, PartialEq, serde::Serialize)]
+pub struct VehicleEvidence {
+    /// OFFBOARD/GUIDED requests refused by `reject_mode`.
+    pub modes_rejected: u64,
+    /// Releases answered FAILED by `release_fails`.
+    pub releases_failed: u64,
+    /// Second modules released by `double_release`.
+    pub extra_released: u64,
+    /// Pilot takeovers of a vehicle in the air.
+    pub takeovers: u64,
+    /// Seconds in the air with wind blowing.
+    pub wind_airborne_s: f64,
+}
+
 /// A released anchor.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct Released {
@@ -111,6 +127,10 @@ pub struct SimVehicle {
     hold_at: Option<[f64; 3]>,
     /// Refuse the next OFFBOARD/GUIDED request (fault injection).
     pub reject_next_mode: bool,
+    /// Every DO_SET_MODE request: (time, whether it was accepted).
+    pub mode_requests: Vec<(f64, bool)>,
+    /// What the injected faults did to this vehicle (the proof they fired).
+    pub evidence: VehicleEvidence,
     out: VecDeque<MavMessage>,
     next_hb: f64,
     next_fast: f64,
@@ -198,6 +218,8 @@ impl SimVehicle {
             fail_streak: 0,
             hold_at: None,
             reject_next_mode: false,
+            mode_requests: Vec::new(),
+            evidence: VehicleEvidence::default(),
             out: VecDeque::new(),
             next_hb: 0.0,
             next_fast: 0.0,
@@ -295,6 +317,7 @@ impl SimVehicle {
     /// The pilot takes the vehicle at `now` (position hold: POSCTL / LOITER) and keeps it for
     /// `duration_s` before handing it back.
     pub fn pilot_takeover(&mut self, now: f64, duration_s: f64) {
+        self.evidence.takeovers += u64::from(self.ever_flew && !self.landed());
         self.custom_mode = match self.c.flavour {
             Flavour::Px4 => PX4_POSCTL,
             Flavour::Ardupilot => AP_LOITER,
@@ -478,6 +501,7 @@ impl SimVehicle {
                             && self.recent.len() > 2;
                         if self.reject_next_mode {
                             self.reject_next_mode = false;
+                            self.evidence.modes_rejected += 1;
                             MAV_RESULT_TEMPORARILY_REJECTED
                         } else if streamed {
                             self.custom_mode = PX4_OFFBOARD;
@@ -489,6 +513,7 @@ impl SimVehicle {
                     Flavour::Ardupilot if want == 4 => {
                         if self.reject_next_mode {
                             self.reject_next_mode = false;
+                            self.evidence.modes_rejected += 1;
                             MAV_RESULT_FAILED
                         } else {
                             self.custom_mode = AP_GUIDED;
@@ -536,12 +561,16 @@ impl SimVehicle {
             MavCmd::MAV_CMD_DO_SET_ACTUATOR => self.release(now),
             _ => MAV_RESULT_UNSUPPORTED,
         };
+        if c.command == MavCmd::MAV_CMD_DO_SET_MODE {
+            self.mode_requests.push((now, r == MAV_RESULT_ACCEPTED));
+        }
         self.ack(c, h, r);
     }
 
     fn release(&mut self, now: f64) -> MavResult {
         if self.fail_releases > 0 {
             self.fail_releases -= 1;
+            self.evidence.releases_failed += 1;
             // Two failures in a row on one anchor: it is a dud, jettisoned without ranging (the
             // daemon, which retries once, has given it up as lost by then).
             self.fail_streak += 1;
@@ -559,6 +588,7 @@ impl SimVehicle {
         let pos = Vec2::new(self.pos[0], self.pos[1]);
         self.released.push(Released { id, pos, t: now });
         if let Some((extra, offset_m)) = self.extra_release.take() {
+            self.evidence.extra_released += 1;
             self.released.push(Released {
                 id: extra,
                 pos: pos + Vec2::new(offset_m, 0.0),
@@ -661,6 +691,9 @@ impl SimVehicle {
         }
         let airborne = self.pos[2] > 0.05 || self.vel[2] > 0.0;
         let drift = if airborne { self.wind } else { Vec2::zeros() };
+        if drift.norm() > 0.0 {
+            self.evidence.wind_airborne_s += dt;
+        }
         self.pos[0] += (self.vel[0] + drift.x) * dt;
         self.pos[1] += (self.vel[1] + drift.y) * dt;
         self.pos[2] = (self.pos[2] + self.vel[2] * dt).max(0.0);

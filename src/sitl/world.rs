@@ -28,6 +28,24 @@ pub(super) struct World {
     pub(super) link_down_until: f64,
     /// A released module joins the tag's network this long after the release, seconds.
     pub(super) join_delay_s: f64,
+    /// What the faults did outside the vehicle and the module.
+    pub(super) evidence: RunnerEvidence,
+}
+
+/// What the injected faults did at the runner (the serial port, the link, the daemon): with
+/// [`super::vehicle::VehicleEvidence`] and the emulator's counters, the proof each fired.
+#[derive(Debug, Clone, Copy, Default)]
+pub(super) struct RunnerEvidence {
+    /// Injected garbage bytes written to the daemon's serial port.
+    pub(super) garbage_delivered: u64,
+    /// Serial ports closed under the daemon (`serial_vanish`).
+    pub(super) serial_closed: u64,
+    /// Datagrams from the daemon lost while the link was down (`link_loss`).
+    pub(super) datagrams_lost: u64,
+    /// Daemons killed (`restart`).
+    pub(super) daemons_killed: u64,
+    /// Missions uploaded in flight (`mission_upload`).
+    pub(super) missions_uploaded: u64,
 }
 
 /// The short addresses of the spare modules aboard, in release order: the scenario's listed
@@ -82,6 +100,7 @@ impl World {
             port_gone_until: f64::NEG_INFINITY,
             link_down_until: f64::NEG_INFINITY,
             join_delay_s: o.join_delay_s.max(0.0),
+            evidence: RunnerEvidence::default(),
         };
         if o.serve_mission {
             w.vehicle.serve_mission(&s.waypoints, s.altitude_m, 0x4D31);
@@ -127,6 +146,7 @@ impl World {
                 let id = self.vehicle.mission_id.wrapping_add(1);
                 let other = [Vec2::new(0.0, 0.0), Vec2::new(5.0, 0.0)];
                 self.vehicle.serve_mission(&other, 1.5, id);
+                self.evidence.missions_uploaded += 1;
             }
             FaultKind::PilotTakeover { duration_s } => {
                 self.vehicle.pilot_takeover(now, *duration_s);
@@ -187,10 +207,15 @@ pub(super) struct TruthRows {
     pub(super) pdop_rows: Vec<[f64; 3]>,
     pub(super) next_row: f64,
     pub(super) progress: usize,
+    /// Per path point, the closest the vehicle came to it in the air (every step), metres.
+    pub(super) closest: Vec<f64>,
+    /// Times of the airborne rows whose nearest 4 are above p^m (the first 1000).
+    pub(super) nearest4_above_at: Vec<f64>,
+    pdop_max: f64,
 }
 
 impl TruthRows {
-    pub(super) fn new(pdop_max: f64, start: Vec2) -> Self {
+    pub(super) fn new(pdop_max: f64, start: Vec2, path_points: usize) -> Self {
         let mut track = TruthTrack::new(pdop_max);
         track.move_to(start);
         Self {
@@ -200,6 +225,9 @@ impl TruthRows {
             pdop_rows: Vec::new(),
             next_row: 0.0,
             progress: 0,
+            closest: vec![f64::INFINITY; path_points],
+            nearest4_above_at: Vec::new(),
+            pdop_max,
         }
     }
 
@@ -214,6 +242,11 @@ impl TruthRows {
     ) {
         let xy = Vec2::new(pos[0], pos[1]);
         self.track.move_to(xy);
+        if pos[2] > AIRBORNE_M {
+            for (c, q) in self.closest.iter_mut().zip(path) {
+                *c = c.min((q - xy).norm());
+            }
+        }
         if now < self.next_row {
             return;
         }
@@ -223,6 +256,9 @@ impl TruthRows {
         // What the tag really ranges to: its 4 nearest within rho^m.
         let p_near = selected_pdop(&pts, xy, range_max, Selection::Nearest);
         self.track.row(now, pos[2] > AIRBORNE_M, p_true, p_near);
+        if pos[2] > AIRBORNE_M && p_near > self.pdop_max && self.nearest4_above_at.len() < 1000 {
+            self.nearest4_above_at.push(now);
+        }
         self.trajectory.push([now, pos[0], pos[1]]);
         self.pdop_rows.push([now, capped(p_true), capped(p_near)]);
         self.heights.push(pos[2]);
@@ -249,6 +285,8 @@ pub(super) struct Step {
     pub(super) armed: bool,
     /// The scripted pilot handed the vehicle back to the daemon.
     pub(super) handback: bool,
+    /// Injected garbage bytes in `serial_out`.
+    pub(super) garbage: u64,
 }
 
 impl World {
@@ -271,7 +309,9 @@ impl World {
         let pos = self.vehicle.pos;
         let truth = self.truth.clone();
         self.dwm.tick(now, pos, &truth);
+        let polled = self.dwm.garbage_polled;
         let serial_out = self.dwm.poll_output();
+        let garbage = self.dwm.garbage_polled - polled;
         let mav_out = std::iter::from_fn(|| self.vehicle.poll()).collect();
         Step {
             serial_out,
@@ -283,6 +323,7 @@ impl World {
             flew: self.vehicle.ever_flew(),
             armed: self.vehicle.armed(),
             handback,
+            garbage,
         }
     }
 }
@@ -312,6 +353,7 @@ impl VehicleLink {
     pub(super) fn receive(&mut self, world: &Mutex<World>, now: f64, link_up: bool) {
         while let Ok((n, from)) = self.sock.try_recv_from(&mut self.buf) {
             if !link_up {
+                world.lock().expect("world").evidence.datagrams_lost += 1;
                 continue;
             }
             self.peer = Some(from);
