@@ -1,5 +1,7 @@
 //! 10^6 arbitrary or mutated byte strings through the DWM1001 decoders: no panic, no
-//! non-finite value out, and resynchronisation within one line (shell) or one frame (TLV).
+//! non-finite value out, resynchronisation within one line (shell) or one frame (TLV), and
+//! (TLV) no reply read whose structure bytes were damaged. Neither interface carries a
+//! checksum, so damage confined to a value is read as sent; the test states how often.
 
 use ganpd::dwm::shell::{ShellDecoder, ShellEvent, encode_lec};
 use ganpd::dwm::tlv::{TlvDecoder, TlvEvent, encode_loc_get_response};
@@ -57,6 +59,37 @@ fn garbage(rng: &mut ChaCha8Rng, sample: &[u8]) -> Vec<u8> {
         }
     }
     g
+}
+
+/// The DWM1001 API guide's `dwm_loc_get` answer, checked byte for byte and independently of
+/// the decoder: status `40 01 00`; position `41 0D` x, y, z (i32 mm) and a quality <= 100;
+/// then a tag's range list `49 (1 + 20 n) n` with n entries of address (2), distance (4),
+/// quality <= 100, position (13, its quality <= 100), or an anchor's `48 (1 + s n) n` with
+/// entries of s = 7 or 13 bytes (address of 2 or 8, distance, quality <= 100); nothing after.
+fn is_loc_get_answer(b: &[u8]) -> bool {
+    if b.len() < 21 || b[..5] != [0x40, 0x01, 0x00, 0x41, 0x0D] || b[17] > 100 {
+        return false;
+    }
+    let (t, len, n) = (b[18], b[19] as usize, b[20] as usize);
+    if b.len() != 20 + len || len == 0 {
+        return false;
+    }
+    let entries = &b[21..];
+    match t {
+        0x49 => {
+            len == 1 + 20 * n
+                && entries
+                    .chunks(20)
+                    .all(|e| e.len() == 20 && e[6] <= 100 && e[19] <= 100)
+        }
+        0x48 => {
+            let s = (len - 1).checked_div(n).unwrap_or(7);
+            matches!(s, 7 | 13)
+                && len == 1 + s * n
+                && entries.chunks(s).all(|e| e.len() == s && e[s - 1] <= 100)
+        }
+        _ => false,
+    }
 }
 
 fn mutate(rng: &mut ChaCha8Rng, bytes: &mut [u8]) {
@@ -125,6 +158,8 @@ fn tlv_decoder_survives_and_resynchronises() {
     let mut rng = ChaCha8Rng::seed_from_u64(0x71f);
     let mut d = TlvDecoder::new();
     let mut next_lost = 0usize;
+    let (mut structural_cases, mut value_cases, mut value_read) = (0usize, 0usize, 0usize);
+    let mut spliced = 0usize;
     for case in 0..CASES {
         let frames: Vec<LocationFrame> = (0..3).map(|_| random_frame(&mut rng)).collect();
         let enc: Vec<Vec<u8>> = frames.iter().map(encode_loc_get_response).collect();
@@ -133,6 +168,18 @@ fn tlv_decoder_survives_and_resynchronises() {
         if case % 2 == 1 {
             mutate(&mut rng, &mut damaged);
         }
+        // The bytes of the reply's structure: the status TLV (type, length, error code), the
+        // position TLV's type and length, the ranges TLV's type, length and count. The
+        // interface has no checksum, so damage to a value byte (a distance, a coordinate)
+        // cannot be seen here; damage to the structure must be.
+        // Damage that turned one valid structure into another (a tag's range list of none
+        // into an anchor's of none: 49 01 00 into 48 01 00) is no structural damage a reader
+        // can see; the independent grammar below tells.
+        let structural = [0usize, 1, 2, 3, 4, 18, 19, 20]
+            .iter()
+            .any(|&k| damaged.get(k) != enc[0].get(k))
+            && !is_loc_get_answer(&damaged);
+        let value_damaged = !structural && damaged != enc[0];
         bytes.extend(&damaged);
         bytes.extend(&enc[1]);
         bytes.extend(&enc[2]);
@@ -152,6 +199,38 @@ fn tlv_decoder_survives_and_resynchronises() {
                 got.push(encode_loc_get_response(&f));
             }
         }
+        // A reply out that was never sent comes from the damaged one: never when its structure
+        // was hit; at the rate the damage spares the structure when only values were hit.
+        let forged_in_stream = got.iter().filter(|g| !enc.contains(g)).count();
+        // The damaged reply on its own (no garbage before it to splice with), then the two
+        // good ones: what a reply out that was never sent can only come from.
+        let forged = {
+            let mut alone = TlvDecoder::new();
+            alone.push(&damaged);
+            alone.push(&enc[1]);
+            alone.push(&enc[2]);
+            let mut n = 0;
+            while let Some(e) = alone.next_event(true) {
+                if let TlvEvent::Location(f) = e {
+                    n += usize::from(!enc.contains(&encode_loc_get_response(&f)));
+                }
+            }
+            n
+        };
+        if structural {
+            assert_eq!(
+                forged, 0,
+                "case {case}: a reply with damaged structure was read: {damaged:02x?}"
+            );
+            structural_cases += 1;
+        } else if value_damaged {
+            value_cases += 1;
+            value_read += usize::from(forged > 0);
+        } else {
+            // Garbage that splices a fragment of a real reply onto stray type bytes can make
+            // a well-formed reply by chance (a position of one, a range list of none).
+            spliced += usize::from(forged_in_stream > 0);
+        }
         // Garbage can line up with the next frame's first bytes and take it: at most one
         // frame is lost, so the one after is always there.
         assert!(
@@ -163,5 +242,18 @@ fn tlv_decoder_survives_and_resynchronises() {
     assert!(
         next_lost * 100 < CASES,
         "the frame right after the damage was lost in {next_lost} of {CASES} cases"
+    );
+    eprintln!(
+        "TLV: {structural_cases} replies with damaged structure, none read; {value_read} of {value_cases} with only values damaged read as sent (no checksum to catch them: the fusion's residual gate must); {spliced} of {} undamaged cases read a reply spliced out of the garbage",
+        CASES - structural_cases - value_cases
+    );
+    assert!(structural_cases > 50_000 && value_cases > 10_000);
+    // The garbage is built to look like the stream (fragments of the real reply, stray type
+    // bytes): a reply cut short whose rest the garbage fills is, without a checksum, a reply.
+    // Measured 1766 of 250360 (0.7 %); a decoder that skipped its length and quality checks
+    // reads many more.
+    assert!(
+        spliced * 100 < CASES - structural_cases - value_cases,
+        "{spliced} spliced replies"
     );
 }

@@ -1,7 +1,11 @@
 //! MAVLink frames through the decoder, damaged: 300,000 datagrams and 300,000 stream chunks of
 //! garbage (stray magic bytes, fragments of real frames, noise), a mutated frame and two good
-//! frames. No panic, every error names an offset inside the input, and the good frames after
-//! the damage come out.
+//! frames. No panic, every error names an offset inside the input, the good frames after
+//! the damage come out, and the damage yields a frame only at the rate CRC-16 collisions
+//! allow: every candidate frame the decoder judges by its CRC (a `BadCrc` error, or a frame
+//! out) passes a wrong one with probability 2^-16, so the frames out that were never sent
+//! are at most about (CRC checks) / 65536. A decoder that skipped its CRC would put out
+//! thousands.
 
 use ganpd::mav::codec::{DecodeError, Decoded, Decoder, encode};
 use mavlink::dialects::common::*;
@@ -62,8 +66,61 @@ fn garbage(rng: &mut ChaCha8Rng, sample: &[u8]) -> Vec<u8> {
     g
 }
 
-fn case(rng: &mut ChaCha8Rng) -> (Vec<u8>, Vec<MavMessage>) {
+/// Frames out that were never sent, against the CRC judgements made.
+#[derive(Default)]
+struct Collisions {
+    /// Frames out whose message is none of the case's three.
+    forged: u64,
+    /// Candidate frames judged by their CRC: `BadCrc` errors plus frames out (and
+    /// `BadPayload`, which passed the CRC).
+    crc_checks: u64,
+}
+
+impl Collisions {
+    fn see(&mut self, x: &Decoded, sent: &[MavMessage]) {
+        match x {
+            Decoded::Frame(f) => {
+                self.crc_checks += 1;
+                self.forged += u64::from(!sent.contains(&f.msg));
+            }
+            Decoded::Error(DecodeError::BadCrc { .. } | DecodeError::BadPayload { .. }) => {
+                self.crc_checks += 1;
+            }
+            Decoded::Error(_) => {}
+        }
+    }
+
+    /// The forged frames are within what CRC collisions explain: their expected count
+    /// checks / 2^16, plus 5 standard deviations of the Poisson count and 3.
+    fn judge(&self, what: &str) {
+        let expected = self.crc_checks as f64 / 65536.0;
+        let bound = expected + 5.0 * expected.sqrt() + 3.0;
+        eprintln!(
+            "{what}: {} frames never sent came out of {} CRC judgements (CRC-16 collisions explain {expected:.1}; bound {bound:.1})",
+            self.forged, self.crc_checks
+        );
+        assert!(
+            self.crc_checks > 100_000,
+            "{what}: only {} CRC checks",
+            self.crc_checks
+        );
+        assert!(
+            (self.forged as f64) <= bound,
+            "{what}: {} forged frames, CRC collisions explain {expected:.1}",
+            self.forged
+        );
+    }
+}
+
+/// A case: garbage, a damaged frame, two good frames; the bytes, the two good messages, and
+/// all three messages sent.
+fn case_sent(rng: &mut ChaCha8Rng) -> (Vec<u8>, Vec<MavMessage>, Vec<MavMessage>) {
     let msgs: Vec<MavMessage> = (0..3).map(|_| random_msg(rng)).collect();
+    let (bytes, good) = case_of(rng, &msgs);
+    (bytes, good, msgs)
+}
+
+fn case_of(rng: &mut ChaCha8Rng, msgs: &[MavMessage]) -> (Vec<u8>, Vec<MavMessage>) {
     let enc: Vec<Vec<u8>> = msgs
         .iter()
         .enumerate()
@@ -97,14 +154,16 @@ fn datagrams_with_damage_still_deliver_the_frames_after_it() {
     let mut d = Decoder::new();
     let mut total = 0u64;
     let mut lost_first = 0usize;
+    let mut col = Collisions::default();
     for c in 0..CASES {
-        let (bytes, good) = case(&mut rng);
+        let (bytes, good, sent) = case_sent(&mut rng);
         let start = total;
         total += bytes.len() as u64;
         d.push(&bytes);
         let mut got = Vec::new();
         let mut log = Vec::new();
         while let Some(x) = d.next(true) {
+            col.see(&x, &sent);
             log.push(format!("{x:?}").chars().take(120).collect::<String>());
             match x {
                 Decoded::Frame(f) => got.push(f.msg),
@@ -130,6 +189,7 @@ fn datagrams_with_damage_still_deliver_the_frames_after_it() {
         lost_first * 1000 < CASES,
         "{lost_first} of {CASES} first good frames lost"
     );
+    col.judge("datagrams");
 }
 
 #[test]
@@ -138,8 +198,17 @@ fn stream_chunks_with_damage_resynchronise() {
     let mut d = Decoder::new();
     let mut expected = Vec::new();
     let mut got = Vec::new();
+    let mut col = Collisions::default();
+    // The messages of the last 20 cases: a stray header that claims 255 bytes holds the
+    // frames inside it until its end arrives, so a case's frames can come out cases later.
+    let mut recent: std::collections::VecDeque<MavMessage> = Default::default();
     for _ in 0..CASES {
-        let (bytes, good) = case(&mut rng);
+        let (bytes, good, sent) = case_sent(&mut rng);
+        recent.extend(sent);
+        while recent.len() > 60 {
+            recent.pop_front();
+        }
+        let recent_v: Vec<MavMessage> = recent.iter().cloned().collect();
         expected.push(good[1].clone());
         let mut k = 0;
         while k < bytes.len() {
@@ -147,17 +216,21 @@ fn stream_chunks_with_damage_resynchronise() {
             d.push(&bytes[k..k + n]);
             k += n;
             while let Some(x) = d.next(false) {
+                col.see(&x, &recent_v);
                 if let Decoded::Frame(f) = x {
                     got.push(f.msg);
                 }
             }
         }
     }
+    let recent_v: Vec<MavMessage> = recent.iter().cloned().collect();
     while let Some(x) = d.next(true) {
+        col.see(&x, &recent_v);
         if let Decoded::Frame(f) = x {
             got.push(f.msg);
         }
     }
+    col.judge("stream");
     // Every case's last good frame comes out, in order.
     let mut it = got.iter();
     for (c, e) in expected.iter().enumerate() {
