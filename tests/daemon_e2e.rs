@@ -69,14 +69,33 @@ fn run_over_pty_and_udp_against_a_scripted_px4() {
             "OFFBOARD requested once (accepted at the first try)"
         );
     }
-    // Setpoint rate, measured over 4 s of flight.
+    // Setpoint rate over 4 s of flight, from the intervals between arrivals: their median is
+    // the stream's period whatever the machine's 100-220 ms pauses do to a few of them (a
+    // count over a wall-clock window loses 2-4 setpoints per pause); and few are late.
     std::thread::sleep(Duration::from_secs(1));
     let n0 = seen.lock().unwrap().setpoints.len();
-    let t0 = Instant::now();
     std::thread::sleep(Duration::from_secs(4));
-    let rate = (seen.lock().unwrap().setpoints.len() - n0) as f64 / t0.elapsed().as_secs_f64();
-    eprintln!("measured setpoint rate {rate:.2} Hz (configured 20)");
-    assert!((17.0..=23.0).contains(&rate), "setpoint rate {rate:.2} Hz");
+    let arrivals: Vec<Instant> = seen.lock().unwrap().setpoints[n0..].to_vec();
+    let mut dt: Vec<f64> = arrivals
+        .windows(2)
+        .map(|w| w[1].duration_since(w[0]).as_secs_f64())
+        .collect();
+    dt.sort_by(f64::total_cmp);
+    let median = dt[dt.len() / 2];
+    let rate = 1.0 / median;
+    eprintln!(
+        "measured setpoint period {:.1} ms median ({rate:.2} Hz, configured 20); {} intervals over 80 ms",
+        median * 1e3,
+        dt.iter().filter(|d| **d > 0.08).count()
+    );
+    assert!((19.0..=21.0).contains(&rate), "setpoint rate {rate:.2} Hz");
+    // Paused intervals aside, the stream does not thin out: at most one in ten is late.
+    assert!(
+        dt.iter().filter(|d| **d > 0.08).count() * 10 <= dt.len(),
+        "{} of {} intervals over 80 ms",
+        dt.iter().filter(|d| **d > 0.08).count(),
+        dt.len()
+    );
     {
         let s = seen.lock().unwrap();
         assert!(s.vision.len() > 30, "{} vision messages", s.vision.len());

@@ -108,11 +108,23 @@ mod tests {
 
     #[test]
     fn deadline_maps_clock_seconds_to_wall_time() {
+        // 0.4 clock seconds at 4x are 0.1 s of wall time from the moment `t` was read: the
+        // deadline lies between 0.1 s after the wall instant before that reading and 0.1 s
+        // after the one after the deadline was computed, however long the thread was
+        // descheduled in between (this machine pauses for 100-220 ms).
         let c = Clock::new(4.0, None);
+        let before = Instant::now();
         let t = c.now();
         let d = c.deadline(t + 0.4);
-        let ahead = d.saturating_duration_since(Instant::now()).as_secs_f64();
-        assert!(ahead <= 0.1 + 1e-6 && ahead > 0.05, "{ahead}");
+        let after = Instant::now();
+        let tenth = Duration::from_millis(100);
+        let slack = Duration::from_micros(1);
+        assert!(
+            d + slack >= before + tenth && d <= after + tenth + slack,
+            "deadline {:?} after `before`, the window {:?}",
+            d - before,
+            after - before
+        );
         assert!(c.deadline(t - 1.0) <= Instant::now());
     }
 }
