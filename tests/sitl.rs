@@ -148,15 +148,29 @@ const VISION_ERROR_P95_M: f64 = ganpd::sitl::run::TRUTH_SLACK_M;
 /// 10 Hz trajectory rows alone (not the runner's own count): a flight that stops half way
 /// while the daemon claims success fails here.
 fn missed_points(r: &SitlReport, radius: f64) -> Vec<usize> {
+    // The surveyed anchors: those in the report never deployed. The map's drift along a chain
+    // of drops moves the flown path with it: 1 cm per metre from them is allowed.
+    let surveyed: Vec<(f64, f64)> = r
+        .sim
+        .anchors
+        .iter()
+        .filter(|a| !a.deployed)
+        .map(|a| (a.x, a.y))
+        .collect();
     r.sim
         .path
         .iter()
         .enumerate()
         .filter(|(_, q)| {
+            let d = surveyed
+                .iter()
+                .map(|a| (a.0 - q[0]).hypot(a.1 - q[1]))
+                .fold(f64::INFINITY, f64::min);
+            let allowed = radius + ganpd::sitl::run::DRIFT_PER_M * d;
             !r.sim
                 .trajectory
                 .iter()
-                .any(|p| (p[1] - q[0]).hypot(p[2] - q[1]) <= radius)
+                .any(|p| (p[1] - q[0]).hypot(p[2] - q[1]) <= allowed)
         })
         .map(|(k, _)| k)
         .collect()
@@ -483,6 +497,15 @@ fn every_shipped_scenario_flies_with_px4() {
         let tag = p.file_stem().unwrap().to_string_lossy().to_string();
         let r = fly(p, Autopilot::Px4, None, &tag);
         judge(&r, &tag);
+        // The same flight as if it had stopped half way while everything the daemon and the
+        // runner said stayed as it was (Finished, every point counted): the judgement of the
+        // trajectory itself must refuse it.
+        let mut cut = r.clone();
+        cut.sim.trajectory.truncate(cut.sim.trajectory.len() / 2);
+        let refused = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| {
+            judge_report(&cut, &format!("{tag}, stopped half way"), &[])
+        }));
+        assert!(refused.is_err(), "{tag}: a flight stopped half way passed");
         // The shipped scenarios list no spare_ids: every address was learned in flight.
         let learned = r
             .daemon

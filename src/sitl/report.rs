@@ -290,12 +290,22 @@ fn truth_figures(
     acceptance_m: f64,
 ) -> super::run::TruthFigures {
     let radius = acceptance_m + super::run::TRUTH_SLACK_M;
+    // The map's drift along a chain of drops moves the flown path with it: the same allowance
+    // as for the vision error, from the nearest surveyed anchor.
+    let nearest_surveyed = |q: Vec2| {
+        surveyed
+            .iter()
+            .map(|a| (a - q).norm())
+            .fold(f64::INFINITY, f64::min)
+    };
     let missed: Vec<(usize, f64)> = rows
         .closest
         .iter()
         .copied()
+        .zip(&rows.path)
         .enumerate()
-        .filter(|(_, d)| *d > radius)
+        .filter(|(_, (d, q))| *d > radius + drift_allowance(nearest_surveyed(**q)))
+        .map(|(k, (d, _))| (k, d))
         .collect();
     let p95_max = |mut v: Vec<f64>| -> (f64, f64) {
         v.sort_by(f64::total_cmp);
@@ -314,7 +324,7 @@ fn truth_figures(
                     .iter()
                     .map(|a| (a - t).norm())
                     .fold(f64::INFINITY, f64::min);
-                ((e - t).norm() - super::run::DRIFT_PER_M * d).max(0.0)
+                ((e - t).norm() - drift_allowance(d)).max(0.0)
             })
             .collect(),
     );
@@ -332,6 +342,16 @@ fn truth_figures(
         vision_error_beyond_drift_p95_m: beyond_p95,
         vision_error_beyond_drift_max_m: beyond_max,
         vision_error_own_map_max_m: own_map_err.iter().copied().fold(0.0, f64::max),
+    }
+}
+
+/// What the truth judgement allows for the map's drift at `d` metres from the nearest
+/// surveyed anchor (0 without one).
+fn drift_allowance(d: f64) -> f64 {
+    if d.is_finite() {
+        super::run::DRIFT_PER_M * d
+    } else {
+        0.0
     }
 }
 
@@ -551,4 +571,40 @@ fn vision_error_in_own_map(
         }
     }
     out
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// A vehicle that flies the first half of a 20 m path and stops: the truth counts the
+    /// points it never came near, whatever the daemon says.
+    #[test]
+    fn a_flight_stopped_half_way_misses_the_rest_of_the_path() {
+        let path: Vec<Vec2> = (0..=20).map(|k| Vec2::new(k as f64, 0.0)).collect();
+        let mut rows = TruthRows::new(1.5, path[0], path.len());
+        let anchors: Vec<(u16, [f64; 3])> = [(0.0, -5.0), (0.0, 5.0), (20.0, -5.0), (20.0, 5.0)]
+            .iter()
+            .enumerate()
+            .map(|(k, (x, y))| (k as u16 + 1, [*x, *y, 0.0]))
+            .collect();
+        // 2 m/s at 500 steps per second, 0.05 m off the line, to x = 10.
+        let mut t = 0.0;
+        while t * 2.0 <= 10.0 {
+            rows.sample(t, [t * 2.0, 0.05, 1.5], &anchors, &path, 60.0);
+            t += 0.002;
+        }
+        let f = truth_figures(&rows, &[], &[], &[], 0.3);
+        assert_eq!(f.path_points, 21);
+        assert_eq!(f.path_points_missed, 10, "{f:?}");
+        assert_eq!(f.first_missed.map(|m| m.0), Some(11));
+        assert!((f.first_missed.unwrap().1 - 1.0).abs() < 0.01);
+        // On the ground the vehicle reaches nothing.
+        let mut ground = TruthRows::new(1.5, path[0], path.len());
+        ground.sample(0.0, [5.0, 0.0, 0.0], &anchors, &path, 60.0);
+        assert_eq!(
+            truth_figures(&ground, &[], &[], &[], 0.3).path_points_missed,
+            21
+        );
+    }
 }

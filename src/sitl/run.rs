@@ -164,7 +164,10 @@ pub struct SitlReport {
 #[derive(Debug, Clone, Serialize)]
 pub struct TruthFigures {
     /// A path point is reached when the vehicle, in the air, came this close to it: the
-    /// daemon's acceptance radius plus [`TRUTH_SLACK_M`] for its own position error.
+    /// daemon's acceptance radius plus [`TRUTH_SLACK_M`] for its own position error, plus
+    /// [`DRIFT_PER_M`] times the point's distance from the nearest surveyed anchor for the
+    /// map's drift along a chain of drops (the flown path moves with the map; 1.4 m at the
+    /// tunnel's far end in one flight).
     pub acceptance_m: f64,
     /// Points of the resampled path (what the daemon flies, not only the waypoints).
     pub path_points: usize,
