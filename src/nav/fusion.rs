@@ -41,8 +41,8 @@ pub struct FusionSettings {
     /// When a range is left out, the subsets are compared by their chi-square plus the
     /// squared distance of their fix from the prior in units of this, metres: with 4 ranges
     /// a subset of 3 can absorb a long range by moving the fix, and the fix 0.1 s before
-    /// tells that jump from the truth. Loose enough (1 m at 10 Hz against 0.2 m of flight
-    /// per epoch) that a stale prior does not override the ranges.
+    /// tells that jump from the truth. 0.3 m against 0.2 m of flight per epoch at 2 m/s and
+    /// 10 Hz: 1 m (the first value) let a debug-build SITL flight take a subset 1.2 m away.
     pub jump_sigma_m: f64,
     /// The fastest the vehicle flies, m/s: a fix farther from the last accepted one than it
     /// can have flown (plus `jump_floor_m`) is refused ([`plausible_step`]).
@@ -63,8 +63,8 @@ impl Default for FusionSettings {
             residual_gate: 13.8,
             range_max_m: 60.0,
             refine: true,
-            jump_sigma_m: 1.0,
-            max_speed_m_s: 10.0,
+            jump_sigma_m: 0.3,
+            max_speed_m_s: 5.0,
             jump_floor_m: 0.5,
             jump_window_s: 0.5,
         }
