@@ -207,6 +207,7 @@ pub(super) fn report(o: &SitlOptions, w: &World, e: Ended) -> Result<SitlReport,
     let surveyed: Vec<Vec2> = s.anchors.iter().map(|a| a.position).collect();
     let truth = truth_figures(
         &rows,
+        &path_pts,
         &v.vision_samples,
         &surveyed,
         &own_map_err,
@@ -284,6 +285,7 @@ pub(super) fn report(o: &SitlOptions, w: &World, e: Ended) -> Result<SitlReport,
 /// The flight judged on the truth: path points reached, the tag's nearest 4, vision error.
 fn truth_figures(
     rows: &TruthRows,
+    path: &[Vec2],
     vision: &[(f64, Vec2, Vec2)],
     surveyed: &[Vec2],
     own_map_err: &[f64],
@@ -302,7 +304,7 @@ fn truth_figures(
         .closest
         .iter()
         .copied()
-        .zip(&rows.path)
+        .zip(path)
         .enumerate()
         .filter(|(_, (d, q))| *d > radius + drift_allowance(nearest_surveyed(**q)))
         .map(|(k, (d, _))| (k, d))
@@ -319,13 +321,7 @@ fn truth_figures(
     let (beyond_p95, beyond_max) = p95_max(
         vision
             .iter()
-            .map(|(_, e, t)| {
-                let d = surveyed
-                    .iter()
-                    .map(|a| (a - t).norm())
-                    .fold(f64::INFINITY, f64::min);
-                ((e - t).norm() - drift_allowance(d)).max(0.0)
-            })
+            .map(|(_, e, t)| ((e - t).norm() - drift_allowance(nearest_surveyed(*t))).max(0.0))
             .collect(),
     );
     super::run::TruthFigures {
@@ -594,7 +590,7 @@ mod tests {
             rows.sample(t, [t * 2.0, 0.05, 1.5], &anchors, &path, 60.0);
             t += 0.002;
         }
-        let f = truth_figures(&rows, &[], &[], &[], 0.3);
+        let f = truth_figures(&rows, &path, &[], &[], &[], 0.3);
         assert_eq!(f.path_points, 21);
         assert_eq!(f.path_points_missed, 10, "{f:?}");
         assert_eq!(f.first_missed.map(|m| m.0), Some(11));
@@ -603,7 +599,7 @@ mod tests {
         let mut ground = TruthRows::new(1.5, path[0], path.len());
         ground.sample(0.0, [5.0, 0.0, 0.0], &anchors, &path, 60.0);
         assert_eq!(
-            truth_figures(&ground, &[], &[], &[], 0.3).path_points_missed,
+            truth_figures(&ground, &path, &[], &[], &[], 0.3).path_points_missed,
             21
         );
     }

@@ -209,8 +209,6 @@ pub(super) struct TruthRows {
     pub(super) progress: usize,
     /// Per path point, the closest the vehicle came to it in the air (every step), metres.
     pub(super) closest: Vec<f64>,
-    /// The path points (set by the first [`TruthRows::sample`]).
-    pub(super) path: Vec<Vec2>,
     /// Times of the airborne rows whose nearest 4 are above p^m (the first 1000).
     pub(super) nearest4_above_at: Vec<f64>,
     pdop_max: f64,
@@ -228,7 +226,6 @@ impl TruthRows {
             next_row: 0.0,
             progress: 0,
             closest: vec![f64::INFINITY; path_points],
-            path: Vec::new(),
             nearest4_above_at: Vec::new(),
             pdop_max,
         }
@@ -245,9 +242,6 @@ impl TruthRows {
     ) {
         let xy = Vec2::new(pos[0], pos[1]);
         self.track.move_to(xy);
-        if self.path.len() != path.len() {
-            self.path = path.to_vec();
-        }
         if pos[2] > AIRBORNE_M {
             for (c, q) in self.closest.iter_mut().zip(path) {
                 *c = c.min((q - xy).norm());
