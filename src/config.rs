@@ -179,6 +179,13 @@ pub struct RangingSection {
     pub selection: crate::math::pdop::Selection,
     /// Estimate and apply the offset of dropped anchors (paper section IV-B).
     pub offset_correction: bool,
+    /// Estimate the dropped anchors jointly from every range to them ([`crate::nav::joint`]);
+    /// excludes `offset_correction`.
+    #[serde(default)]
+    pub joint_estimator: bool,
+    /// The joint estimator's settings.
+    #[serde(default)]
+    pub joint: crate::nav::joint::JointSettings,
     /// Chi-square gate of the residual test.
     pub residual_gate: f64,
 }
@@ -354,6 +361,7 @@ impl DaemonConfig {
         m.limits.range_margin_m = self.mission.range_margin_m;
         m.limits.tie_margin_m = self.mission.tie_margin_m;
         m.offset.enabled = self.ranging.offset_correction;
+        m.joint = self.mission_config_joint();
         m.binding = Some(self.anchors);
         m.fusion = FusionSettings {
             calibration: self.ranging.calibration,
@@ -364,6 +372,11 @@ impl DaemonConfig {
             ..FusionSettings::default()
         };
         m
+    }
+
+    /// The joint estimator's settings when it is on (`ranging.joint_estimator`).
+    pub fn mission_config_joint(&self) -> Option<crate::nav::joint::JointSettings> {
+        self.ranging.joint_estimator.then_some(self.ranging.joint)
     }
 
     /// The anchor map of a scenario with the per-anchor calibrations of this config.
@@ -455,6 +468,43 @@ fn range(key: &str, v: f64, lo: f64, hi: f64) -> Result<(), ConfigError> {
 }
 
 /// Range checks the types cannot express.
+/// `cfg` with `key` (dotted, e.g. `ranging.joint_estimator`) set to `value` (TOML: a number,
+/// `true`, `"text"`, an array; a bare word is taken as a string), then validated: what
+/// `ganpd sitl --set` does to the in-process daemon's configuration. An unknown key or a value
+/// of the wrong type is an error that names the key.
+pub fn with_override(
+    cfg: &DaemonConfig,
+    key: &str,
+    value: &str,
+) -> Result<DaemonConfig, ConfigError> {
+    let err = |why: String| ConfigError(format!("--set {key}={value}: {why}"));
+    let mut root = toml::Value::try_from(cfg).map_err(|e| err(e.to_string()))?;
+    let v: toml::Value = match toml::from_str::<toml::Table>(&format!("v = {value}")) {
+        Ok(mut t) => t.remove("v").expect("parsed key v"),
+        Err(_) => toml::Value::String(value.to_string()),
+    };
+    let parts: Vec<&str> = key.split('.').collect();
+    if parts.iter().any(|p| p.is_empty()) {
+        return Err(err("not a dotted key".into()));
+    }
+    let mut at = &mut root;
+    for p in &parts[..parts.len() - 1] {
+        at = at
+            .as_table_mut()
+            .and_then(|t| t.get_mut(*p))
+            .ok_or_else(|| err(format!("no table `{p}` in the configuration")))?;
+    }
+    let table = at
+        .as_table_mut()
+        .ok_or_else(|| err("its parent is not a table".into()))?;
+    table.insert(parts[parts.len() - 1].to_string(), v);
+    let out: DaemonConfig = root
+        .try_into()
+        .map_err(|e: toml::de::Error| err(e.message().to_string()))?;
+    validate(&out)?;
+    Ok(out)
+}
+
 pub fn validate(c: &DaemonConfig) -> Result<(), ConfigError> {
     range(
         "mission.battery_land_percent",
@@ -482,6 +532,17 @@ pub fn validate(c: &DaemonConfig) -> Result<(), ConfigError> {
         0.05,
         5.0,
     )?;
+    if c.ranging.offset_correction && c.ranging.joint_estimator {
+        return Err(ConfigError(
+            "keys `ranging.offset_correction` and `ranging.joint_estimator`: both true; they \
+             estimate the same anchors two ways, choose one"
+                .into(),
+        ));
+    }
+    c.ranging
+        .joint
+        .validate()
+        .map_err(|(k, why)| ConfigError(format!("key `ranging.joint.{k}`: {why}")))?;
     if c.mission.end_action == EndChoice::Continue && c.mission.next_path.is_none() {
         return Err(ConfigError(
             "key `mission.next_path`: required when mission.end_action = \"continue\"".into(),
@@ -659,6 +720,44 @@ mod tests {
         assert_eq!(c.mavlink.component_id, 191);
         assert_eq!(c.mavlink.setpoint_rate_hz, 20.0);
         assert_eq!(c.serial.baud, 115_200);
+    }
+
+    #[test]
+    fn the_map_estimator_keys_are_checked_and_set_overrides_them() {
+        let c = load(&Sources::default()).unwrap();
+        let j = with_override(&c, "ranging.joint_estimator", "true").unwrap();
+        assert!(j.ranging.joint_estimator);
+        assert!(j.mission_config_joint().is_some());
+        let j = with_override(&j, "ranging.joint.window", "20").unwrap();
+        assert_eq!(j.ranging.joint.window, 20);
+        // Both estimators at once, a bad setting, a typo and a wrong type: errors naming the key.
+        let e = with_override(&j, "ranging.offset_correction", "true")
+            .unwrap_err()
+            .0;
+        assert!(
+            e.contains("ranging.offset_correction") && e.contains("ranging.joint_estimator"),
+            "{e}"
+        );
+        let e = with_override(&c, "ranging.joint.window", "1")
+            .unwrap_err()
+            .0;
+        assert!(e.contains("key `ranging.joint.window`"), "{e}");
+        let e = with_override(&c, "ranging.joint_estimatr", "true")
+            .unwrap_err()
+            .0;
+        assert!(e.contains("joint_estimatr"), "{e}");
+        let e = with_override(&c, "ranging.joint_estimator", "maybe")
+            .unwrap_err()
+            .0;
+        assert!(e.contains("--set ranging.joint_estimator=maybe"), "{e}");
+        let e = with_override(&c, "rangin.joint_estimator", "true")
+            .unwrap_err()
+            .0;
+        assert!(e.contains("no table `rangin`"), "{e}");
+        let e = with_file("[ranging]\njoint_estimator = true\noffset_correction = true\n")
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("both true"), "{e}");
     }
 
     #[test]

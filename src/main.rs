@@ -124,6 +124,10 @@ enum Command {
         /// mission.path_source = "autopilot").
         #[arg(long)]
         serve_mission: bool,
+        /// A setting of the daemon's configuration over the defaults, KEY=VALUE with a dotted
+        /// key and a TOML value (repeatable), e.g. `--set ranging.joint_estimator=false`.
+        #[arg(long = "set", value_parser = parse_set)]
+        set: Vec<(String, String)>,
         /// Write the report (the `simulate` contract plus `daemon`) as JSON.
         #[arg(long)]
         json: Option<PathBuf>,
@@ -444,9 +448,11 @@ fn dispatch(cli: Cli) -> Result<()> {
             seed,
             join_delay,
             serve_mission,
+            set,
             json,
         } => run_sitl(SitlArgs {
             serve_mission,
+            set,
             params: Vec::new(),
             external_port: None,
             scenario,
@@ -475,6 +481,7 @@ fn dispatch(cli: Cli) -> Result<()> {
             json,
         } => run_sitl(SitlArgs {
             serve_mission,
+            set: Vec::new(),
             params,
             external_port: Some(port),
             scenario,
@@ -583,8 +590,17 @@ struct SitlArgs {
     seed: u64,
     join_delay: f64,
     serve_mission: bool,
+    set: Vec<(String, String)>,
     params: Vec<(String, f64)>,
     json: Option<PathBuf>,
+}
+
+/// `KEY=VALUE` of `sitl --set`.
+fn parse_set(s: &str) -> Result<(String, String), String> {
+    let (k, v) = s
+        .split_once('=')
+        .ok_or_else(|| format!("`{s}`: expected KEY=VALUE"))?;
+    Ok((k.trim().to_string(), v.trim().to_string()))
 }
 
 /// `NAME=VALUE` of `sim-vehicle --param`.
@@ -616,6 +632,7 @@ fn run_sitl(a: SitlArgs) -> Result<()> {
         seed,
         join_delay,
         serve_mission,
+        set,
         params,
         json,
     } = a;
@@ -649,6 +666,7 @@ fn run_sitl(a: SitlArgs) -> Result<()> {
         join_delay_s: join_delay,
         params,
         serve_mission,
+        config_set: set,
     };
     let report = ganpd::sitl::run::run_sitl(&opts).map_err(anyhow::Error::msg)?;
     print!("{}", ganpd::sitl::run::summary(&report));

@@ -1101,8 +1101,14 @@ impl Core {
                     Some(d) if matches!(d.status, OffsetStatus::Corrected { .. }) => {
                         AnchorSource::Corrected
                     }
+                    Some(d) if d.status == OffsetStatus::Joint => AnchorSource::Joint,
                     Some(_) => AnchorSource::Dropped,
                 },
+                cov: a
+                    .dropped
+                    .as_ref()
+                    .and_then(|d| d.map_covariance)
+                    .map(|c| [c[(0, 0)], c[(0, 1)], c[(1, 1)]]),
             })
             .collect();
         if rows != self.last_anchor_rows {

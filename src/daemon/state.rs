@@ -37,6 +37,9 @@ pub struct DroppedRecord {
     /// One of several new ids heard after one release: used by fusion, bound to no drop.
     #[serde(default, skip_serializing_if = "std::ops::Not::not")]
     pub ambiguous: bool,
+    /// The covariance of `position` when the joint estimator gave it (row-major 2x2), m^2.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub map_covariance: Option<[f64; 4]>,
 }
 
 /// An anchor added after landing (the drone's own DWM1001 switched to anchor mode).
@@ -95,6 +98,9 @@ impl Snapshot {
                     z: a.z,
                     offset: d.status.clone(),
                     ambiguous: d.ambiguous,
+                    map_covariance: d
+                        .map_covariance
+                        .map(|c| [c[(0, 0)], c[(0, 1)], c[(1, 0)], c[(1, 1)]]),
                 });
             } else if added_ids.contains(&a.id) {
                 added.push(SurveyedRecord {
@@ -130,12 +136,15 @@ impl Snapshot {
                 r.covariance[2],
                 r.covariance[3],
             );
-            let d = Dropped::restored(
+            let mut d = Dropped::restored(
                 r.t,
                 Vec2::new(r.estimate[0], r.estimate[1]),
                 c,
                 r.offset.clone(),
             );
+            d.map_covariance = r
+                .map_covariance
+                .map(|m| Matrix2::new(m[0], m[1], m[2], m[3]));
             map.restore_dropped(id, d, Vec2::new(r.position[0], r.position[1]), r.z);
             if r.ambiguous {
                 map.set_ambiguous(id);

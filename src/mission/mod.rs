@@ -28,6 +28,7 @@ use crate::math::ranging::project_slant_range;
 use crate::nav::anchors::{AnchorMap, OffsetSettings, OffsetUpdate};
 use crate::nav::binding::{self, Binder, Binding, BindingSettings};
 use crate::nav::fusion::{FusedFix, FusionError, FusionSettings, RangeSample, fuse};
+use crate::nav::joint::{AnchorInfo, JointEstimator, JointRange, JointSettings};
 use crate::planner::{self, Leg, Limits, PlanOutcome, PlanRequest, PlannerKind};
 use nalgebra::Matrix2;
 use serde::Serialize;
@@ -70,6 +71,9 @@ pub struct MissionConfig {
     pub acceptance_radius_m: f64,
     /// Offset estimation of dropped anchors.
     pub offset: OffsetSettings,
+    /// Joint estimation of the dropped anchors from every range ([`crate::nav::joint`]);
+    /// when set, it replaces the offset estimation (`offset`) for every dropped anchor.
+    pub joint: Option<JointSettings>,
     /// Fusion of ranges into positions.
     pub fusion: FusionSettings,
     /// End-of-path action.
@@ -84,6 +88,13 @@ pub struct MissionConfig {
     /// paper's experiments do.
     pub drop_settle_fixes: usize,
 }
+
+/// A joint estimate moves an anchor of the map when it is this far from the map's position,
+/// metres ([`Mission`]'s joint step).
+pub const JOINT_APPLY_M: f64 = 0.005;
+
+/// ... or when its covariance's trace differs from the map's by this fraction.
+pub const JOINT_APPLY_TRACE: f64 = 0.2;
 
 /// Largest distance of a settling fix from the settling fixes' mean, metres. It must admit
 /// the fixes' noise (a few centimetres), so over five fixes at 10 Hz it admits up to 0.5 m/s;
@@ -380,6 +391,8 @@ pub struct Mission {
     binder: Option<Binder>,
     /// The drop (its number) the vehicle holds at until its address is settled.
     awaiting: Option<usize>,
+    /// The joint estimator of the dropped anchors (`cfg.joint`).
+    joint: Option<JointEstimator>,
 }
 
 /// The anchors a mission will need in all, predicted at a plan that verifies the path to
@@ -427,6 +440,7 @@ impl Mission {
             shortfall_told: false,
             binder: cfg.binding.map(|b| Binder::new(b, Vec::new())),
             awaiting: None,
+            joint: cfg.joint.map(JointEstimator::new),
             cfg,
         };
         let first = m.path[0];
@@ -549,7 +563,11 @@ impl Mission {
         if let (Some(p), Some(t0)) = (prior, self.fix_t) {
             crate::nav::fusion::plausible_step(&self.cfg.fusion, p, fused.fix.position, now - t0)?;
         }
-        self.observe_offsets(ranges, altitude_m, fused.fix.position);
+        if self.joint.is_some() {
+            self.observe_joint(&fused);
+        } else {
+            self.observe_offsets(ranges, altitude_m, fused.fix.position);
+        }
         self.fix = Some(fused);
         self.fix_t = Some(now);
         Ok(())
@@ -597,6 +615,52 @@ impl Mission {
         let q = m.path[m.last_reached];
         m.set_target(q);
         m
+    }
+
+    /// Feed the joint estimator the ranges an accepted fix used, and take its estimates into
+    /// the map where they moved (at least [`JOINT_APPLY_M`], or the covariance's trace by
+    /// [`JOINT_APPLY_TRACE`]) or froze: the map, and with it the persisted state and the
+    /// flight record, changes when the estimate does, not at every epoch.
+    fn observe_joint(&mut self, fused: &FusedFix) {
+        let Some(joint) = self.joint.as_mut() else {
+            return;
+        };
+        let map = &self.map;
+        let ranges: Vec<JointRange> = fused
+            .ranges
+            .iter()
+            .map(|u| JointRange {
+                id: map.anchors()[u.index].id,
+                range_m: u.range_m,
+                sigma_m: u.sigma_m,
+            })
+            .collect();
+        let update = joint.update(self.now, fused.fix.position, None, &ranges, |id| {
+            let a = &map.anchors()[map.index_of(id)?];
+            Some(match &a.dropped {
+                None => AnchorInfo::Surveyed(a.position),
+                Some(d) => AnchorInfo::Dropped {
+                    position: a.position,
+                    covariance: d.position_covariance(),
+                },
+            })
+        });
+        let frozen = update.frozen.iter().map(|e| (e, true));
+        for (e, froze) in update.active.iter().map(|e| (e, false)).chain(frozen) {
+            let Some(k) = self.map.index_of(e.id) else {
+                continue;
+            };
+            let a = &self.map.anchors()[k];
+            let Some(d) = a.dropped.as_ref() else {
+                continue;
+            };
+            let moved = (e.position - a.position).norm() >= JOINT_APPLY_M;
+            let trace = d.position_covariance().trace();
+            let sharper = (e.covariance.trace() - trace).abs() > JOINT_APPLY_TRACE * trace;
+            if froze || moved || sharper || d.map_covariance.is_none() {
+                self.map.set_joint_estimate(e.id, e.position, e.covariance);
+            }
+        }
     }
 
     /// Offset observations: for each uncorrected dropped anchor heard, a fix without it and
@@ -1005,6 +1069,9 @@ impl Mission {
                 Binding::Confirmed { .. } => {}
                 Binding::Rebound { drop, listed, id } => {
                     self.map.rename(listed, id);
+                    if let Some(j) = self.joint.as_mut() {
+                        j.rename(listed, id);
+                    }
                     self.event(Event::AnchorRebound {
                         t,
                         drop,
@@ -1020,6 +1087,9 @@ impl Mission {
                     let cov = pending.covariance() + Matrix2::identity() * g * g;
                     if pending.listed {
                         self.map.rename(pending.label, ids[0]);
+                        if let Some(j) = self.joint.as_mut() {
+                            j.rename(pending.label, ids[0]);
+                        }
                     }
                     for id in &ids {
                         if self.map.index_of(*id).is_none() {

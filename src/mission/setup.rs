@@ -91,6 +91,7 @@ pub fn mission_config(
         binding: None,
         acceptance_radius_m: 0.3,
         offset: OffsetSettings::default(),
+        joint: None,
         fusion: FusionSettings {
             calibration: s.ranging,
             range_max_m: s.range_max_m,

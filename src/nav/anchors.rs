@@ -79,6 +79,9 @@ pub enum OffsetStatus {
     },
     /// Given up; the drop estimate stays in use.
     Failed { reason: String },
+    /// Estimated jointly from every range to it ([`super::joint`]): the position in use is the
+    /// estimator's, with its marginal covariance in [`Dropped::map_covariance`].
+    Joint,
 }
 
 /// A dropped anchor's history.
@@ -96,6 +99,9 @@ pub struct Dropped {
     /// bound to the drop, kept at the drop estimate with the binding gate in its covariance
     /// so that fusion can use its ranges (the tag spends one of its 4 on it regardless).
     pub ambiguous: bool,
+    /// The covariance of the position in use when an estimator other than the drop gave it
+    /// (the joint estimator's marginal), m^2; `None`: the drop covariance holds.
+    pub map_covariance: Option<Matrix2<f64>>,
     attempts: u32,
     block_pos: Vec2,
     block_pos2: f64,
@@ -124,6 +130,7 @@ impl Dropped {
             covariance,
             status,
             ambiguous: false,
+            map_covariance: None,
             attempts: 0,
             block_pos: Vec2::zeros(),
             block_pos2: 0.0,
@@ -131,6 +138,13 @@ impl Dropped {
             block_n: 0,
             observations: Vec::new(),
         }
+    }
+}
+
+impl Dropped {
+    /// The covariance of the position in use: the estimator's when it gave one, else the drop's.
+    pub fn position_covariance(&self) -> Matrix2<f64> {
+        self.map_covariance.unwrap_or(self.covariance)
     }
 }
 
@@ -302,6 +316,26 @@ impl AnchorMap {
             calibration: None,
             dropped: Some(dropped),
         });
+    }
+
+    /// Set a dropped anchor's position and covariance from the joint estimator; `false` for an
+    /// id that is not a dropped anchor of the map.
+    pub fn set_joint_estimate(
+        &mut self,
+        id: u16,
+        position: Vec2,
+        covariance: Matrix2<f64>,
+    ) -> bool {
+        let Some(a) = self.anchors.iter_mut().find(|a| a.id == id) else {
+            return false;
+        };
+        let Some(d) = a.dropped.as_mut() else {
+            return false;
+        };
+        a.position = position;
+        d.map_covariance = Some(covariance);
+        d.status = OffsetStatus::Joint;
+        true
     }
 
     /// Feed one epoch's observation of anchor `index`: the drone position estimated without it

@@ -86,6 +86,20 @@ pub struct FusedFix {
     pub unusable: usize,
     /// Chi-square of the normalised residuals of the used ranges.
     pub chi2: f64,
+    /// The used ranges as the fix took them: horizontal, bias-corrected, with the ranging
+    /// calibration's sigma (before any map-uncertainty inflation), in `used` order.
+    pub ranges: Vec<UsedRange>,
+}
+
+/// One range a fix used.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct UsedRange {
+    /// Map index of the anchor.
+    pub index: usize,
+    /// Horizontal range, metres.
+    pub range_m: f64,
+    /// Sigma from the calibration and the projection, metres.
+    pub sigma_m: f64,
 }
 
 /// Why no fix was made.
@@ -144,6 +158,8 @@ struct Usable {
     index: usize,
     range_m: f64,
     sigma_m: f64,
+    /// `sigma_m` before the map-uncertainty inflation.
+    raw_sigma_m: f64,
 }
 
 /// Fuse one epoch of ranges. `altitude_m` is the tag's height above the anchors' plane,
@@ -185,7 +201,8 @@ pub fn fuse(
                         let f = (p - a.position)
                             .try_normalize(1e-9)
                             .unwrap_or(Vec2::new(1.0, 0.0));
-                        let extra = (f.transpose() * d.covariance * f)[(0, 0)].max(0.0);
+                        let c = d.position_covariance();
+                        let extra = (f.transpose() * c * f)[(0, 0)].max(0.0);
                         sigma = (sigma * sigma + extra).sqrt();
                     }
                 }
@@ -193,6 +210,7 @@ pub fn fuse(
                     index,
                     range_m: h.range_m,
                     sigma_m: sigma,
+                    raw_sigma_m: h.sigma_m,
                 });
             }
             _ => unusable += 1,
@@ -258,6 +276,14 @@ pub fn fuse(
     Ok(FusedFix {
         pdop: pdop(&pts, fix.position),
         used: used.iter().map(|&k| usable[k].index).collect(),
+        ranges: used
+            .iter()
+            .map(|&k| UsedRange {
+                index: usable[k].index,
+                range_m: usable[k].range_m,
+                sigma_m: usable[k].raw_sigma_m,
+            })
+            .collect(),
         fix,
         rejected,
         unusable,

@@ -8,3 +8,4 @@
 pub mod anchors;
 pub mod binding;
 pub mod fusion;
+pub mod joint;

@@ -242,10 +242,13 @@ fn anchor_entity(a: &AnchorRow, ns: u64) -> Value {
         AnchorSource::Surveyed => "surveyed",
         AnchorSource::Dropped => "dropped",
         AnchorSource::Corrected => "corrected",
+        AnchorSource::Joint => "joint",
     };
     let color = match a.source {
         AnchorSource::Surveyed => json!({"r": 0.1, "g": 0.45, "b": 0.91, "a": 1.0}),
-        AnchorSource::Corrected => json!({"r": 0.2, "g": 0.66, "b": 0.33, "a": 1.0}),
+        AnchorSource::Corrected | AnchorSource::Joint => {
+            json!({"r": 0.2, "g": 0.66, "b": 0.33, "a": 1.0})
+        }
         AnchorSource::Dropped => json!({"r": 0.85, "g": 0.19, "b": 0.15, "a": 1.0}),
     };
     let id = a.id;

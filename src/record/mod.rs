@@ -276,6 +276,8 @@ pub enum AnchorSource {
     Dropped,
     /// Dropped, its offset estimated and applied.
     Corrected,
+    /// Dropped, estimated jointly from every range to it (`cov` holds its covariance).
+    Joint,
 }
 
 /// One anchor of the map as logged.
@@ -285,6 +287,9 @@ pub struct AnchorRow {
     pub x: f64,
     pub y: f64,
     pub source: AnchorSource,
+    /// The position's covariance `[xx, xy, yy]`, m^2, when an estimator gave one.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub cov: Option<[f64; 3]>,
 }
 
 /// Which failsafe.

@@ -73,6 +73,7 @@ pub(super) fn report(o: &SitlOptions, w: &World, e: Ended) -> Result<SitlReport,
             let corr = matches!(
                 r.offset,
                 crate::nav::anchors::OffsetStatus::Corrected { .. }
+                    | crate::nav::anchors::OffsetStatus::Joint
             );
             corrected += usize::from(corr);
             let truth = Vec2::new(a[0], a[1]);

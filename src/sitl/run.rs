@@ -59,6 +59,9 @@ pub struct SitlOptions {
     /// GPS_GLOBAL_ORIGIN) and the daemon, given the scenario without `[path]` and
     /// `mission.path_source = "autopilot"`, downloads it.
     pub serve_mission: bool,
+    /// Settings of the in-process daemon's configuration, `(dotted key, TOML value)`, applied
+    /// over the built-in defaults and SITL's own settings (`ganpd sitl --set`).
+    pub config_set: Vec<(String, String)>,
 }
 
 impl SitlOptions {
@@ -79,6 +82,7 @@ impl SitlOptions {
             join_delay_s: 2.0,
             params: Vec::new(),
             serve_mission: false,
+            config_set: Vec::new(),
         }
     }
 }
@@ -401,7 +405,11 @@ fn path_and_deadline(o: &SitlOptions) -> Result<(Vec<Vec2>, f64), String> {
 /// 2 ms, so only a pause of the whole machine (or a runner starved that long) is cut short.
 const MAX_CLOCK_STEP: Duration = Duration::from_millis(10);
 
-fn daemon_config(o: &SitlOptions, scenario_path: &Path, vehicle_port: u16) -> DaemonConfig {
+fn daemon_config(
+    o: &SitlOptions,
+    scenario_path: &Path,
+    vehicle_port: u16,
+) -> Result<DaemonConfig, String> {
     let mut c: DaemonConfig = toml::from_str(DEFAULT_TOML).expect("built-in defaults");
     c.mission.scenario = scenario_path.to_path_buf();
     c.mission.altitude_m = o.scenario.altitude_m;
@@ -418,7 +426,10 @@ fn daemon_config(o: &SitlOptions, scenario_path: &Path, vehicle_port: u16) -> Da
     if o.serve_mission {
         c.mission.path_source = crate::config::PathSource::Autopilot;
     }
-    c
+    for (k, v) in &o.config_set {
+        c = crate::config::with_override(&c, k, v).map_err(|e| e.0)?;
+    }
+    Ok(c)
 }
 
 /// Fly `o`; blocks until the mission ends or the time runs out.
@@ -461,7 +472,7 @@ async fn fly(o: &SitlOptions, scen_path: &Path) -> Result<SitlReport, String> {
         .await
         .map_err(|e| format!("127.0.0.1:{}: {e}", o.external_port.unwrap_or(0)))?;
     let port = sock.local_addr().map_err(|e| e.to_string())?.port();
-    let cfg = daemon_config(o, scen_path, port);
+    let cfg = daemon_config(o, scen_path, port)?;
     let ned = NedFromMap::from(&cfg.frame);
     let s = &o.scenario;
     let world = Arc::new(Mutex::new(World::new(o, &cfg, ned)));

@@ -26,6 +26,8 @@ use crate::math::multilateration::{Fix, PositionError, RangeObs, wls};
 use crate::math::offset::{LmOptions, OffsetObservation, estimate_offset_lm, estimate_offset_ls};
 use crate::math::pdop::{best_pdop, best_subset};
 use crate::math::ranging::RangeCalibration;
+use crate::nav::joint::{AnchorInfo, JointEstimator, JointRange, JointSettings};
+use nalgebra::{DMatrix, Matrix2};
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 use rayon::prelude::*;
@@ -112,6 +114,8 @@ pub struct StudyReport {
     pub bias_corrected_lm_m: [f64; 2],
     /// (b') offset estimated by linearised LS.
     pub bias_corrected_ls_m: [f64; 2],
+    /// (c) the anchor estimated jointly with the later positions ([`crate::nav::joint`]).
+    pub bias_corrected_joint_m: [f64; 2],
     /// Control: the true anchor map.
     pub bias_true_map_m: [f64; 2],
     /// Noise floor of the bias figures: the standard error of a per-deployment mean.
@@ -120,12 +124,23 @@ pub struct StudyReport {
     pub fix_rmse_uncorrected_m: f64,
     pub fix_rmse_lm_m: f64,
     pub fix_rmse_ls_m: f64,
+    pub fix_rmse_joint_m: f64,
     pub fix_rmse_true_map_m: f64,
     /// RMS of the drop error |delta| over deployments, metres.
     pub drop_error_rms_m: f64,
     /// RMSE of the offset estimate |delta_hat - delta|, metres.
     pub lm_rmse_m: f64,
     pub ls_rmse_m: f64,
+    /// RMSE of the jointly estimated anchor position, metres.
+    pub joint_rmse_m: f64,
+    /// The Cramer-Rao bound of the drop site from the same measurements (the drop fix as the
+    /// prior, every later range with the positions unknown): sqrt(trace(CRLB)), metres.
+    pub crlb_m: f64,
+    /// Efficiency of each estimator: its RMSE over `crlb_m` (1 is the bound).
+    pub efficiency_lm: f64,
+    pub efficiency_ls: f64,
+    pub efficiency_joint: f64,
+    pub joint_ns_per_solve: f64,
     /// LM time over LS time, both over every trial.
     pub lm_over_ls_time: f64,
     pub lm_ns_per_solve: f64,
@@ -158,11 +173,13 @@ struct DeploymentResult {
     trials: u64,
     failed: u64,
     delta: Vec2,
-    maps: [Acc; 4],
+    maps: [Acc; 5],
     lm_err2: f64,
     ls_err2: f64,
+    joint_err2: f64,
     lm_time: Duration,
     ls_time: Duration,
+    joint_time: Duration,
     lm_iters: u64,
     lm_not_converged: u64,
 }
@@ -171,6 +188,52 @@ const MAP_SLAM: usize = 0;
 const MAP_LM: usize = 1;
 const MAP_LS: usize = 2;
 const MAP_TRUE: usize = 3;
+const MAP_JOINT: usize = 4;
+
+/// The Cramer-Rao bound of the new anchor: information over (p_1..p_m, a) from the ranges to
+/// the surveyed anchors at each later position (sigma), the averaged range from each to the
+/// new anchor (sigma / sqrt(samples)) and the drop fix's information on a; the anchor block of
+/// its inverse.
+fn crlb(
+    a0: &[Vec2],
+    drop: Vec2,
+    positions: &[Vec2],
+    sigma: f64,
+    samples: u32,
+    xi: Matrix2<f64>,
+) -> Matrix2<f64> {
+    let m = positions.len();
+    let n = 2 * m + 2;
+    let mut h = DMatrix::<f64>::zeros(n, n);
+    let ai = 2 * m;
+    for (j, p) in positions.iter().enumerate() {
+        for a in a0 {
+            let u = (p - a).normalize();
+            let blk = u * u.transpose() / (sigma * sigma);
+            let mut v = h.view_mut((2 * j, 2 * j), (2, 2));
+            v += blk;
+        }
+        let u = (p - drop).normalize();
+        let blk = u * u.transpose() * f64::from(samples) / (sigma * sigma);
+        for (r, c, sgn) in [
+            (2 * j, 2 * j, 1.0),
+            (ai, ai, 1.0),
+            (2 * j, ai, -1.0),
+            (ai, 2 * j, -1.0),
+        ] {
+            let mut v = h.view_mut((r, c), (2, 2));
+            v += blk * sgn;
+        }
+    }
+    let prior = xi.try_inverse().unwrap_or_else(Matrix2::zeros);
+    let mut v = h.view_mut((ai, ai), (2, 2));
+    v += prior;
+    let inv = h
+        .try_inverse()
+        .unwrap_or_else(|| DMatrix::from_element(n, n, f64::INFINITY));
+    let c = inv.view((ai, ai), (2, 2));
+    Matrix2::new(c[(0, 0)], c[(0, 1)], c[(1, 0)], c[(1, 1)])
+}
 
 fn ranges_to(
     anchors_true: &[Vec2],
@@ -259,7 +322,30 @@ pub fn run(cfg: &StudyConfig, progress: &(dyn Fn(u64) + Sync)) -> Result<StudyRe
             rmse_m: (sum2 / okf).sqrt(),
         }
     };
-    let [slam, lm, ls, truth] = [MAP_SLAM, MAP_LM, MAP_LS, MAP_TRUE].map(stats);
+    let [slam, lm, ls, truth, joint] = [MAP_SLAM, MAP_LM, MAP_LS, MAP_TRUE, MAP_JOINT].map(stats);
+    let joint_time: Duration = results.iter().map(|r| r.joint_time).sum();
+    let positions: Vec<Vec2> = cfg
+        .offset_positions
+        .iter()
+        .map(|p| v2(p[0], p[1]))
+        .collect();
+    let sigma = cfg.ranging.corrected_sigma();
+    let mut drop_obs = Vec::new();
+    for a in &a0 {
+        drop_obs.push(RangeObs {
+            anchor: *a,
+            range_m: (drop - a).norm(),
+            sigma_m: sigma,
+        });
+    }
+    let xi = wls(&drop_obs)?.covariance;
+    let bound = crlb(&a0, drop, &positions, sigma, cfg.ranges_per_position, xi)
+        .trace()
+        .sqrt();
+    let rmse = |e2: f64| (e2 / okf).sqrt();
+    let lm_rmse = rmse(results.iter().map(|r| r.lm_err2).sum::<f64>());
+    let ls_rmse = rmse(results.iter().map(|r| r.ls_err2).sum::<f64>());
+    let joint_rmse = rmse(results.iter().map(|r| r.joint_err2).sum::<f64>());
     let lm_time: Duration = results.iter().map(|r| r.lm_time).sum();
     let ls_time: Duration = results.iter().map(|r| r.ls_time).sum();
     let per_dep = per.max(1) as f64;
@@ -275,17 +361,25 @@ pub fn run(cfg: &StudyConfig, progress: &(dyn Fn(u64) + Sync)) -> Result<StudyRe
         bias_uncorrected_m: slam.bias_m,
         bias_corrected_lm_m: lm.bias_m,
         bias_corrected_ls_m: ls.bias_m,
+        bias_corrected_joint_m: joint.bias_m,
         bias_true_map_m: truth.bias_m,
         bias_noise_floor_m: floor,
         fix_rmse_uncorrected_m: slam.rmse_m,
         fix_rmse_lm_m: lm.rmse_m,
         fix_rmse_ls_m: ls.rmse_m,
+        fix_rmse_joint_m: joint.rmse_m,
         fix_rmse_true_map_m: truth.rmse_m,
         drop_error_rms_m: (results.iter().map(|r| r.delta.norm_squared()).sum::<f64>()
             / results.len() as f64)
             .sqrt(),
-        lm_rmse_m: (results.iter().map(|r| r.lm_err2).sum::<f64>() / okf).sqrt(),
-        ls_rmse_m: (results.iter().map(|r| r.ls_err2).sum::<f64>() / okf).sqrt(),
+        lm_rmse_m: lm_rmse,
+        ls_rmse_m: ls_rmse,
+        joint_rmse_m: joint_rmse,
+        crlb_m: bound,
+        efficiency_lm: lm_rmse / bound,
+        efficiency_ls: ls_rmse / bound,
+        efficiency_joint: joint_rmse / bound,
+        joint_ns_per_solve: joint_time.as_nanos() as f64 / okf,
         lm_over_ls_time: lm_time.as_secs_f64() / ls_time.as_secs_f64().max(1e-12),
         lm_ns_per_solve: lm_time.as_nanos() as f64 / okf,
         ls_ns_per_solve: ls_time.as_nanos() as f64 / okf,
@@ -329,6 +423,11 @@ pub fn render(r: &StudyReport) -> String {
         r.fix_rmse_ls_m * 100.0
     );
     s += &format!(
+        "(c) estimated jointly (nav::joint)  {}  {:>12.2}\n",
+        cm(r.bias_corrected_joint_m),
+        r.fix_rmse_joint_m * 100.0
+    );
+    s += &format!(
         "control: true anchor map            {}  {:>12.2}\n",
         cm(r.bias_true_map_m),
         r.fix_rmse_true_map_m * 100.0
@@ -346,6 +445,17 @@ pub fn render(r: &StudyReport) -> String {
         r.lm_over_ls_time
     );
     s += &format!(
+        "drop site: CRLB {:.2} cm; RMSE LM {:.2} cm, LS {:.2} cm, joint {:.2} cm; efficiency (RMSE/CRLB) LM {:.2}, LS {:.2}, joint {:.2}; joint {:.0} ns per solve\n",
+        r.crlb_m * 100.0,
+        r.lm_rmse_m * 100.0,
+        r.ls_rmse_m * 100.0,
+        r.joint_rmse_m * 100.0,
+        r.efficiency_lm,
+        r.efficiency_ls,
+        r.efficiency_joint,
+        r.joint_ns_per_solve
+    );
+    s += &format!(
         "LM iterations mean {:.1}, not converged {}, failed trials {}\n",
         r.lm_iterations_mean, r.lm_not_converged, r.failed_trials
     );
@@ -353,6 +463,9 @@ pub fn render(r: &StudyReport) -> String {
 }
 
 const CHUNK: usize = 1024;
+
+/// The dropped anchor's id in the joint estimator (A0 are 0, 1, ...).
+const NEW_ANCHOR: u16 = u16::MAX;
 
 #[allow(clippy::too_many_arguments)]
 fn deployment(
@@ -387,6 +500,25 @@ fn deployment(
     };
     let lm_opts = LmOptions::default();
     let mut chunk_obs: Vec<[OffsetObservation; 8]> = Vec::with_capacity(CHUNK);
+    // The same measurements for the joint estimator: per later position its fix (the first
+    // guess) and the ranges to A0 with the averaged range to the new anchor.
+    let mut chunk_joint: Vec<Vec<(Vec2, Vec<JointRange>)>> = Vec::with_capacity(CHUNK);
+    let mut joint_out = Vec::with_capacity(CHUNK);
+    let joint_settings = JointSettings {
+        iterations: 5,
+        release_sigma_m: 0.0,
+        ..JointSettings::default()
+    };
+    let info = |id: u16| -> Option<AnchorInfo> {
+        if id == NEW_ANCHOR {
+            Some(AnchorInfo::Dropped {
+                position: a_hat,
+                covariance: drop_fix.covariance,
+            })
+        } else {
+            a0.get(usize::from(id)).map(|a| AnchorInfo::Surveyed(*a))
+        }
+    };
     let mut ls_out = Vec::with_capacity(CHUNK);
     let mut lm_out = Vec::with_capacity(CHUNK);
     let mut samples = vec![0.0; cfg.ranges_per_position as usize];
@@ -396,6 +528,7 @@ fn deployment(
         let n = remaining.min(CHUNK as u64) as usize;
         remaining -= n as u64;
         chunk_obs.clear();
+        chunk_joint.clear();
         // Later positions: a fix from A0 and averaged ranges to the new anchor.
         for _ in 0..n {
             let mut o = [OffsetObservation {
@@ -403,6 +536,7 @@ fn deployment(
                 range_m: 0.0,
                 samples: 0,
             }; 8];
+            let mut epochs = Vec::with_capacity(m);
             for (j, p) in positions.iter().take(m).enumerate() {
                 ranges_to(a0, a0, *p, &cal, &mut rng, &mut obs);
                 let fix = wls(&obs)?;
@@ -412,8 +546,24 @@ fn deployment(
                 }
                 o[j] = OffsetObservation::from_ranges(fix.position, &samples)
                     .expect("samples are finite");
+                let mut rs: Vec<JointRange> = obs
+                    .iter()
+                    .enumerate()
+                    .map(|(i, r)| JointRange {
+                        id: i as u16,
+                        range_m: r.range_m,
+                        sigma_m: r.sigma_m,
+                    })
+                    .collect();
+                rs.push(JointRange {
+                    id: NEW_ANCHOR,
+                    range_m: o[j].range_m,
+                    sigma_m: sigma / f64::from(o[j].samples).sqrt(),
+                });
+                epochs.push((fix.position, rs));
             }
             chunk_obs.push(o);
+            chunk_joint.push(epochs);
         }
         // Time each solver over the whole chunk, so the clock costs nothing per solve.
         ls_out.clear();
@@ -428,8 +578,25 @@ fn deployment(
             lm_out.push(estimate_offset_lm(a_hat, &o[..m], &lm_opts).ok());
         }
         res.lm_time += t.elapsed();
+        joint_out.clear();
+        let t = Instant::now();
+        for epochs in &chunk_joint {
+            let mut est = JointEstimator::new(joint_settings);
+            let mut last = None;
+            for (j, (fix, rs)) in epochs.iter().enumerate() {
+                // Positions 10 s apart: the motion factor says next to nothing.
+                let u = est.update(j as f64 * 10.0, *fix, None, rs, info);
+                last = u
+                    .active
+                    .iter()
+                    .find(|e| e.id == NEW_ANCHOR)
+                    .map(|e| e.position);
+            }
+            joint_out.push(last);
+        }
+        res.joint_time += t.elapsed();
         for k in 0..n {
-            let (Some(ls), Some(lm)) = (ls_out[k], lm_out[k]) else {
+            let (Some(ls), Some(lm), Some(joint)) = (ls_out[k], lm_out[k], joint_out[k]) else {
                 res.failed += 1;
                 continue;
             };
@@ -438,6 +605,7 @@ fn deployment(
             res.lm_not_converged += u64::from(!lm.converged());
             res.lm_err2 += (lm.delta - delta).norm_squared();
             res.ls_err2 += (ls.delta - delta).norm_squared();
+            res.joint_err2 += (joint - drop).norm_squared();
             // One set of ranges at the evaluation point, shared by the four maps.
             ranges_to(&eval_true, &eval_true, eval, &cal, &mut rng, &mut obs);
             let last = obs.len() - 1;
@@ -457,6 +625,7 @@ fn deployment(
             res.maps[MAP_SLAM].add(fix_with(a_hat, infl)?);
             res.maps[MAP_LM].add(fix_with(lm.corrected(a_hat), sigma)?);
             res.maps[MAP_LS].add(fix_with(ls.corrected(a_hat), sigma)?);
+            res.maps[MAP_JOINT].add(fix_with(joint, sigma)?);
         }
         progress(n as u64);
     }
@@ -490,6 +659,30 @@ mod tests {
         // The offset estimate is of the drop error's order, not wild.
         assert!(a.lm_rmse_m < 2.0 * a.drop_error_rms_m);
         assert!(a.lm_iterations_mean >= 1.0 && a.lm_not_converged == 0);
+        // The joint estimate uses the drop fix and the later fixes' own uncertainty: at the
+        // bound within 20 % (issue 13's target), and better than LM, which treats the later
+        // fixes as known.
+        assert!(
+            a.crlb_m > 0.0 && a.crlb_m < a.drop_error_rms_m,
+            "{}",
+            a.crlb_m
+        );
+        assert!(
+            a.efficiency_joint <= 1.2,
+            "joint efficiency {}",
+            a.efficiency_joint
+        );
+        assert!(
+            a.joint_rmse_m < a.lm_rmse_m,
+            "joint {} LM {}",
+            a.joint_rmse_m,
+            a.lm_rmse_m
+        );
+        let joint = a.bias_corrected_joint_m[0].hypot(a.bias_corrected_joint_m[1]);
+        assert!(
+            joint < 2.0 * truth + 4.0 * a.bias_noise_floor_m,
+            "joint {joint} vs true map {truth}"
+        );
     }
 
     #[test]

@@ -1,0 +1,950 @@
+//! Joint estimation of the dropped anchors from every range (issue 13; the paper's section IV-B
+//! done as a least-squares smoother rather than an offset fitted to a few fixes).
+//!
+//! Unknowns: the tag's plane positions `p_k` over a sliding window of the last `window` epochs
+//! and the plane positions `a_j` of the dropped anchors ranged in that window ("active"
+//! anchors). Surveyed anchors are known. The cost, minimised by damped Gauss-Newton warm-started
+//! from the last solution, is the sum of
+//!
+//! - range factors `(|p_k - a_j| - r_kj) / sigma_kj` (horizontal ranges, bias-corrected, with
+//!   the calibrated sigma), under a Huber kernel of `huber_k` sigmas against non-line-of-sight
+//!   ranges the fusion's residual test let through;
+//! - a motion factor between consecutive positions, `(p_{k+1} - p_k - v dt) / (s_v dt + s_0)`,
+//!   with `v` the vehicle's velocity when the caller knows it (the autopilot's EKF), else 0
+//!   with a wide `s_v` (a random walk that only keeps a position from drifting where its ranges
+//!   are few);
+//! - a dense Gaussian prior over the oldest position and the active anchors: the drop prior of
+//!   each new anchor (its drop estimate and covariance, plus the release scatter), and the
+//!   information of every epoch and anchor that left the window, passed on by marginalisation
+//!   (the Schur complement `H_rr - H_rm H_mm^-1 H_mr`). A quadratic prior re-expands exactly
+//!   about any point, so it is carried about the current estimate.
+//!
+//! An anchor no range of the window reaches is frozen: marginalised out of the prior, its
+//! estimate and marginal covariance handed back (the map keeps them and fusion inflates that
+//! anchor's sigma with the covariance, eq. deltaRV). Heard again, it is reactivated with that
+//! estimate and covariance as its prior (the correlations it had with the rest are lost then;
+//! that costs a little optimism, never a wrong map).
+//!
+//! The cost per epoch is bounded: a window of `window` positions and the few anchors the tag
+//! ranges to within it, a dense system of at most a few tens of unknowns. Sans-IO and
+//! deterministic: the same epochs give the same estimates.
+//!
+//! What ranges alone cannot see: along a chain of drops far from the surveyed anchors, a rigid
+//! rotation of the newer part of the map. The prior carries the information the surveyed anchors
+//! gave while they were in range, so the drift grows only by what each link of the chain adds;
+//! a velocity from the autopilot (whose EKF holds the compass heading) bounds it further.
+
+use crate::math::geometry::Vec2;
+use nalgebra::{DMatrix, DVector, Matrix2};
+use serde::{Deserialize, Serialize};
+use std::collections::VecDeque;
+
+/// Settings of the joint estimator.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct JointSettings {
+    /// Epochs (tag positions) kept in the window, at least 2.
+    pub window: usize,
+    /// Gauss-Newton iterations per epoch (warm-started: one or two suffice).
+    pub iterations: u32,
+    /// Huber kernel threshold, in sigmas of the range.
+    pub huber_k: f64,
+    /// Speed sigma of the motion factor without a velocity, m/s (a random walk).
+    pub motion_sigma_m_s: f64,
+    /// Speed sigma of the motion factor with a velocity from the autopilot, m/s.
+    pub velocity_sigma_m_s: f64,
+    /// Floor of the motion factor's sigma, metres.
+    pub motion_floor_m: f64,
+    /// Scatter of the module's landing about the drone's position at the release, metres
+    /// (added to the drop covariance in the new anchor's prior).
+    pub release_sigma_m: f64,
+    /// Largest move of any unknown in one iteration, metres (a guard against a bad epoch).
+    pub max_step_m: f64,
+}
+
+impl Default for JointSettings {
+    fn default() -> Self {
+        Self {
+            window: 10,
+            iterations: 2,
+            huber_k: 3.0,
+            motion_sigma_m_s: 3.0,
+            velocity_sigma_m_s: 0.3,
+            motion_floor_m: 0.05,
+            release_sigma_m: 0.05,
+            max_step_m: 0.5,
+        }
+    }
+}
+
+impl JointSettings {
+    /// Check the settings; the error is the key (relative to the settings' table) and why.
+    pub fn validate(&self) -> Result<(), (&'static str, String)> {
+        if self.window < 2 {
+            return Err(("window", format!("{}: at least 2 epochs", self.window)));
+        }
+        if self.iterations == 0 {
+            return Err(("iterations", "0: at least 1".into()));
+        }
+        for (key, v) in [
+            ("huber_k", self.huber_k),
+            ("motion_sigma_m_s", self.motion_sigma_m_s),
+            ("velocity_sigma_m_s", self.velocity_sigma_m_s),
+            ("motion_floor_m", self.motion_floor_m),
+            ("max_step_m", self.max_step_m),
+        ] {
+            if !(v.is_finite() && v > 0.0) {
+                return Err((key, format!("{v}: must be a positive number")));
+            }
+        }
+        if !(self.release_sigma_m.is_finite() && self.release_sigma_m >= 0.0) {
+            return Err((
+                "release_sigma_m",
+                format!("{}: must be 0 or more", self.release_sigma_m),
+            ));
+        }
+        Ok(())
+    }
+}
+
+/// One range of an epoch, as fusion used it.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct JointRange {
+    /// Anchor short address.
+    pub id: u16,
+    /// Horizontal range (bias-corrected, projected to the plane), metres.
+    pub range_m: f64,
+    /// Its sigma from the ranging calibration (no map uncertainty in it), metres.
+    pub sigma_m: f64,
+}
+
+/// What the estimator knows of an anchor it does not estimate, or the prior of a new one.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum AnchorInfo {
+    /// Known (surveyed): a fixed position.
+    Surveyed(Vec2),
+    /// Dropped: the map's estimate and its covariance (the drop covariance for a new anchor).
+    Dropped {
+        position: Vec2,
+        covariance: Matrix2<f64>,
+    },
+}
+
+/// An anchor's estimate and marginal covariance.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct AnchorEstimate {
+    /// Short address.
+    pub id: u16,
+    /// Plane position, map frame, metres.
+    pub position: Vec2,
+    /// Marginal covariance, m^2.
+    pub covariance: Matrix2<f64>,
+}
+
+/// What one epoch produced.
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct JointUpdate {
+    /// The active anchors' estimates after this epoch.
+    pub active: Vec<AnchorEstimate>,
+    /// Anchors frozen at this epoch (no range in the window reaches them any more).
+    pub frozen: Vec<AnchorEstimate>,
+    /// The smoothed position of this epoch's tag, map frame, metres.
+    pub position: Vec2,
+    /// Gauss-Newton iterations taken.
+    pub iterations: u32,
+    /// Final cost (half the sum of squared whitened residuals, Huber-weighted).
+    pub cost: f64,
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum Var {
+    Pose(u64),
+    Anchor(u16),
+}
+
+#[derive(Debug, Clone)]
+struct Epoch {
+    seq: u64,
+    t: f64,
+    p: Vec2,
+    velocity: Option<Vec2>,
+    ranges: Vec<JointRange>,
+}
+
+#[derive(Debug, Clone)]
+struct Active {
+    id: u16,
+    x: Vec2,
+}
+
+/// The dense prior: cost `0.5 dx' H dx - b' dx`, `dx = x - x0`, over `vars`.
+#[derive(Debug, Clone, Default)]
+struct Prior {
+    vars: Vec<Var>,
+    x0: Vec<Vec2>,
+    h: DMatrix<f64>,
+    b: DVector<f64>,
+}
+
+/// The joint estimator (see the module docs).
+#[derive(Debug, Clone)]
+pub struct JointEstimator {
+    settings: JointSettings,
+    epochs: VecDeque<Epoch>,
+    active: Vec<Active>,
+    prior: Prior,
+    seq: u64,
+    /// Surveyed anchors ranged in the window (fixed positions), by id.
+    fixed: Vec<(u16, Vec2)>,
+}
+
+/// A linear system over an ordering of variables.
+struct System {
+    vars: Vec<Var>,
+    h: DMatrix<f64>,
+    b: DVector<f64>,
+    cost: f64,
+}
+
+fn huber(r: f64, k: f64) -> (f64, f64) {
+    // (cost, IRLS weight)
+    let a = r.abs();
+    if a <= k {
+        (0.5 * r * r, 1.0)
+    } else {
+        (k * a - 0.5 * k * k, k / a)
+    }
+}
+
+impl JointEstimator {
+    /// An estimator with nothing in it.
+    pub fn new(settings: JointSettings) -> Self {
+        Self {
+            settings,
+            epochs: VecDeque::new(),
+            active: Vec::new(),
+            prior: Prior::default(),
+            seq: 0,
+            fixed: Vec::new(),
+        }
+    }
+
+    /// The settings.
+    pub fn settings(&self) -> &JointSettings {
+        &self.settings
+    }
+
+    /// Ids of the anchors being estimated.
+    pub fn active_ids(&self) -> Vec<u16> {
+        self.active.iter().map(|a| a.id).collect()
+    }
+
+    /// Unknowns in the current window (2 per position and per active anchor).
+    pub fn unknowns(&self) -> usize {
+        2 * (self.epochs.len() + self.active.len())
+    }
+
+    /// An anchor changed its short address (a listed id rebound to the one heard).
+    pub fn rename(&mut self, from: u16, to: u16) {
+        for a in &mut self.active {
+            if a.id == from {
+                a.id = to;
+            }
+        }
+        for v in &mut self.prior.vars {
+            if *v == Var::Anchor(from) {
+                *v = Var::Anchor(to);
+            }
+        }
+        for e in &mut self.epochs {
+            for r in &mut e.ranges {
+                if r.id == from {
+                    r.id = to;
+                }
+            }
+        }
+    }
+
+    /// Forget an anchor (it left the map): its ranges and unknowns go, its information with
+    /// them.
+    pub fn forget(&mut self, id: u16) {
+        for e in &mut self.epochs {
+            e.ranges.retain(|r| r.id != id);
+        }
+        if self.active.iter().any(|a| a.id == id) {
+            self.marginalise_var(Var::Anchor(id));
+            self.active.retain(|a| a.id != id);
+        }
+    }
+
+    /// One epoch: the fix fusion accepted at time `t` (the new position's first guess), the
+    /// ranges it used, the vehicle's velocity if known, and `info(id)` for the anchors (the
+    /// map). Ranges to ids `info` does not know are ignored.
+    pub fn update(
+        &mut self,
+        t: f64,
+        fix: Vec2,
+        velocity: Option<Vec2>,
+        ranges: &[JointRange],
+        info: impl Fn(u16) -> Option<AnchorInfo>,
+    ) -> JointUpdate {
+        let mut kept = Vec::with_capacity(ranges.len());
+        for r in ranges {
+            if !(r.range_m.is_finite() && r.sigma_m.is_finite() && r.sigma_m > 0.0) {
+                continue;
+            }
+            match info(r.id) {
+                Some(AnchorInfo::Surveyed(p)) => {
+                    if let Some(f) = self.fixed.iter_mut().find(|f| f.0 == r.id) {
+                        f.1 = p;
+                    } else {
+                        self.fixed.push((r.id, p));
+                    }
+                }
+                Some(AnchorInfo::Dropped {
+                    position,
+                    covariance,
+                }) => {
+                    if !self.active.iter().any(|a| a.id == r.id) {
+                        self.activate(r.id, position, covariance);
+                    }
+                }
+                None => continue,
+            }
+            kept.push(*r);
+        }
+        self.epochs.push_back(Epoch {
+            seq: self.seq,
+            t,
+            p: fix,
+            velocity,
+            ranges: kept,
+        });
+        self.seq += 1;
+        let (iterations, cost) = self.solve();
+        while self.epochs.len() > self.settings.window {
+            self.marginalise_oldest();
+        }
+        let frozen = self.freeze_unheard();
+        let position = self.epochs.back().map_or(fix, |e| e.p);
+        JointUpdate {
+            active: self.covariances(),
+            frozen,
+            position,
+            iterations,
+            cost,
+        }
+    }
+
+    fn activate(&mut self, id: u16, position: Vec2, covariance: Matrix2<f64>) {
+        let s2 = self.settings.release_sigma_m.powi(2);
+        let cov = covariance + Matrix2::identity() * (s2 + 1e-8);
+        let info = cov
+            .try_inverse()
+            .unwrap_or_else(|| Matrix2::identity() * 1e-2);
+        self.active.push(Active { id, x: position });
+        let n = self.prior.vars.len();
+        let mut h = DMatrix::zeros(2 * n + 2, 2 * n + 2);
+        h.view_mut((0, 0), (2 * n, 2 * n)).copy_from(&self.prior.h);
+        h.view_mut((2 * n, 2 * n), (2, 2)).copy_from(&info);
+        let mut b = DVector::zeros(2 * n + 2);
+        b.rows_mut(0, 2 * n).copy_from(&self.prior.b);
+        self.prior.h = h;
+        self.prior.b = b;
+        self.prior.vars.push(Var::Anchor(id));
+        self.prior.x0.push(position);
+    }
+
+    fn value(&self, v: Var) -> Vec2 {
+        match v {
+            Var::Pose(s) => self
+                .epochs
+                .iter()
+                .find(|e| e.seq == s)
+                .map(|e| e.p)
+                .expect("a prior's position is in the window"),
+            Var::Anchor(id) => self
+                .active
+                .iter()
+                .find(|a| a.id == id)
+                .map(|a| a.x)
+                .expect("a prior's anchor is active"),
+        }
+    }
+
+    fn ordering(&self) -> Vec<Var> {
+        self.epochs
+            .iter()
+            .map(|e| Var::Pose(e.seq))
+            .chain(self.active.iter().map(|a| Var::Anchor(a.id)))
+            .collect()
+    }
+
+    fn motion_sigma(&self, dt: f64, velocity: Option<Vec2>) -> f64 {
+        let s = if velocity.is_some() {
+            self.settings.velocity_sigma_m_s
+        } else {
+            self.settings.motion_sigma_m_s
+        };
+        s * dt.abs() + self.settings.motion_floor_m
+    }
+
+    /// The system of the factors `epochs` touch (ranges, and motion to the next epoch) plus
+    /// the prior, at the current estimate, over `vars`.
+    fn build(&self, vars: &[Var], epochs: &[usize]) -> System {
+        let n = vars.len();
+        let idx = |v: Var| vars.iter().position(|w| *w == v);
+        let mut h = DMatrix::<f64>::zeros(2 * n, 2 * n);
+        let mut b = DVector::<f64>::zeros(2 * n);
+        let mut cost = 0.0;
+        let k = self.settings.huber_k;
+        let add = |h: &mut DMatrix<f64>,
+                   b: &mut DVector<f64>,
+                   blocks: &[(Option<usize>, Matrix2<f64>)],
+                   r: Vec2,
+                   w: f64| {
+            // residual r (up to 2-D), Jacobian blocks J_i (2x2; unused rows zero).
+            for (i, ji) in blocks {
+                let Some(i) = *i else { continue };
+                let mut rows = b.rows_mut(2 * i, 2);
+                rows -= ji.transpose() * r * w;
+                for (j, jj) in blocks {
+                    let Some(j) = *j else { continue };
+                    let mut blk = h.view_mut((2 * i, 2 * j), (2, 2));
+                    blk += ji.transpose() * jj * w;
+                }
+            }
+        };
+        for &ei in epochs {
+            let e = &self.epochs[ei];
+            let pi = idx(Var::Pose(e.seq));
+            for rg in &e.ranges {
+                let (a, ai) = match self.active.iter().find(|a| a.id == rg.id) {
+                    Some(a) => (a.x, idx(Var::Anchor(a.id))),
+                    None => match self.fixed.iter().find(|f| f.0 == rg.id) {
+                        Some(f) => (f.1, None),
+                        None => continue,
+                    },
+                };
+                let d = e.p - a;
+                let dist = d.norm();
+                if dist < 1e-6 {
+                    continue;
+                }
+                let u = d / dist;
+                let res = (dist - rg.range_m) / rg.sigma_m;
+                let (c, w) = huber(res, k);
+                cost += c;
+                // 1-D residual in the first row of a 2x2 Jacobian.
+                let jp = Matrix2::new(u.x, u.y, 0.0, 0.0) / rg.sigma_m;
+                add(
+                    &mut h,
+                    &mut b,
+                    &[(pi, jp), (ai, -jp)],
+                    Vec2::new(res, 0.0),
+                    w,
+                );
+            }
+            if let Some(next) = self.epochs.get(ei + 1) {
+                let dt = next.t - e.t;
+                let v = next.velocity.or(e.velocity);
+                let s = self.motion_sigma(dt, v);
+                let res = (next.p - e.p - v.unwrap_or_else(Vec2::zeros) * dt) / s;
+                cost += 0.5 * res.norm_squared();
+                let j = Matrix2::identity() / s;
+                add(
+                    &mut h,
+                    &mut b,
+                    &[(idx(Var::Pose(e.seq)), -j), (idx(Var::Pose(next.seq)), j)],
+                    res,
+                    1.0,
+                );
+            }
+        }
+        // The prior, evaluated at the current estimate.
+        let pv = &self.prior.vars;
+        if !pv.is_empty() {
+            let mut dx = DVector::zeros(2 * pv.len());
+            for (i, v) in pv.iter().enumerate() {
+                let d = self.value(*v) - self.prior.x0[i];
+                dx[2 * i] = d.x;
+                dx[2 * i + 1] = d.y;
+            }
+            let hdx = &self.prior.h * &dx;
+            cost += 0.5 * dx.dot(&hdx) - self.prior.b.dot(&dx);
+            let g = &self.prior.b - hdx;
+            let at: Vec<Option<usize>> = pv.iter().map(|v| idx(*v)).collect();
+            for (i, ai) in at.iter().enumerate() {
+                let Some(ai) = *ai else { continue };
+                b[2 * ai] += g[2 * i];
+                b[2 * ai + 1] += g[2 * i + 1];
+                for (j, aj) in at.iter().enumerate() {
+                    let Some(aj) = *aj else { continue };
+                    let mut blk = h.view_mut((2 * ai, 2 * aj), (2, 2));
+                    blk += self.prior.h.view((2 * i, 2 * j), (2, 2));
+                }
+            }
+        }
+        System {
+            vars: vars.to_vec(),
+            h,
+            b,
+            cost,
+        }
+    }
+
+    fn all_epochs(&self) -> Vec<usize> {
+        (0..self.epochs.len()).collect()
+    }
+
+    fn apply(&mut self, vars: &[Var], dx: &DVector<f64>, scale: f64) {
+        for (i, v) in vars.iter().enumerate() {
+            let d = Vec2::new(dx[2 * i], dx[2 * i + 1]) * scale;
+            match *v {
+                Var::Pose(s) => {
+                    if let Some(e) = self.epochs.iter_mut().find(|e| e.seq == s) {
+                        e.p += d;
+                    }
+                }
+                Var::Anchor(id) => {
+                    if let Some(a) = self.active.iter_mut().find(|a| a.id == id) {
+                        a.x += d;
+                    }
+                }
+            }
+        }
+    }
+
+    /// Damped Gauss-Newton on the whole window; returns (iterations, final cost).
+    fn solve(&mut self) -> (u32, f64) {
+        let vars = self.ordering();
+        let epochs = self.all_epochs();
+        let mut sys = self.build(&vars, &epochs);
+        let mut lambda = 1e-6;
+        let mut it = 0;
+        while it < self.settings.iterations {
+            it += 1;
+            let mut hd = sys.h.clone();
+            for i in 0..hd.nrows() {
+                hd[(i, i)] += lambda * (1.0 + hd[(i, i)]);
+            }
+            let Some(ch) = hd.cholesky() else {
+                lambda *= 100.0;
+                continue;
+            };
+            let dx = ch.solve(&sys.b);
+            let largest = (0..vars.len())
+                .map(|i| Vec2::new(dx[2 * i], dx[2 * i + 1]).norm())
+                .fold(0.0, f64::max);
+            let scale = if largest > self.settings.max_step_m {
+                self.settings.max_step_m / largest
+            } else {
+                1.0
+            };
+            self.apply(&vars, &dx, scale);
+            let next = self.build(&vars, &epochs);
+            if next.cost <= sys.cost {
+                sys = next;
+                lambda = (lambda * 0.1).max(1e-9);
+            } else {
+                self.apply(&vars, &dx, -scale);
+                lambda *= 10.0;
+            }
+        }
+        (it, sys.cost)
+    }
+
+    /// Marginalise the oldest position: its factors and the prior become the new prior over
+    /// the next position and the active anchors.
+    fn marginalise_oldest(&mut self) {
+        let Some(first) = self.epochs.front() else {
+            return;
+        };
+        let m = Var::Pose(first.seq);
+        let mut vars = vec![m];
+        if let Some(next) = self.epochs.get(1) {
+            vars.push(Var::Pose(next.seq));
+        }
+        vars.extend(self.active.iter().map(|a| Var::Anchor(a.id)));
+        let sys = self.build(&vars, &[0]);
+        self.set_prior_from(sys, m);
+        self.epochs.pop_front();
+    }
+
+    /// Schur out `m` of `sys`; what remains is the new prior, about the current estimate.
+    fn set_prior_from(&mut self, sys: System, m: Var) {
+        let mi = sys.vars.iter().position(|v| *v == m).expect("m is in sys");
+        let keep: Vec<usize> = (0..sys.vars.len()).filter(|i| *i != mi).collect();
+        let rows =
+            |ix: &[usize]| -> Vec<usize> { ix.iter().flat_map(|i| [2 * i, 2 * i + 1]).collect() };
+        let r = rows(&keep);
+        let mrow = rows(&[mi]);
+        let hrr = sys.h.select_rows(&r).select_columns(&r);
+        let hrm = sys.h.select_rows(&r).select_columns(&mrow);
+        let hmm = sys.h.select_rows(&mrow).select_columns(&mrow);
+        let br = sys.b.select_rows(&r);
+        let bm = sys.b.select_rows(&mrow);
+        let hmm_inv = hmm
+            .clone()
+            .try_inverse()
+            .unwrap_or_else(|| DMatrix::zeros(2, 2));
+        let h = &hrr - &hrm * &hmm_inv * hrm.transpose();
+        let b = &br - &hrm * &hmm_inv * &bm;
+        let vars: Vec<Var> = keep.iter().map(|&i| sys.vars[i]).collect();
+        let x0 = vars
+            .iter()
+            .map(|v| match *v {
+                Var::Pose(s) => self.epochs.iter().find(|e| e.seq == s).map(|e| e.p),
+                Var::Anchor(id) => self.active.iter().find(|a| a.id == id).map(|a| a.x),
+            })
+            .map(|x| x.expect("kept variables exist"))
+            .collect();
+        self.prior = Prior {
+            vars,
+            x0,
+            h: (&h + h.transpose()) * 0.5,
+            b,
+        };
+    }
+
+    /// Marginalise a variable that only the prior holds.
+    fn marginalise_var(&mut self, m: Var) {
+        if !self.prior.vars.contains(&m) {
+            return;
+        }
+        let vars = self.prior.vars.clone();
+        let n = vars.len();
+        let mut dx = DVector::zeros(2 * n);
+        for (i, v) in vars.iter().enumerate() {
+            let d = self.value(*v) - self.prior.x0[i];
+            dx[2 * i] = d.x;
+            dx[2 * i + 1] = d.y;
+        }
+        let b = &self.prior.b - &self.prior.h * dx;
+        let sys = System {
+            vars,
+            h: self.prior.h.clone(),
+            b,
+            cost: 0.0,
+        };
+        self.set_prior_from(sys, m);
+    }
+
+    /// Freeze the active anchors no range of the window reaches.
+    fn freeze_unheard(&mut self) -> Vec<AnchorEstimate> {
+        let unheard: Vec<u16> = self
+            .active
+            .iter()
+            .map(|a| a.id)
+            .filter(|id| {
+                !self
+                    .epochs
+                    .iter()
+                    .any(|e| e.ranges.iter().any(|r| r.id == *id))
+            })
+            .collect();
+        if unheard.is_empty() {
+            return Vec::new();
+        }
+        let cov = self.covariances();
+        let mut out = Vec::new();
+        for id in unheard {
+            if let Some(e) = cov.iter().find(|e| e.id == id) {
+                out.push(*e);
+            }
+            self.marginalise_var(Var::Anchor(id));
+            self.active.retain(|a| a.id != id);
+        }
+        self.fixed.retain(|f| {
+            self.epochs
+                .iter()
+                .any(|e| e.ranges.iter().any(|r| r.id == f.0))
+        });
+        out
+    }
+
+    /// The active anchors' estimates with their marginal covariances (the anchor blocks of the
+    /// inverse of the whole window's information).
+    fn covariances(&self) -> Vec<AnchorEstimate> {
+        if self.active.is_empty() {
+            return Vec::new();
+        }
+        let vars = self.ordering();
+        let sys = self.build(&vars, &self.all_epochs());
+        let n = sys.h.nrows();
+        let inv = sys
+            .h
+            .clone()
+            .cholesky()
+            .map(|c| c.inverse())
+            .unwrap_or_else(|| DMatrix::identity(n, n));
+        self.active
+            .iter()
+            .map(|a| {
+                let i = vars
+                    .iter()
+                    .position(|v| *v == Var::Anchor(a.id))
+                    .expect("active anchors are ordered");
+                let c = inv.view((2 * i, 2 * i), (2, 2));
+                AnchorEstimate {
+                    id: a.id,
+                    position: a.x,
+                    covariance: Matrix2::new(c[(0, 0)], c[(0, 1)], c[(1, 0)], c[(1, 1)]),
+                }
+            })
+            .collect()
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::math::geometry::v2;
+    use rand::SeedableRng;
+    use rand_chacha::ChaCha8Rng;
+    use rand_distr::{Distribution, Normal};
+
+    struct World {
+        surveyed: Vec<(u16, Vec2)>,
+        dropped: Vec<(u16, Vec2)>,
+    }
+
+    fn ranges(w: &World, p: Vec2, sigma: f64, rng: &mut ChaCha8Rng) -> Vec<JointRange> {
+        let n = Normal::new(0.0, sigma).unwrap();
+        // The tag's nearest 4.
+        let mut all: Vec<(u16, Vec2)> = w.surveyed.iter().chain(&w.dropped).copied().collect();
+        all.sort_by(|a, b| (a.1 - p).norm().total_cmp(&(b.1 - p).norm()));
+        all.iter()
+            .take(4)
+            .map(|(id, a)| JointRange {
+                id: *id,
+                range_m: (a - p).norm() + n.sample(rng),
+                sigma_m: sigma,
+            })
+            .collect()
+    }
+
+    /// A drone flies east along y = 2 from surveyed anchors at x = 0 and x = 10, dropping
+    /// anchors on the way with a drop error; the map it keeps is the estimator's.
+    fn fly_chain(sigma: f64, seed: u64, with_estimator: bool) -> (f64, f64) {
+        let mut rng = ChaCha8Rng::seed_from_u64(seed);
+        let mut w = World {
+            surveyed: vec![
+                (1, v2(0.0, 0.0)),
+                (2, v2(0.0, 6.0)),
+                (3, v2(10.0, 0.0)),
+                (4, v2(10.0, 6.0)),
+            ],
+            dropped: Vec::new(),
+        };
+        let drop_err = Normal::new(0.0, 0.1).unwrap();
+        let mut map: Vec<(u16, Vec2, Matrix2<f64>)> = Vec::new();
+        let mut est = JointEstimator::new(JointSettings::default());
+        let mut t = 0.0;
+        let dt = 0.1;
+        let mut next_drop = 14.0;
+        let mut id = 100u16;
+        let mut x = 2.0;
+        let cov0 = Matrix2::identity() * 0.01;
+        while x < 60.0 {
+            let p = v2(x, 2.0 + ((x / 7.0).sin()) * 2.0);
+            if x >= next_drop {
+                // The module falls where the drone is, 1 m off the path; the map believes it
+                // at that site plus the drop error.
+                let site = p + v2(0.0, if id % 2 == 0 { 1.5 } else { -1.5 });
+                w.dropped.push((id, site));
+                let believed = site + v2(drop_err.sample(&mut rng), drop_err.sample(&mut rng));
+                map.push((id, believed, cov0));
+                id += 1;
+                next_drop += 8.0;
+            }
+            let rs = ranges(&w, p, sigma, &mut rng);
+            if with_estimator {
+                let fix = p + v2(0.02, -0.02);
+                let m = map.clone();
+                let s = w.surveyed.clone();
+                let u = est.update(t, fix, None, &rs, |q| {
+                    s.iter()
+                        .find(|a| a.0 == q)
+                        .map(|a| AnchorInfo::Surveyed(a.1))
+                        .or_else(|| {
+                            m.iter().find(|a| a.0 == q).map(|a| AnchorInfo::Dropped {
+                                position: a.1,
+                                covariance: a.2,
+                            })
+                        })
+                });
+                for e in u.active.iter().chain(&u.frozen) {
+                    if let Some(a) = map.iter_mut().find(|a| a.0 == e.id) {
+                        a.1 = e.position;
+                        a.2 = e.covariance;
+                    }
+                }
+                assert!(est.unknowns() <= 2 * (10 + 8), "{}", est.unknowns());
+            }
+            t += dt;
+            x += 0.2;
+        }
+        let err2: Vec<f64> = w
+            .dropped
+            .iter()
+            .map(|(id, a)| {
+                let m = map.iter().find(|m| m.0 == *id).unwrap();
+                (m.1 - a).norm_squared()
+            })
+            .collect();
+        let rms = (err2.iter().sum::<f64>() / err2.len() as f64).sqrt();
+        let last = err2.last().unwrap().sqrt();
+        (rms, last)
+    }
+
+    #[test]
+    fn every_range_pulls_the_dropped_anchors_toward_the_truth() {
+        // Drop error 0.1 m per axis (RMS 0.14 m), ranges 3 cm: over 5 seeds the joint map
+        // must be at least twice as good as the drop estimates.
+        let mut with = 0.0;
+        let mut without = 0.0;
+        for seed in 1..=5 {
+            with += fly_chain(0.03, seed, true).0;
+            without += fly_chain(0.03, seed, false).0;
+        }
+        with /= 5.0;
+        without /= 5.0;
+        eprintln!("map RMS over 5 seeds: joint {with:.4} m, drop estimates {without:.4} m");
+        assert!(without > 0.1, "drop estimates RMS {without}");
+        assert!(with < 0.5 * without, "joint {with} vs drop {without}");
+        assert!(with < 0.05, "joint RMS {with}");
+    }
+
+    #[test]
+    fn the_same_epochs_give_the_same_map() {
+        assert_eq!(fly_chain(0.05, 7, true), fly_chain(0.05, 7, true));
+    }
+
+    #[test]
+    fn the_covariance_shrinks_as_ranges_come_in_and_the_window_stays_bounded() {
+        let s = [(1u16, v2(0.0, 0.0)), (2, v2(10.0, 0.0)), (3, v2(0.0, 10.0))];
+        let drop = v2(10.0, 10.0);
+        let cov0 = Matrix2::identity() * 0.04;
+        let mut est = JointEstimator::new(JointSettings::default());
+        let mut rng = ChaCha8Rng::seed_from_u64(3);
+        let n = Normal::new(0.0, 0.03).unwrap();
+        let truth = drop + v2(0.15, -0.1);
+        let mut first_trace = None;
+        let mut last = None;
+        for k in 0..200 {
+            let a = k as f64 * 0.05;
+            let p = v2(5.0 + 3.0 * a.cos(), 5.0 + 3.0 * a.sin());
+            let mut rs: Vec<JointRange> = s
+                .iter()
+                .map(|(id, q)| JointRange {
+                    id: *id,
+                    range_m: (q - p).norm() + n.sample(&mut rng),
+                    sigma_m: 0.03,
+                })
+                .collect();
+            rs.push(JointRange {
+                id: 9,
+                range_m: (truth - p).norm() + n.sample(&mut rng),
+                sigma_m: 0.03,
+            });
+            let u = est.update(k as f64 * 0.1, p, None, &rs, |id| {
+                s.iter()
+                    .find(|q| q.0 == id)
+                    .map(|q| AnchorInfo::Surveyed(q.1))
+                    .or((id == 9).then_some(AnchorInfo::Dropped {
+                        position: drop,
+                        covariance: cov0,
+                    }))
+            });
+            let e = u.active[0];
+            first_trace.get_or_insert(e.covariance.trace());
+            last = Some(e);
+            assert!(est.unknowns() <= 2 * (10 + 1));
+        }
+        let e = last.unwrap();
+        assert!(
+            e.covariance.trace() < 0.05 * first_trace.unwrap(),
+            "{} vs {}",
+            e.covariance.trace(),
+            first_trace.unwrap()
+        );
+        let err = (e.position - truth).norm();
+        // 200 epochs of a 3 cm range from a circle around it: a few millimetres, and within
+        // 3 sigma of its own covariance.
+        assert!(err < 0.02, "error {err}");
+        assert!(
+            err < 3.0 * e.covariance.trace().sqrt(),
+            "error {err} cov {}",
+            e.covariance
+        );
+    }
+
+    #[test]
+    fn an_anchor_out_of_the_window_is_frozen_and_heard_again_reactivated() {
+        let s = [(1u16, v2(0.0, 0.0)), (2, v2(10.0, 0.0)), (3, v2(0.0, 10.0))];
+        let mut est = JointEstimator::new(JointSettings::default());
+        let info = |id: u16| {
+            s.iter()
+                .find(|q| q.0 == id)
+                .map(|q| AnchorInfo::Surveyed(q.1))
+                .or((id == 9).then_some(AnchorInfo::Dropped {
+                    position: v2(10.0, 10.0),
+                    covariance: Matrix2::identity() * 0.04,
+                }))
+        };
+        let p = v2(4.0, 4.0);
+        let rs = |with9: bool| -> Vec<JointRange> {
+            let mut v: Vec<JointRange> = s
+                .iter()
+                .map(|(id, q)| JointRange {
+                    id: *id,
+                    range_m: (q - p).norm(),
+                    sigma_m: 0.03,
+                })
+                .collect();
+            if with9 {
+                v.push(JointRange {
+                    id: 9,
+                    range_m: (v2(10.0, 10.0) - p).norm(),
+                    sigma_m: 0.03,
+                });
+            }
+            v
+        };
+        let mut t = 0.0;
+        let u = est.update(t, p, None, &rs(true), info);
+        assert_eq!(u.active.len(), 1);
+        let mut frozen_at = None;
+        for k in 1..=20 {
+            t += 0.1;
+            let u = est.update(t, p, None, &rs(false), info);
+            if !u.frozen.is_empty() {
+                assert_eq!(u.frozen[0].id, 9);
+                frozen_at = Some(k);
+                assert!(u.active.is_empty());
+            }
+        }
+        // Window of 10: the range of epoch 0 leaves with the 11th epoch.
+        assert_eq!(frozen_at, Some(10));
+        assert!(est.active_ids().is_empty());
+        let u = est.update(t + 0.1, p, None, &rs(true), info);
+        assert_eq!(est.active_ids(), vec![9]);
+        assert!((u.active[0].position - v2(10.0, 10.0)).norm() < 0.01);
+    }
+
+    #[test]
+    fn settings_name_the_bad_key() {
+        let s = JointSettings {
+            window: 1,
+            ..Default::default()
+        };
+        assert_eq!(s.validate().unwrap_err().0, "window");
+        let s = JointSettings {
+            huber_k: f64::NAN,
+            ..Default::default()
+        };
+        assert_eq!(s.validate().unwrap_err().0, "huber_k");
+        assert!(JointSettings::default().validate().is_ok());
+    }
+}
