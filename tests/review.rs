@@ -39,8 +39,15 @@ fn reviews_a_whole_flight_a_cut_one_and_one_with_a_fault() {
     );
     assert_eq!(
         rev.html.matches("<svg").count(),
-        3,
-        "map, PDoP chart, link-health chart"
+        4,
+        "map, PDoP chart, the dropped anchors over time, link-health chart"
+    );
+    // One panel per dropped anchor, each with its error against the truth: the joint
+    // estimator's tracks from the record's `anchors` rows.
+    assert_eq!(
+        rev.html.matches(", err ").count(),
+        r.sim.metrics.anchors_deployed,
+        "a panel with the truth per dropped anchor"
     );
     // The SITL truth beside the log is in the review: time above p^m from the truth, which
     // the SITL report judged independently.
@@ -57,6 +64,18 @@ fn reviews_a_whole_flight_a_cut_one_and_one_with_a_fault() {
         t.position_error_rms_m > 0.0 && t.position_error_rms_m < 3.0,
         "{}",
         t.position_error_rms_m
+    );
+    // The map error from the record's last `anchors` rows is the SITL report's, which reads
+    // the state file: the same map.
+    assert!(
+        (t.anchor_error_rms_m - r.sim.metrics.anchor_error_rms_m).abs() < 1e-3,
+        "review {} vs SITL {}",
+        t.anchor_error_rms_m,
+        r.sim.metrics.anchor_error_rms_m
+    );
+    assert_eq!(
+        s.offsets_corrected, r.sim.metrics.anchors_deployed,
+        "every anchor jointly estimated"
     );
     assert!(rev.html.contains("flown (true)") && rev.html.contains("truth (best 4, SITL)"));
     // Setpoints and the planner's results are in the record: one setpoint per 50 ms of

@@ -69,7 +69,7 @@ fn fly_opts(
     })
     .unwrap();
     eprintln!(
-        "{tag}: truth: {}/{} path points within {:.2} m (worst {:.2} m), nearest-4 max {:.3} ({} rows above), vision error p95 {:.3} m max {:.3} m (beyond the drift {:.3} m; own map {:.3} m); faults {:?}",
+        "{tag}: truth: {}/{} path points within {:.2} m (worst {:.2} m), nearest-4 max {:.3} ({} rows above), vision error p95 {:.3} m max {:.3} m (own map {:.3} m); faults {:?}",
         r.truth.path_points - r.truth.path_points_missed,
         r.truth.path_points,
         r.truth.acceptance_m,
@@ -78,7 +78,6 @@ fn fly_opts(
         r.truth.nearest4_rows_above,
         r.truth.vision_error_p95_m,
         r.truth.vision_error_max_m,
-        r.truth.vision_error_beyond_drift_max_m,
         r.truth.vision_error_own_map_max_m,
         r.faults
             .iter()
@@ -86,7 +85,7 @@ fn fly_opts(
             .collect::<Vec<_>>()
     );
     eprintln!(
-        "{tag}: completed {} anchors {} max PDoP {:.3} gap {:.3} s at {:.1} s wall {:.1} s (paused {:.2} s) starts {} handbacks {} vision RMS {:.3} m (own map {:.3} m)",
+        "{tag}: completed {} anchors {} max PDoP {:.3} gap {:.3} s at {:.1} s wall {:.1} s (paused {:.2} s) starts {} handbacks {} vision RMS {:.3} m (own map {:.3} m) map error RMS {:.3} m (drop estimates {:.3} m)",
         r.sim.metrics.completed,
         r.sim.metrics.anchors_deployed,
         r.sim.metrics.max_pdop,
@@ -97,7 +96,9 @@ fn fly_opts(
         r.daemon.starts,
         r.daemon.pilot_handbacks,
         r.daemon.vision_error_rms_m,
-        r.daemon.vision_error_own_map_rms_m
+        r.daemon.vision_error_own_map_rms_m,
+        r.sim.metrics.anchor_error_rms_m,
+        r.sim.metrics.drop_error_rms_m
     );
     // The logs stay for a flight that fails its judgement (the caller removes them after).
     FLOWN_LOGS.lock().unwrap().push(log_dir);
@@ -141,15 +142,14 @@ fn judge_allowing(r: &SitlReport, tag: &str, nearest4_allowed: &[(f64, f64)]) {
 /// 0.07-0.35 m (the most after two modules fell at one site); a fix that absorbs an NLOS range jumps by metres (1.65 m and 3.46 m in flights
 /// before the fusion weighed and bounded the jump from the prior).
 const VISION_ERROR_MAX_M: f64 = 0.8;
-const VISION_ERROR_P95_M: f64 = ganpd::sitl::run::TRUTH_SLACK_M;
-// (Judged beyond the drift, see `judge_report`.)
+/// Bound of the map error and the position error RMS against the truth, per flight: this
+/// plus [`RMS_BOUND_PER_M`] times the path's farthest distance from the surveyed anchors.
+const RMS_BOUND_M: f64 = 0.1;
+const RMS_BOUND_PER_M: f64 = 0.001;
 
-/// Path points the true trajectory never came within `radius` of, judged from the report's
-/// 10 Hz trajectory rows alone (not the runner's own count): a flight that stops half way
-/// while the daemon claims success fails here.
-fn missed_points(r: &SitlReport, radius: f64) -> Vec<usize> {
-    // The surveyed anchors: those in the report never deployed. The map's drift along a chain
-    // of drops moves the flown path with it: 1 cm per metre from them is allowed.
+/// The farthest the resampled path goes from the nearest surveyed anchor (the report's
+/// anchors never deployed), metres.
+fn farthest_from_surveyed(r: &SitlReport) -> f64 {
     let surveyed: Vec<(f64, f64)> = r
         .sim
         .anchors
@@ -160,17 +160,31 @@ fn missed_points(r: &SitlReport, radius: f64) -> Vec<usize> {
     r.sim
         .path
         .iter()
-        .enumerate()
-        .filter(|(_, q)| {
-            let d = surveyed
+        .map(|q| {
+            surveyed
                 .iter()
                 .map(|a| (a.0 - q[0]).hypot(a.1 - q[1]))
-                .fold(f64::INFINITY, f64::min);
-            let allowed = radius + ganpd::sitl::run::DRIFT_PER_M * d;
+                .fold(f64::INFINITY, f64::min)
+        })
+        .filter(|d| d.is_finite())
+        .fold(0.0, f64::max)
+}
+const VISION_ERROR_P95_M: f64 = ganpd::sitl::run::TRUTH_SLACK_M;
+// (Judged beyond the drift, see `judge_report`.)
+
+/// Path points the true trajectory never came within `radius` of, judged from the report's
+/// 10 Hz trajectory rows alone (not the runner's own count): a flight that stops half way
+/// while the daemon claims success fails here.
+fn missed_points(r: &SitlReport, radius: f64) -> Vec<usize> {
+    r.sim
+        .path
+        .iter()
+        .enumerate()
+        .filter(|(_, q)| {
             !r.sim
                 .trajectory
                 .iter()
-                .any(|p| (p[1] - q[0]).hypot(p[2] - q[1]) <= allowed)
+                .any(|p| (p[1] - q[0]).hypot(p[2] - q[1]) <= radius)
         })
         .map(|(k, _)| k)
         .collect()
@@ -208,20 +222,36 @@ fn judge_report(r: &SitlReport, tag: &str, nearest4_allowed: &[(f64, f64)]) {
         above.len(),
         &above[..above.len().min(10)]
     );
-    // The truth: the vision position against the true position, less the map's slow drift
-    // along a chain of drops (1 cm per metre from the surveyed anchors; bounding the drift
-    // itself is the map-accuracy issue's), and the fusion's own error in its map: a fix jump
-    // fails both.
+    // The truth: the vision position against the true position (the map's drift along a
+    // chain of drops included: the joint estimator bounds it), and the fusion's own error in
+    // its map: a fix jump fails both.
     assert!(
-        r.truth.vision_error_beyond_drift_max_m <= VISION_ERROR_MAX_M
-            && r.truth.vision_error_beyond_drift_p95_m <= VISION_ERROR_P95_M
+        r.truth.vision_error_max_m <= VISION_ERROR_MAX_M
+            && r.truth.vision_error_p95_m <= VISION_ERROR_P95_M
             && r.truth.vision_error_own_map_max_m <= VISION_ERROR_MAX_M,
-        "{tag}: vision error beyond the drift up to {:.3} m (p95 {:.3} m; raw max {:.3} m, RMS {:.3} m), in the daemon's own map up to {:.3} m",
-        r.truth.vision_error_beyond_drift_max_m,
-        r.truth.vision_error_beyond_drift_p95_m,
+        "{tag}: vision error up to {:.3} m (p95 {:.3} m, RMS {:.3} m), in the daemon's own map up to {:.3} m",
         r.truth.vision_error_max_m,
+        r.truth.vision_error_p95_m,
         r.daemon.vision_error_rms_m,
         r.truth.vision_error_own_map_max_m
+    );
+    // The truth: the map the daemon built (every dropped anchor against where it fell) and
+    // the position it sent, RMS over the flight, within 0.1 m plus 1 mm per metre the path
+    // goes from the surveyed anchors (what ranges cannot see, a drift of the chain, grows with
+    // it). Issue 13's targets are 0.05 m and 0.06 m; the 300 m tunnel without the joint
+    // estimator fails both (0.60 m and 0.64 m against a bound of 0.40 m).
+    let bound = RMS_BOUND_M + RMS_BOUND_PER_M * farthest_from_surveyed(r);
+    assert!(
+        m.anchor_error_rms_m <= bound,
+        "{tag}: map error RMS {:.3} m against the truth, above {bound:.3} m (drop estimates {:.3} m)",
+        m.anchor_error_rms_m,
+        m.drop_error_rms_m
+    );
+    assert!(
+        r.daemon.vision_error_rms_m <= bound,
+        "{tag}: position error RMS {:.3} m against the truth, above {bound:.3} m (in the daemon's own map {:.3} m)",
+        r.daemon.vision_error_rms_m,
+        r.daemon.vision_error_own_map_rms_m
     );
     // Every fault fired.
     for f in &r.faults {

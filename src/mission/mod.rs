@@ -393,6 +393,8 @@ pub struct Mission {
     awaiting: Option<usize>,
     /// The joint estimator of the dropped anchors (`cfg.joint`).
     joint: Option<JointEstimator>,
+    /// The measured ranges of the last epoch it was fed (id, range bits).
+    joint_last: Vec<(u16, u64)>,
 }
 
 /// The anchors a mission will need in all, predicted at a plan that verifies the path to
@@ -441,6 +443,7 @@ impl Mission {
             binder: cfg.binding.map(|b| Binder::new(b, Vec::new())),
             awaiting: None,
             joint: cfg.joint.map(JointEstimator::new),
+            joint_last: Vec::new(),
             cfg,
         };
         let first = m.path[0];
@@ -564,7 +567,7 @@ impl Mission {
             crate::nav::fusion::plausible_step(&self.cfg.fusion, p, fused.fix.position, now - t0)?;
         }
         if self.joint.is_some() {
-            self.observe_joint(&fused);
+            self.observe_joint(&fused, ranges);
         } else {
             self.observe_offsets(ranges, altitude_m, fused.fix.position);
         }
@@ -621,10 +624,18 @@ impl Mission {
     /// the map where they moved (at least [`JOINT_APPLY_M`], or the covariance's trace by
     /// [`JOINT_APPLY_TRACE`]) or froze: the map, and with it the persisted state and the
     /// flight record, changes when the estimate does, not at every epoch.
-    fn observe_joint(&mut self, fused: &FusedFix) {
+    fn observe_joint(&mut self, fused: &FusedFix, raw: &[RangeSample]) {
         let Some(joint) = self.joint.as_mut() else {
             return;
         };
+        // The same measurement twice (a `dwm_loc_get` polled before the module measured
+        // again answers the last one) is one measurement: fed twice, the estimator would
+        // count its noise as information.
+        let key: Vec<(u16, u64)> = raw.iter().map(|r| (r.id, r.range_m.to_bits())).collect();
+        if self.joint_last == key {
+            return;
+        }
+        self.joint_last = key;
         let map = &self.map;
         let ranges: Vec<JointRange> = fused
             .ranges

@@ -205,12 +205,10 @@ pub(super) fn report(o: &SitlOptions, w: &World, e: Ended) -> Result<SitlReport,
     );
     let mut own_map = Rms::default();
     own_map_err.iter().for_each(|e| own_map.add(*e));
-    let surveyed: Vec<Vec2> = s.anchors.iter().map(|a| a.position).collect();
     let truth = truth_figures(
         &rows,
         &path_pts,
         &v.vision_samples,
-        &surveyed,
         &own_map_err,
         acceptance_m,
     );
@@ -288,26 +286,17 @@ fn truth_figures(
     rows: &TruthRows,
     path: &[Vec2],
     vision: &[(f64, Vec2, Vec2)],
-    surveyed: &[Vec2],
     own_map_err: &[f64],
     acceptance_m: f64,
 ) -> super::run::TruthFigures {
     let radius = acceptance_m + super::run::TRUTH_SLACK_M;
-    // The map's drift along a chain of drops moves the flown path with it: the same allowance
-    // as for the vision error, from the nearest surveyed anchor.
-    let nearest_surveyed = |q: Vec2| {
-        surveyed
-            .iter()
-            .map(|a| (a - q).norm())
-            .fold(f64::INFINITY, f64::min)
-    };
     let missed: Vec<(usize, f64)> = rows
         .closest
         .iter()
         .copied()
         .zip(path)
         .enumerate()
-        .filter(|(_, (d, q))| *d > radius + drift_allowance(nearest_surveyed(**q)))
+        .filter(|(_, (d, _))| *d > radius)
         .map(|(k, (d, _))| (k, d))
         .collect();
     let p95_max = |mut v: Vec<f64>| -> (f64, f64) {
@@ -319,12 +308,6 @@ fn truth_figures(
         (p95, v.last().copied().unwrap_or(0.0))
     };
     let (p95, max) = p95_max(vision.iter().map(|(_, e, t)| (e - t).norm()).collect());
-    let (beyond_p95, beyond_max) = p95_max(
-        vision
-            .iter()
-            .map(|(_, e, t)| ((e - t).norm() - drift_allowance(nearest_surveyed(*t))).max(0.0))
-            .collect(),
-    );
     super::run::TruthFigures {
         acceptance_m: radius,
         path_points: rows.closest.len(),
@@ -336,19 +319,7 @@ fn truth_figures(
         nearest4_above_at: rows.nearest4_above_at.clone(),
         vision_error_p95_m: p95,
         vision_error_max_m: max,
-        vision_error_beyond_drift_p95_m: beyond_p95,
-        vision_error_beyond_drift_max_m: beyond_max,
         vision_error_own_map_max_m: own_map_err.iter().copied().fold(0.0, f64::max),
-    }
-}
-
-/// What the truth judgement allows for the map's drift at `d` metres from the nearest
-/// surveyed anchor (0 without one).
-fn drift_allowance(d: f64) -> f64 {
-    if d.is_finite() {
-        super::run::DRIFT_PER_M * d
-    } else {
-        0.0
     }
 }
 
@@ -591,7 +562,7 @@ mod tests {
             rows.sample(t, [t * 2.0, 0.05, 1.5], &anchors, &path, 60.0);
             t += 0.002;
         }
-        let f = truth_figures(&rows, &path, &[], &[], &[], 0.3);
+        let f = truth_figures(&rows, &path, &[], &[], 0.3);
         assert_eq!(f.path_points, 21);
         assert_eq!(f.path_points_missed, 10, "{f:?}");
         assert_eq!(f.first_missed.map(|m| m.0), Some(11));
@@ -600,7 +571,7 @@ mod tests {
         let mut ground = TruthRows::new(1.5, path[0], path.len());
         ground.sample(0.0, [5.0, 0.0, 0.0], &anchors, &path, 60.0);
         assert_eq!(
-            truth_figures(&ground, &path, &[], &[], &[], 0.3).path_points_missed,
+            truth_figures(&ground, &path, &[], &[], 0.3).path_points_missed,
             21
         );
     }

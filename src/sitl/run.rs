@@ -168,10 +168,9 @@ pub struct SitlReport {
 #[derive(Debug, Clone, Serialize)]
 pub struct TruthFigures {
     /// A path point is reached when the vehicle, in the air, came this close to it: the
-    /// daemon's acceptance radius plus [`TRUTH_SLACK_M`] for its own position error, plus
-    /// [`DRIFT_PER_M`] times the point's distance from the nearest surveyed anchor for the
-    /// map's drift along a chain of drops (the flown path moves with the map; 1.4 m at the
-    /// tunnel's far end in one flight).
+    /// daemon's acceptance radius plus [`TRUTH_SLACK_M`] for its own position error (which
+    /// includes the map's drift along a chain of drops: the joint estimator bounds it, so no
+    /// allowance for it is made; before it, 1.4 m at the tunnel's far end in one flight).
     pub acceptance_m: f64,
     /// Points of the resampled path (what the daemon flies, not only the waypoints).
     pub path_points: usize,
@@ -191,19 +190,9 @@ pub struct TruthFigures {
     /// 95th percentile and largest vision position error against the true position, metres.
     pub vision_error_p95_m: f64,
     pub vision_error_max_m: f64,
-    /// The same less [`DRIFT_PER_M`] times the vehicle's distance from the nearest surveyed
-    /// anchor (never below 0): what a fix jump shows, with the slow drift of the map along a
-    /// chain of drops (not yet bounded; a rotation of 0.8 degrees, 4 m at 300 m, was seen on
-    /// the tunnel) taken out.
-    pub vision_error_beyond_drift_p95_m: f64,
-    pub vision_error_beyond_drift_max_m: f64,
     /// Largest vision error in the daemon's own map (the fusion's error, no map drift), metres.
     pub vision_error_own_map_max_m: f64,
 }
-
-/// The drift of the map along a chain of drops the truth judgement allows, metres per metre
-/// from the nearest surveyed anchor.
-pub const DRIFT_PER_M: f64 = 0.01;
 
 /// Slack on the daemon's acceptance radius when the truth judges a path point reached: the
 /// daemon counts a point reached by its own estimate, which is off the truth by its position
@@ -697,7 +686,7 @@ pub fn summary(r: &SitlReport) -> String {
     let m = &r.sim.metrics;
     let d = &r.daemon;
     format!(
-        "sitl {} ({}): {}\n  anchors dropped {}   distance {:.1} m   mission time {:.1} s (wall {:.1} s, machine paused {:.2} s)\n  max PDoP (true, best 4) {:.3} (limit {:.2})   rows above the limit {}   nearest-4 max {:.2}\n  planning: {} calls, worst {:.1} ms\n  vision error RMS {:.3} m (in the daemon's own map {:.3} m) over {} messages; drop error RMS {:.3} m, map error {:.3} m ({} corrected)\n  setpoints {:.1} Hz, longest gap {:.3} s; daemon starts {}; every dropped anchor in the state file: {}\n  addresses: {} bound to the module released there, {} wrong{}, {} ambiguous\n  truth: {} of {} path points reached within {:.2} m (worst {:.2} m); nearest-4 rows above p^m {}; vision error p95 {:.3} m, max {:.3} m\n{}  flight log {}\n",
+        "sitl {} ({}): {}\n  anchors dropped {}   distance {:.1} m   mission time {:.1} s (wall {:.1} s, machine paused {:.2} s)\n  max PDoP (true, best 4) {:.3} (limit {:.2})   rows above the limit {}   nearest-4 max {:.2}\n  planning: {} calls, worst {:.1} ms\n  vision error RMS {:.3} m (in the daemon's own map {:.3} m) over {} messages; drop error RMS {:.3} m, map error {:.3} m ({} re-estimated after the drop)\n  setpoints {:.1} Hz, longest gap {:.3} s; daemon starts {}; every dropped anchor in the state file: {}\n  addresses: {} bound to the module released there, {} wrong{}, {} ambiguous\n  truth: {} of {} path points reached within {:.2} m (worst {:.2} m); nearest-4 rows above p^m {}; vision error p95 {:.3} m, max {:.3} m\n{}  flight log {}\n",
         r.sim.scenario,
         r.sim.planner,
         if m.completed {

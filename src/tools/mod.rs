@@ -4,9 +4,11 @@
 //! - [`calibration`]: fitting the ranging model from surveyed samples (`ganpd calibrate`).
 //! - [`experiments`]: the paper's experiments: planner comparison, Taguchi tuning, PDoP maps.
 //! - [`plot`]: self-contained SVG figures.
+//! - [`anchor_tracks`]: the dropped anchors' estimates over time, for the review.
 //! - [`review`]: `ganpd review` and `ganpd export`, from the flight record.
 //! - [`replan`]: `ganpd replan`, the planner's calls repeated from the flight record.
 
+pub mod anchor_tracks;
 pub mod calibration;
 pub mod experiments;
 pub mod montecarlo;

@@ -15,6 +15,7 @@ use crate::record::{self, Record, TruthRecord};
 use crate::sim::AnchorReport;
 use crate::sim::metrics::{Rms, TruthTrack};
 use crate::sitl::AIRBORNE_M;
+use crate::tools::anchor_tracks;
 use crate::tools::experiments::{MapExtras, MapFlight, map_figure_with};
 use crate::tools::plot::{Band, LineChart, Series};
 use serde::Serialize;
@@ -250,7 +251,20 @@ pub fn review(path: &Path) -> Result<Review, String> {
             _ => None,
         })
         .collect();
-    let (anchors, dropped, corrected) = anchor_reports(&scen, &events);
+    let (mut anchors, dropped, mut corrected) = anchor_reports(&scen, &events);
+    // The joint estimator's last estimate is the position in use (the `anchors` rows).
+    let tracks = anchor_tracks::tracks(recs.iter().copied());
+    for a in anchors.iter_mut().filter(|a| a.deployed) {
+        let Some(tr) = tracks
+            .iter()
+            .find(|t| t.id == a.id && t.sigma_m().is_some())
+        else {
+            continue;
+        };
+        let (_, p, _) = tr.last();
+        corrected += usize::from(a.x_corr.is_none());
+        (a.x, a.y, a.x_corr, a.y_corr) = (p.x, p.y, Some(p.x), Some(p.y));
+    }
     let lost = events
         .iter()
         .filter(|e| matches!(e, Event::DropLost { .. }))
@@ -341,7 +355,11 @@ pub fn review(path: &Path) -> Result<Review, String> {
     let chart = pdop_chart(&scen, &events, duration, &pdop_rows, truth.as_ref());
     let rates = rates_chart(&fixes, &setpoint_t, duration, &recs);
     let links: Vec<(f64, String)> = recs.iter().filter_map(|r| link_text(r)).collect();
+    let truth_anchors = truth.as_ref().map(|t| t.anchors.as_slice()).unwrap_or(&[]);
+    let panels = (!tracks.is_empty()).then(|| anchor_tracks::panels(&tracks, truth_anchors, 900.0));
     let html = render_html(&Page {
+        tracks: &tracks,
+        panels: panels.as_deref(),
         s: &summary,
         anchors: &anchors,
         map: &map,
@@ -350,7 +368,7 @@ pub fn review(path: &Path) -> Result<Review, String> {
         lat: &lat,
         plans: &plans,
         links: &links,
-        truth_anchors: truth.as_ref().map(|t| t.anchors.as_slice()).unwrap_or(&[]),
+        truth_anchors,
     });
     Ok(Review { summary, html })
 }
@@ -638,6 +656,8 @@ struct Page<'a> {
     plans: &'a [PlanRow<'a>],
     links: &'a [(f64, String)],
     truth_anchors: &'a [(String, f64, f64)],
+    tracks: &'a [anchor_tracks::AnchorTrack],
+    panels: Option<&'a str>,
 }
 
 fn render_html(p: &Page) -> String {
@@ -762,7 +782,7 @@ td.n{{text-align:right;font-variant-numeric:tabular-nums}}</style></head><body>"
     h.push_str(p.map);
     h.push_str("<h2>PDoP over time</h2><p>The anchor map's PDoP at the estimate (the subset the tag ranges to) is what the planner and the PDoP failsafe judge; the fix's own PDoP includes epochs with a range missing.</p>");
     h.push_str(p.chart);
-    h.push_str("<h2>Dropped anchors and offset corrections</h2><table><tr><th>id</th><th>t [s]</th><th>drop estimate [m]</th><th>corrected [m]</th><th>correction [m]</th>");
+    h.push_str("<h2>Dropped anchors and offset corrections</h2><p>The position in use is the joint estimator's last (with its 1-sigma radius, the root of its covariance's trace) or the offset-corrected one; without either, the drop estimate.</p><table><tr><th>id</th><th>t [s]</th><th>drop estimate [m]</th><th>corrected [m]</th><th>correction [m]</th><th>sigma [m]</th>");
     if !p.truth_anchors.is_empty() {
         h.push_str(
             "<th>true position [m]</th><th>error of the estimate [m]</th><th>error in use [m]</th>",
@@ -786,6 +806,17 @@ td.n{{text-align:right;font-variant-numeric:tabular-nums}}</style></head><body>"
                 _ => "-".into(),
             }
         );
+        match p
+            .tracks
+            .iter()
+            .find(|t| t.id == a.id)
+            .and_then(|t| t.sigma_m())
+        {
+            Some(s) => {
+                let _ = write!(h, "<td class=\"n\">{s:.3}</td>");
+            }
+            None => h.push_str("<td>-</td>"),
+        }
         if !p.truth_anchors.is_empty() {
             match p.truth_anchors.iter().find(|t| t.0 == a.id) {
                 Some((_, tx, ty)) => {
@@ -802,6 +833,10 @@ td.n{{text-align:right;font-variant-numeric:tabular-nums}}</style></head><body>"
         h.push_str("</tr>");
     }
     h.push_str("</table>");
+    if let Some(panels) = p.panels {
+        h.push_str("<h2>Dropped anchors over time</h2><p>Each dropped anchor's estimate as the map held it (the record's <code>anchors</code> rows), centred on its last estimate; the label gives the panel's half-width and, in SITL, the last estimate's error.</p>");
+        h.push_str(panels);
+    }
     planner_section(&mut h, lat, p.plans);
     h.push_str("<h2>Link health</h2>");
     h.push_str(p.rates);
