@@ -359,6 +359,52 @@ mod tests {
         std::iter::from_fn(|| d.next_event(eob)).collect()
     }
 
+    /// Bytes assembled by hand from the API guide's `dwm_loc_get` grammar (not by our encoder):
+    /// the shell example's location (DIST,4,AN0,1151,5.00,8.00,2.25,6.44,AN1,0CA8,...) with
+    /// AN1 at x = -1.50 m to exercise a signed coordinate, little-endian throughout.
+    const LOC_GET_KNOWN: &str = "40 01 00 \
+        41 0D F6 09 00 00 DA 07 00 00 AE 06 00 00 62 \
+        49 51 04 \
+        51 11 28 19 00 00 64 88 13 00 00 40 1F 00 00 CA 08 00 00 64 \
+        A8 0C 64 19 00 00 5F 24 FA FF FF 40 1F 00 00 CA 08 00 00 64 \
+        1C 11 A8 0C 00 00 64 88 13 00 00 00 00 00 00 CA 08 00 00 64 \
+        50 11 76 0C 00 00 64 00 00 00 00 00 00 00 00 CA 08 00 00 64";
+
+    fn known_bytes() -> Vec<u8> {
+        LOC_GET_KNOWN
+            .split_whitespace()
+            .map(|h| u8::from_str_radix(h, 16).unwrap())
+            .collect()
+    }
+
+    fn known_frame() -> LocationFrame {
+        let r = |id, anchor_pos, dist_m, quality| AnchorRange {
+            id,
+            anchor_pos,
+            dist_m,
+            quality,
+        };
+        LocationFrame {
+            ranges: vec![
+                r(0x1151, [5.0, 8.0, 2.25], 6.44, 100),
+                r(0x0CA8, [-1.5, 8.0, 2.25], 6.5, 95),
+                r(0x111C, [5.0, 0.0, 2.25], 3.24, 100),
+                r(0x1150, [0.0, 0.0, 2.25], 3.19, 100),
+            ],
+            position: Some(([2.55, 2.01, 1.71], 98)),
+        }
+    }
+
+    #[test]
+    fn the_api_guides_loc_get_answer_decodes_and_encodes_to_the_same_bytes() {
+        let bytes = known_bytes();
+        assert_eq!(bytes.len(), 3 + 2 + 13 + 2 + 81);
+        let mut d = TlvDecoder::new();
+        d.push(&bytes);
+        assert_eq!(all(&mut d, false), vec![TlvEvent::Location(known_frame())]);
+        assert_eq!(encode_loc_get_response(&known_frame()), bytes);
+    }
+
     #[test]
     fn round_trip_with_signed_coordinates() {
         let bytes = encode_loc_get_response(&frame());
