@@ -1,5 +1,6 @@
-//! Test set-up: the Python `mcap` package (the reference MCAP reader), installed under
-//! `target/pydeps` when missing, and a runner for a reader script.
+//! Test set-up: Python packages of independent implementations (`mcap`, the reference MCAP
+//! reader; `pymavlink`, MAVLink's reference), installed under `target/pydeps` when missing,
+//! and a runner for a reader script.
 #![allow(dead_code)]
 
 use std::path::{Path, PathBuf};
@@ -7,9 +8,18 @@ use std::process::Command;
 
 /// The directory to put on PYTHONPATH, with `mcap` importable from it.
 pub fn mcap_pythonpath() -> PathBuf {
+    pythonpath("mcap", "mcap==1.3.0")
+}
+
+/// `target/pydeps`, with `module` importable from it: `pip install --target` of `spec` when
+/// the import fails (the project's own set-up; nothing is installed system-wide).
+pub fn pythonpath(module: &str, spec: &str) -> PathBuf {
+    // One install at a time: the tests of one binary run on parallel threads.
+    static INSTALL: std::sync::Mutex<()> = std::sync::Mutex::new(());
+    let _one = INSTALL.lock().unwrap_or_else(|e| e.into_inner());
     let deps = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("target/pydeps");
     let probe = Command::new("python3")
-        .args(["-c", "import mcap"])
+        .args(["-c", &format!("import {module}")])
         .env("PYTHONPATH", &deps)
         .stderr(std::process::Stdio::null())
         .status()
@@ -18,10 +28,10 @@ pub fn mcap_pythonpath() -> PathBuf {
         let ok = Command::new("python3")
             .args(["-m", "pip", "install", "--quiet", "--target"])
             .arg(&deps)
-            .arg("mcap==1.3.0")
+            .arg(spec)
             .status()
             .unwrap();
-        assert!(ok.success(), "pip install mcap failed");
+        assert!(ok.success(), "pip install {spec} failed");
     }
     deps
 }
