@@ -7,7 +7,6 @@ mod common;
 use ganpd::mav::codec::{Decoded, Decoder, encode};
 use ganpd::mav::signing::{Refused, Signing};
 use mavlink::dialects::common::*;
-use std::process::Command;
 
 const KEY: [u8; 32] = {
     let mut k = [0u8; 32];
@@ -20,21 +19,9 @@ const KEY: [u8; 32] = {
 };
 
 fn python(script: &str, args: &[String]) -> serde_json::Value {
-    let out = Command::new("python3")
-        .args(["-c", script])
-        .args(args)
-        .env(
-            "PYTHONPATH",
-            common::pydeps::pythonpath("pymavlink", "pymavlink==2.4.50"),
-        )
-        .output()
-        .unwrap();
-    assert!(
-        out.status.success(),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
-    serde_json::from_slice(&out.stdout).unwrap()
+    let args: Vec<&std::ffi::OsStr> = args.iter().map(|a| a.as_ref()).collect();
+    let path = common::pydeps::pythonpath("pymavlink", "pymavlink==2.4.50");
+    common::pydeps::run_script(script, &args, &path)
 }
 
 fn hex(b: &[u8]) -> String {

@@ -38,10 +38,16 @@ pub fn pythonpath(module: &str, spec: &str) -> PathBuf {
 
 /// Run a Python `script` on `file` with `mcap` importable; its stdout as JSON.
 pub fn run_reader(script: &str, file: &Path) -> serde_json::Value {
+    run_script(script, &[file.as_os_str()], &mcap_pythonpath())
+}
+
+/// Run a Python `script` with `args` and `pythonpath`; its stdout as JSON (stderr in the
+/// failure message).
+pub fn run_script(script: &str, args: &[&std::ffi::OsStr], pythonpath: &Path) -> serde_json::Value {
     let out = Command::new("python3")
         .args(["-c", script])
-        .arg(file)
-        .env("PYTHONPATH", mcap_pythonpath())
+        .args(args)
+        .env("PYTHONPATH", pythonpath)
         .output()
         .unwrap();
     assert!(
