@@ -144,14 +144,24 @@ pub fn signing_from_config(
     cfg: &DaemonConfig,
     floor: Option<u64>,
 ) -> Result<Option<(signing::Signing, u64)>, String> {
-    let Some(path) = &cfg.mavlink.signing_key_file else {
-        return Ok(None);
-    };
-    let key = signing::key_from_file(path)?;
     let now_us = std::time::SystemTime::now()
         .duration_since(std::time::UNIX_EPOCH)
         .map(|d| d.as_micros())
         .unwrap_or(0);
+    signing_at(cfg, floor, now_us)
+}
+
+/// [`signing_from_config`] with the wall clock at `now_us` (Unix microseconds): a companion
+/// without a real-time clock may boot in the past.
+pub fn signing_at(
+    cfg: &DaemonConfig,
+    floor: Option<u64>,
+    now_us: u128,
+) -> Result<Option<(signing::Signing, u64)>, String> {
+    let Some(path) = &cfg.mavlink.signing_key_file else {
+        return Ok(None);
+    };
+    let key = signing::key_from_file(path)?;
     let base = signing::timestamp_from_unix_us(now_us).max(floor.unwrap_or(0));
     let s = signing::Signing::new(
         key,

@@ -419,7 +419,7 @@ impl Autopilot {
                 self.set_phase(Phase::Flying);
             }
             Phase::Lead { .. } if !self.s.auto_start && ours && self.armed => {
-                self.set_phase(Phase::TakingOff { since: now });
+                self.operator_handed_over(now);
             }
             Phase::Landing if !self.armed => self.set_phase(Phase::Landed),
             _ => {}
@@ -474,12 +474,7 @@ impl Autopilot {
             (Purpose::Arm, true) => {
                 self.set_phase(Phase::TakingOff { since: now });
                 if self.s.flavour == Flavour::Ardupilot {
-                    let h = self.s.takeoff_height_m as f32;
-                    self.command(
-                        Purpose::Takeoff,
-                        MavCmd::MAV_CMD_NAV_TAKEOFF,
-                        [0.0, 0.0, 0.0, f32::NAN, 0.0, 0.0, h],
-                    );
+                    self.takeoff();
                 }
             }
             (Purpose::SetMode, false) if temporarily && !self.mode_retried => {
@@ -552,9 +547,34 @@ impl Autopilot {
             }
             self.set_phase(Phase::Lead { since: now });
             if !self.s.auto_start && self.armed && self.in_our_mode() {
-                self.set_phase(Phase::TakingOff { since: now });
+                self.operator_handed_over(now);
             }
         }
+    }
+
+    /// The operator armed the vehicle and selected OFFBOARD/GUIDED: take off. PX4 climbs on
+    /// the core's ramped setpoint; ArduCopter does not leave the ground on a GUIDED setpoint,
+    /// so on the ground it gets MAV_CMD_NAV_TAKEOFF (neither a mode nor an arm command: the
+    /// operator's switch stays the only start). A vehicle the pilot already flew up needs none.
+    fn operator_handed_over(&mut self, now: f64) {
+        self.set_phase(Phase::TakingOff { since: now });
+        let on_ground = match self.landed_state {
+            Some(l) => l == MavLandedState::MAV_LANDED_STATE_ON_GROUND,
+            None => self.height_m.is_some_and(|h| h < 0.3),
+        };
+        if self.s.flavour == Flavour::Ardupilot && on_ground {
+            self.takeoff();
+            self.send_next(now);
+        }
+    }
+
+    fn takeoff(&mut self) {
+        let h = self.s.takeoff_height_m as f32;
+        self.command(
+            Purpose::Takeoff,
+            MavCmd::MAV_CMD_NAV_TAKEOFF,
+            [0.0, 0.0, 0.0, f32::NAN, 0.0, 0.0, h],
+        );
     }
 
     /// The core's take-off ramp reached the flight height (PX4), or the vehicle reports it

@@ -5,7 +5,8 @@
 //! - PX4: OFFBOARD (main mode 6) refused ("temporarily rejected") until setpoints have streamed
 //!   for a second at more than 2 Hz; leaves OFFBOARD for POSCTL after `offboard_loss_s` without
 //!   setpoints; disarms 10 s after arming without a take-off; NAV_LAND switches to AUTO.LAND.
-//! - ArduPilot: GUIDED (4), NAV_TAKEOFF accepted only armed, landed and in GUIDED; LAND (9).
+//! - ArduPilot: GUIDED (4), NAV_TAKEOFF accepted only armed, landed and in GUIDED (a GUIDED
+//!   vehicle on the ground ignores position targets until then); LAND (9).
 //! - Releases (DO_GRIPPER, DO_SET_SERVO at a release PWM, DO_SET_ACTUATOR) drop the next anchor
 //!   of the payload at the vehicle's true position.
 //!
@@ -633,7 +634,14 @@ impl SimVehicle {
             here[2],
         ];
         // Hold, land and take off where the estimate was when they began, not where it drifts.
-        let steering = self.armed && !self.landing && self.takeoff_to.is_none() && self.offboard();
+        // ArduCopter in GUIDED does not leave the ground on a position target: it needs
+        // MAV_CMD_NAV_TAKEOFF first (it holds on the ground instead).
+        let grounded_guided = self.c.flavour == Flavour::Ardupilot && self.landed();
+        let steering = self.armed
+            && !self.landing
+            && self.takeoff_to.is_none()
+            && self.offboard()
+            && !grounded_guided;
         if steering || !self.armed {
             self.hold_at = None;
         } else if self.hold_at.is_none() {

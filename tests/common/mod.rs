@@ -1,3 +1,4 @@
 pub mod debian;
 pub mod peer;
 pub mod pydeps;
+pub mod rig;

@@ -304,32 +304,9 @@ pub fn start_dwm(master: OwnedFd, vehicle: Arc<Mutex<Vehicle>>, stop: Arc<Mutex<
                 continue;
             }
             let v = vehicle.lock().unwrap();
-            let mut near: Vec<(f64, u16, [f64; 2])> = v
-                .anchors
-                .iter()
-                .map(|(id, p)| {
-                    let d =
-                        ((p[0] - v.pos[0]).powi(2) + (p[1] - v.pos[1]).powi(2) + v.pos[2].powi(2))
-                            .sqrt();
-                    (d, *id, *p)
-                })
-                .collect();
-            near.sort_by(|a, b| a.0.total_cmp(&b.0));
-            near.truncate(4);
-            let f = LocationFrame {
-                ranges: near
-                    .iter()
-                    .map(|(d, id, p)| AnchorRange {
-                        id: *id,
-                        anchor_pos: [p[0], p[1], 0.0],
-                        dist_m: d + 0.04 + 0.02 * d,
-                        quality: 100,
-                    })
-                    .collect(),
-                position: None,
-            };
+            let line = nearest_four_line(&v.anchors, v.pos);
             drop(v);
-            if wr.write_all(encode_lec(&f).as_bytes()).is_err() {
+            if wr.write_all(&line).is_err() {
                 break;
             }
             vehicle.lock().unwrap().lines_at.push(Instant::now());
@@ -437,4 +414,31 @@ pub fn vehicle_at_start() -> Arc<Mutex<Vehicle>> {
         spares: vec![0x2001, 0x2002, 0x2003, 0x2004],
         ..Vehicle::default()
     }))
+}
+
+/// The `lec` line a DWM1001 tag at `pos` (map x, y, height) prints: its 4 nearest anchors, with
+/// the paper's linear range bias (4 cm + 2 %).
+pub fn nearest_four_line(anchors: &[(u16, [f64; 2])], pos: [f64; 3]) -> Vec<u8> {
+    let mut near: Vec<(f64, u16, [f64; 2])> = anchors
+        .iter()
+        .map(|(id, p)| {
+            let d = ((p[0] - pos[0]).powi(2) + (p[1] - pos[1]).powi(2) + pos[2].powi(2)).sqrt();
+            (d, *id, *p)
+        })
+        .collect();
+    near.sort_by(|a, b| a.0.total_cmp(&b.0));
+    near.truncate(4);
+    let f = LocationFrame {
+        ranges: near
+            .iter()
+            .map(|(d, id, p)| AnchorRange {
+                id: *id,
+                anchor_pos: [p[0], p[1], 0.0],
+                dist_m: d + 0.04 + 0.02 * d,
+                quality: 100,
+            })
+            .collect(),
+        position: None,
+    };
+    encode_lec(&f).into_bytes()
 }
