@@ -774,6 +774,44 @@ mod tests {
         assert_eq!(c.mavlink.gcs_system_id, Some(255));
     }
 
+    /// Embedded defaults < defaults file < the user's file < environment, key by key: each
+    /// layer wins over those below it for the keys it sets and leaves the others alone.
+    #[test]
+    fn environment_over_file_over_defaults_file_over_embedded_defaults() {
+        let dir = std::env::temp_dir().join(format!("ganpd-layers-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let defaults = dir.join("default.toml");
+        std::fs::write(
+            &defaults,
+            "[mavlink]\nsetpoint_rate_hz = 25.0\nheartbeat_timeout_s = 4.0\ncommand_retries = 5\n",
+        )
+        .unwrap();
+        let file = dir.join("ganpd.toml");
+        std::fs::write(
+            &file,
+            "[mavlink]\nsetpoint_rate_hz = 30.0\nheartbeat_timeout_s = 6.0\n",
+        )
+        .unwrap();
+        let embedded = load(&Sources::default()).unwrap().mavlink;
+        let c = load(&Sources {
+            defaults_file: Some(defaults),
+            file: Some(file),
+            env: vec![
+                ("GANPD_MAVLINK__SETPOINT_RATE_HZ".into(), "40".into()),
+                // Not ours: ignored.
+                ("MAVLINK__HEARTBEAT_TIMEOUT_S".into(), "9".into()),
+            ],
+        })
+        .unwrap()
+        .mavlink;
+        assert_eq!(c.setpoint_rate_hz, 40.0, "environment over file");
+        assert_eq!(c.heartbeat_timeout_s, 6.0, "file over defaults file");
+        assert_eq!(c.command_retries, 5, "defaults file over embedded");
+        assert_ne!(embedded.command_retries, 5);
+        assert_eq!(c.command_timeout_s, embedded.command_timeout_s, "embedded");
+        std::fs::remove_dir_all(&dir).unwrap();
+    }
+
     #[test]
     fn errors_name_key_and_layer() {
         let e = with_file("[mavlink]\nsetpoint_rate_hz = \"fast\"\n")

@@ -203,7 +203,8 @@ enum Command {
         /// Configuration file (default /etc/ganpd/ganpd.toml when present).
         #[arg(long)]
         config: Option<PathBuf>,
-        /// Start a new mission even though the state file is corrupt (a copy is kept).
+        /// Start a new mission over the state file, whether corrupt, of another mission or
+        /// resumable (a copy is kept beside it).
         #[arg(long)]
         fresh: bool,
     },

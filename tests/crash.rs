@@ -1,8 +1,9 @@
 //! Crash safety of the flight log: a real `ganpd sitl` process is SIGKILLed mid-mission. At
 //! most the last second is lost (judged on the wall-clock stamps of the .tlog records and the
 //! MCAP messages, which the same writer thread flushes with the JSON lines every loop turn),
-//! and the JSON-lines record still reviews.
+//! and the JSON-lines record still reviews; the state file is whole and holds every release.
 
+use ganpd::daemon::state::{self, Loaded};
 use std::io::BufRead;
 use std::path::{Path, PathBuf};
 use std::process::{Command, Stdio};
@@ -55,6 +56,28 @@ fn tlog_last(bytes: &[u8]) -> f64 {
     last as f64 / 1e6
 }
 
+/// (t, id, drop number if it has one) of each mission event `event` in the flight's JSON
+/// lines so far.
+fn mission_events(dir: &Path, event: &str) -> Vec<(f64, String, usize)> {
+    let Some(p) = flight_files(dir, ".jsonl").into_iter().next() else {
+        return vec![];
+    };
+    std::fs::read_to_string(p)
+        .unwrap_or_default()
+        .lines()
+        .filter_map(|l| serde_json::from_str::<serde_json::Value>(l).ok())
+        .filter(|v| v["kind"] == "mission" && v["event"]["event"] == event)
+        .map(|v| {
+            let e = &v["event"];
+            (
+                e["t"].as_f64().unwrap_or(0.0),
+                e["id"].as_str().unwrap_or("").to_string(),
+                e["drop"].as_u64().unwrap_or(0) as usize,
+            )
+        })
+        .collect()
+}
+
 #[test]
 fn a_sigkilled_flight_loses_at_most_a_second_and_still_reviews() {
     let dir = std::env::temp_dir().join(format!("ganpd-crash-{}", std::process::id()));
@@ -81,12 +104,12 @@ fn a_sigkilled_flight_loses_at_most_a_second_and_still_reviews() {
                     .filter(|l| l.contains("\"kind\":\"fix\""))
                     .count()
             });
-        if n >= 300 {
+        if n >= 300 && !mission_events(&dir, "dropped").is_empty() {
             break n;
         }
         assert!(
             t0.elapsed() < Duration::from_secs(90),
-            "no 300 fixes after 90 s"
+            "no 300 fixes and a drop after 90 s"
         );
     };
     std::thread::sleep(Duration::from_millis(700));
@@ -142,11 +165,69 @@ print(json.dumps({"messages": n, "last_s": last / 1e9, "ganpd": g, "tail": tail}
         (complete - in_mcap).abs() <= 8,
         "{complete} JSON lines vs {in_mcap} MCAP records"
     );
+    // The state file: whole (the last renamed snapshot; a `.tmp` the kill may have left is
+    // not it), of this mission, and holding every anchor the record says was released up to
+    // a second before the kill, and none it does not.
+    let state_file = dir.join("state/state.json");
+    let Loaded::State(snap) = state::load(&state_file).unwrap() else {
+        panic!("{} did not load after the SIGKILL", state_file.display())
+    };
+    let start: serde_json::Value = serde_json::from_str(text.lines().next().unwrap()).unwrap();
+    assert!(
+        start["scenario_toml"]
+            .as_str()
+            .unwrap()
+            .contains(&format!("name = \"{}\"", snap.scenario)),
+        "state of mission {}",
+        snap.scenario
+    );
+    let last_t = text
+        .lines()
+        .filter_map(|l| serde_json::from_str::<serde_json::Value>(l).ok())
+        .filter_map(|v| v["t"].as_f64())
+        .fold(0.0, f64::max);
+    let released = mission_events(&dir, "dropped");
+    let bound = mission_events(&dir, "anchor_bound");
+    let in_state: Vec<String> = snap
+        .dropped
+        .iter()
+        .map(|d| d.id.clone())
+        .chain(
+            snap.progress
+                .unsettled
+                .iter()
+                .map(|p| format!("{:04X}", p.label)),
+        )
+        .collect();
+    // Release k (from 1) is drop k; once bound it is in the map under its module's address,
+    // until then under its label.
+    for (k, (t, label, _)) in released.iter().enumerate() {
+        let addr = bound.iter().find(|b| b.2 == k + 1).map(|b| &b.1);
+        let held = in_state.contains(label) || addr.is_some_and(|a| in_state.contains(a));
+        if *t < last_t - 1.0 {
+            assert!(
+                held,
+                "release {label} ({addr:?}) at {t:.1} s not in {in_state:?}"
+            );
+        }
+    }
+    for id in &in_state {
+        assert!(
+            released.iter().chain(&bound).any(|r| &r.1 == id),
+            "{id} in the state file was never released"
+        );
+    }
+    assert!(!in_state.is_empty());
     let rev = ganpd::tools::review::review(&log).unwrap();
     let s = &rev.summary;
     assert!(!s.finished && s.bad_lines <= 1, "{s:?}");
     assert!(s.fixes >= fixes, "{} fixes reviewed, {fixes} seen", s.fixes);
     assert!(rev.html.contains("mission not finished"));
+    eprintln!(
+        "state file after the kill: {} anchors of {} releases",
+        in_state.len(),
+        released.len()
+    );
     eprintln!(
         "killed after {fixes} fixes: .tlog last {:.3} s before the kill, MCAP {:.3} s ({} messages, tail: {}), {complete} JSON lines",
         killed_at - last,

@@ -177,3 +177,122 @@ fn a_corrupt_state_file_is_kept_and_start_up_refused() {
     );
     std::fs::remove_dir_all(&d).unwrap();
 }
+
+/// A valid state file of mission `scenario` at format `version`.
+fn state_text(scenario: &str, version: u32) -> String {
+    use ganpd::daemon::state::Snapshot;
+    use ganpd::math::geometry::Vec2;
+    use ganpd::mission::{Progress, State};
+    use ganpd::nav::anchors::AnchorMap;
+    let mut map = AnchorMap::surveyed([(0x1001, Vec2::new(0.0, 0.0), 0.0)]);
+    map.add_dropped(
+        0xD001,
+        12.5,
+        Vec2::new(20.0, 1.0),
+        nalgebra::Matrix2::identity() * 0.01,
+        0.0,
+    );
+    let progress = Progress {
+        path: vec![[0.0, 0.0], [30.0, 0.0]],
+        last_reached: 1,
+        spares: vec![0xD002],
+        state: State::Mission,
+        continued: false,
+        failure: None,
+        unsettled: vec![],
+    };
+    let mut s = Snapshot::of(scenario, &map, progress, &[], &[]);
+    s.version = version;
+    serde_json::to_string_pretty(&s).unwrap()
+}
+
+fn kept_copies(d: &Path, tag: &str) -> Vec<PathBuf> {
+    std::fs::read_dir(d.join("state"))
+        .unwrap()
+        .map(|e| e.unwrap().path())
+        .filter(|p| p.to_string_lossy().contains(tag))
+        .collect()
+}
+
+#[test]
+fn a_state_file_of_another_version_or_mission_is_refused_by_name() {
+    let d = dir("foreign-state");
+    std::fs::create_dir_all(d.join("state")).unwrap();
+    let future = state_text("corridor-60m", ganpd::daemon::state::STATE_VERSION + 1);
+    std::fs::write(d.join("state/state.json"), &future).unwrap();
+    let (code, err) = run(&d, &base(&d), &[]);
+    assert_eq!(code, 65, "{err}");
+    assert!(
+        err.contains(&format!(
+            "state version {}",
+            ganpd::daemon::state::STATE_VERSION + 1
+        )) && err.contains("--fresh"),
+        "{err}"
+    );
+    assert_eq!(kept_copies(&d, "corrupt-").len(), 1);
+    assert_eq!(
+        std::fs::read_to_string(d.join("state/state.json")).unwrap(),
+        future
+    );
+    let other = state_text("hangar-loop", ganpd::daemon::state::STATE_VERSION);
+    std::fs::write(d.join("state/state.json"), &other).unwrap();
+    let (code, err) = run(&d, &base(&d), &[]);
+    assert_eq!(code, 65, "{err}");
+    assert!(
+        err.contains("`hangar-loop`") && err.contains("`corridor-60m`") && err.contains("--fresh"),
+        "{err}"
+    );
+    assert_eq!(
+        std::fs::read_to_string(d.join("state/state.json")).unwrap(),
+        other,
+        "the refused state was touched"
+    );
+    std::fs::remove_dir_all(&d).unwrap();
+}
+
+/// `--fresh` over a state of another mission: a new mission starts (it gets as far as the
+/// endpoints), and the old state is kept as a copy.
+#[test]
+fn fresh_starts_a_new_mission_over_any_state_and_keeps_a_copy() {
+    let d = dir("fresh");
+    std::fs::create_dir_all(d.join("state")).unwrap();
+    let other = state_text("hangar-loop", ganpd::daemon::state::STATE_VERSION);
+    std::fs::write(d.join("state/state.json"), &other).unwrap();
+    // Endpoints that are not there: the daemon keeps retrying the serial port.
+    let cfg = format!(
+        "{}[serial]\nport = \"{}\"\n[mavlink]\naddress = \"udpout:127.0.0.1:9\"\n",
+        base(&d),
+        d.join("no-such-tty").display()
+    );
+    std::fs::write(d.join("ganpd.toml"), cfg).unwrap();
+    let stderr = std::fs::File::create(d.join("stderr")).unwrap();
+    let mut c = Command::new(env!("CARGO_BIN_EXE_ganpd"));
+    c.args(["run", "--fresh", "--config"])
+        .arg(d.join("ganpd.toml"))
+        .current_dir(&d)
+        .stdout(std::process::Stdio::null())
+        .stderr(stderr);
+    for (k, _) in std::env::vars().filter(|(k, _)| k.starts_with("GANPD_")) {
+        c.env_remove(k);
+    }
+    let mut child = c.spawn().unwrap();
+    let t0 = std::time::Instant::now();
+    let text = loop {
+        let text = std::fs::read_to_string(d.join("stderr")).unwrap_or_default();
+        // The core was built and its record opened: past the state file.
+        if text.contains("flight record started") || child.try_wait().unwrap().is_some() {
+            break text;
+        }
+        assert!(t0.elapsed() < std::time::Duration::from_secs(30), "{text}");
+        std::thread::sleep(std::time::Duration::from_millis(100));
+    };
+    let still_running = child.try_wait().unwrap().is_none();
+    let _ = child.kill();
+    let _ = child.wait();
+    assert!(still_running, "exited: {text}");
+    assert!(text.contains("--fresh: a new mission"), "{text}");
+    let kept = kept_copies(&d, "replaced-");
+    assert_eq!(kept.len(), 1, "{kept:?}");
+    assert_eq!(std::fs::read_to_string(&kept[0]).unwrap(), other);
+    std::fs::remove_dir_all(&d).unwrap();
+}

@@ -133,7 +133,9 @@ impl Core {
             Some(s) => {
                 if s.scenario != scenario.name {
                     return Err(format!(
-                        "the state file belongs to mission `{}`, not `{}`; move it away to start afresh",
+                        "the state file belongs to mission `{}`, not `{}`: it may list anchors of that \
+                         mission still in the field; move it away, or start afresh with \
+                         `ganpd run --fresh` (which keeps a copy)",
                         s.scenario, scenario.name
                     ));
                 }

@@ -2,7 +2,8 @@
 //!
 //! Start-up order: configuration (exit 78 on any error, naming key and layer), logging, the
 //! mission scenario (exit 78, naming file and key), the persisted state (a corrupt file is
-//! copied aside and start-up refused with exit 65 unless `--fresh`), then the endpoints.
+//! copied aside and start-up refused with exit 65 unless `--fresh`, as is a state of another
+//! mission; `--fresh` over any state keeps a copy), then the endpoints.
 
 use super::core::Core;
 use super::run::{self, DriverSettings, Sinks};
@@ -188,6 +189,17 @@ pub fn main(config_file: Option<PathBuf>, fresh: bool) -> Result<(), Stop> {
     let state_file = state::state_path(&cfg.state.dir);
     let restored = match state::load(&state_file) {
         Ok(Loaded::Fresh) => None,
+        Ok(Loaded::State(s)) if fresh => {
+            let kept = state::keep_aside(&state_file, "replaced")
+                .map_err(|e| stop(EX_IOERR, format!("{}: {e}", state_file.display())))?;
+            tracing::warn!(
+                scenario = %s.scenario,
+                dropped = s.dropped.len(),
+                "--fresh: a new mission; the previous state is kept at {}",
+                kept.display()
+            );
+            None
+        }
         Ok(Loaded::State(s)) => {
             tracing::info!(
                 dropped = s.dropped.len(),

@@ -217,15 +217,22 @@ pub fn load(path: &Path) -> std::io::Result<Loaded> {
     match parsed {
         Ok(s) => Ok(Loaded::State(Box::new(s))),
         Err(reason) => {
-            let secs = std::time::SystemTime::now()
-                .duration_since(std::time::UNIX_EPOCH)
-                .map(|d| d.as_secs())
-                .unwrap_or(0);
-            let kept_as = path.with_extension(format!("json.corrupt-{secs}"));
-            std::fs::copy(path, &kept_as)?;
+            let kept_as = keep_aside(path, "corrupt")?;
             Ok(Loaded::Corrupt { reason, kept_as })
         }
     }
+}
+
+/// Copy the state file at `path` aside as `state.json.<why>-<unix seconds>` (a copy: the
+/// original stays until a new state replaces it atomically). Returns the copy's path.
+pub fn keep_aside(path: &Path, why: &str) -> std::io::Result<PathBuf> {
+    let secs = std::time::SystemTime::now()
+        .duration_since(std::time::UNIX_EPOCH)
+        .map(|d| d.as_secs())
+        .unwrap_or(0);
+    let kept_as = path.with_extension(format!("json.{why}-{secs}"));
+    std::fs::copy(path, &kept_as)?;
+    Ok(kept_as)
 }
 
 #[cfg(test)]
@@ -275,6 +282,67 @@ mod tests {
         assert_eq!(m2.len(), 2);
         assert_eq!(m2.anchors()[1].id, 0x2000);
         assert_eq!(m2.anchors()[1].position, Vec2::new(3.0, 4.0));
+        std::fs::remove_dir_all(&dir).unwrap();
+    }
+
+    /// A kill between the temporary file's write and the rename leaves `state.json.tmp`
+    /// (here half written): the last renamed state is what loads, and the next write replaces
+    /// the leftover.
+    #[test]
+    fn a_leftover_tmp_from_a_kill_before_the_rename_is_ignored_then_replaced() {
+        let map = AnchorMap::surveyed([(1, Vec2::new(0.0, 0.0), 0.0)]);
+        let dir = std::env::temp_dir().join(format!("ganpd-tmp-{}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&dir);
+        let path = state_path(&dir);
+        let tmp = path.with_extension("json.tmp");
+        // Only a leftover, never renamed: no state yet.
+        std::fs::create_dir_all(&dir).unwrap();
+        std::fs::write(&tmp, b"{\"version\": 1, \"sce").unwrap();
+        assert!(matches!(load(&path).unwrap(), Loaded::Fresh));
+        let first = Snapshot::of("s", &map, progress(), &[], &[]);
+        write_atomic(&path, &first).unwrap();
+        assert!(!tmp.exists());
+        let mut p2 = progress();
+        p2.last_reached = 7;
+        let second = Snapshot::of("s", &map, p2, &[], &[]);
+        let text = serde_json::to_vec_pretty(&second).unwrap();
+        std::fs::write(&tmp, &text[..text.len() / 2]).unwrap();
+        let Loaded::State(back) = load(&path).unwrap() else {
+            panic!("the renamed state did not load")
+        };
+        assert_eq!(*back, first);
+        write_atomic(&path, &second).unwrap();
+        assert!(!tmp.exists());
+        let Loaded::State(back) = load(&path).unwrap() else {
+            panic!("not loaded")
+        };
+        assert_eq!(back.progress.last_reached, 7);
+        std::fs::remove_dir_all(&dir).unwrap();
+    }
+
+    #[test]
+    fn another_format_version_is_refused_and_kept() {
+        let map = AnchorMap::surveyed([(1, Vec2::new(0.0, 0.0), 0.0)]);
+        let dir = std::env::temp_dir().join(format!("ganpd-version-{}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&dir);
+        let path = state_path(&dir);
+        let mut snap = Snapshot::of("s", &map, progress(), &[], &[]);
+        snap.version = STATE_VERSION + 1;
+        write_atomic(&path, &snap).unwrap();
+        let Loaded::Corrupt { kept_as, reason } = load(&path).unwrap() else {
+            panic!("another version loaded")
+        };
+        assert_eq!(
+            reason,
+            format!(
+                "state version {} (expected {STATE_VERSION})",
+                STATE_VERSION + 1
+            )
+        );
+        assert_eq!(
+            std::fs::read(&kept_as).unwrap(),
+            std::fs::read(&path).unwrap()
+        );
         std::fs::remove_dir_all(&dir).unwrap();
     }
 
