@@ -4,7 +4,8 @@
 //! - serial: opens the DWM1001 port (or anything that opens to an `AsyncRead + AsyncWrite`),
 //!   reconnects with exponential backoff, timestamps every read;
 //! - MAVLink: a UDP socket (`udpin` replies to the last sender, `udpout` sends to a fixed
-//!   peer) or a TCP stream, moved as whole datagrams or chunks;
+//!   peer), a TCP client that reconnects with backoff, or a serial TELEM port, moved as whole
+//!   datagrams or chunks;
 //! - planner: each request runs on the rayon pool and answers through a oneshot channel, so
 //!   the setpoint timer, fusion and MAVLink I/O never wait for it;
 //! - state: snapshots are written atomically on a blocking thread, the latest one winning;
@@ -186,15 +187,83 @@ pub(super) async fn open_mavlink(addr: &Address) -> io::Result<Mav> {
                 fixed: true,
             })
         }
-        Address::TcpOut(a) => {
-            let s = tokio::net::TcpStream::connect(a).await?;
-            s.set_nodelay(true)?;
-            Ok(stream_mav(Box::new(s)))
-        }
+        Address::TcpOut(a) => Ok(tcp_mav(a.clone())),
         Address::Serial { device, baud } => {
             let s = (serial_port_opener(device.clone(), *baud))().await?;
             Ok(stream_mav(s))
         }
+    }
+}
+
+/// First wait before a TCP reconnect; it doubles up to [`TCP_RETRY_MAX`].
+const TCP_RETRY_FIRST: Duration = Duration::from_millis(100);
+const TCP_RETRY_MAX: Duration = Duration::from_secs(2);
+
+/// A TCP client to `addr` (mavlink-router's or an autopilot SITL's TCP server) that connects,
+/// and reconnects after the peer closes or the connection fails, with backoff; it never ends
+/// the daemon. Frames the core sends while disconnected are dropped (stale by the time a
+/// connection is back); the core's heartbeat watch sees the silence.
+fn tcp_mav(addr: String) -> Mav {
+    let (in_tx, in_rx) = mpsc::unbounded_channel();
+    let (out_tx, mut out_rx) = mpsc::unbounded_channel::<Vec<u8>>();
+    tokio::spawn(async move {
+        let mut backoff = TCP_RETRY_FIRST;
+        let mut failures = 0u32;
+        loop {
+            match tokio::net::TcpStream::connect(&addr).await {
+                Ok(s) => {
+                    let _ = s.set_nodelay(true);
+                    tracing::info!(%addr, "MAVLink TCP connected");
+                    backoff = TCP_RETRY_FIRST;
+                    failures = 0;
+                    while out_rx.try_recv().is_ok() {}
+                    let (mut rd, mut wr) = s.into_split();
+                    let mut buf = vec![0u8; 4096];
+                    let why = loop {
+                        tokio::select! {
+                            r = rd.read(&mut buf) => match r {
+                                Ok(0) => break "closed by the peer".to_string(),
+                                Ok(n) => {
+                                    if in_tx.send(buf[..n].to_vec()).is_err() {
+                                        return;
+                                    }
+                                }
+                                Err(e) => break e.to_string(),
+                            },
+                            b = out_rx.recv() => match b {
+                                Some(b) => {
+                                    if let Err(e) = wr.write_all(&b).await {
+                                        break e.to_string();
+                                    }
+                                }
+                                None => return,
+                            },
+                        }
+                    };
+                    tracing::warn!(%addr, "MAVLink TCP connection lost ({why}); reconnecting");
+                }
+                Err(e) => {
+                    failures += 1;
+                    if failures == 1 {
+                        tracing::warn!(%addr, "MAVLink TCP connect: {e}; retrying");
+                    } else {
+                        tracing::debug!(%addr, failures, "MAVLink TCP connect: {e}");
+                    }
+                }
+            }
+            let until = Instant::now() + backoff;
+            loop {
+                tokio::select! {
+                    _ = tokio::time::sleep_until(until) => break,
+                    b = out_rx.recv() => if b.is_none() { return },
+                }
+            }
+            backoff = (backoff * 2).min(TCP_RETRY_MAX);
+        }
+    });
+    Mav::Stream {
+        rx: in_rx,
+        tx: out_tx,
     }
 }
 

@@ -8,7 +8,7 @@ use ganpd::dwm::{AnchorRange, LocationFrame};
 use ganpd::mav::codec::{Decoded, Decoder, encode};
 use mavlink::dialects::common::*;
 use std::io::{Read, Write};
-use std::net::UdpSocket;
+use std::net::{TcpListener, TcpStream, UdpSocket};
 use std::os::fd::{AsRawFd, OwnedFd};
 
 use std::path::{Path, PathBuf};
@@ -77,6 +77,95 @@ pub struct Peer {
     pub vehicle: Arc<Mutex<Vehicle>>,
     pub port: u16,
     pub stop: Arc<Mutex<bool>>,
+    /// TCP: close the connection now (the peer then accepts the next one).
+    pub cut: Arc<Mutex<bool>>,
+    /// TCP: connections accepted so far.
+    pub connections: Arc<Mutex<u32>>,
+}
+
+/// The autopilot's end of the link: a UDP socket replying to the last sender, or a TCP server
+/// taking one client at a time.
+enum Link {
+    Udp {
+        sock: UdpSocket,
+        peer: Option<std::net::SocketAddr>,
+    },
+    Tcp {
+        listener: TcpListener,
+        stream: Option<TcpStream>,
+        cut: Arc<Mutex<bool>>,
+        connections: Arc<Mutex<u32>>,
+    },
+}
+
+impl Link {
+    fn recv(&mut self, buf: &mut [u8]) -> Option<usize> {
+        match self {
+            Link::Udp { sock, peer } => {
+                let (n, from) = sock.recv_from(buf).ok()?;
+                *peer = Some(from);
+                Some(n)
+            }
+            Link::Tcp {
+                listener,
+                stream,
+                cut,
+                connections,
+            } => {
+                if std::mem::take(&mut *cut.lock().unwrap()) {
+                    *stream = None;
+                }
+                if stream.is_none() {
+                    match listener.accept() {
+                        Ok((s, _)) => {
+                            s.set_read_timeout(Some(Duration::from_millis(5))).unwrap();
+                            s.set_nodelay(true).unwrap();
+                            *stream = Some(s);
+                            *connections.lock().unwrap() += 1;
+                        }
+                        Err(_) => {
+                            std::thread::sleep(Duration::from_millis(5));
+                            return None;
+                        }
+                    }
+                }
+                match stream.as_mut()?.read(buf) {
+                    Ok(0) => {
+                        *stream = None;
+                        None
+                    }
+                    Ok(n) => Some(n),
+                    Err(e)
+                        if e.kind() == std::io::ErrorKind::WouldBlock
+                            || e.kind() == std::io::ErrorKind::TimedOut =>
+                    {
+                        None
+                    }
+                    Err(_) => {
+                        *stream = None;
+                        None
+                    }
+                }
+            }
+        }
+    }
+
+    fn send(&mut self, b: &[u8]) {
+        match self {
+            Link::Udp { sock, peer } => {
+                if let Some(p) = peer {
+                    let _ = sock.send_to(b, *p);
+                }
+            }
+            Link::Tcp { stream, .. } => {
+                if let Some(s) = stream.as_mut() {
+                    if s.write_all(b).is_err() {
+                        *stream = None;
+                    }
+                }
+            }
+        }
+    }
 }
 
 pub fn ned_of(map: [f64; 3]) -> [f32; 3] {
@@ -88,32 +177,58 @@ pub fn map_of(ned: [f32; 3]) -> [f64; 3] {
     [f64::from(ned[1]), f64::from(ned[0]), -f64::from(ned[2])]
 }
 
+/// The scripted PX4 on a loopback UDP socket (the daemon's `udpout`).
 pub fn start_autopilot(vehicle: Arc<Mutex<Vehicle>>, seen: Arc<Mutex<Seen>>) -> Peer {
     let sock = UdpSocket::bind("127.0.0.1:0").unwrap();
     let port = sock.local_addr().unwrap().port();
     sock.set_read_timeout(Some(Duration::from_millis(5)))
         .unwrap();
+    start_on(Link::Udp { sock, peer: None }, port, vehicle, seen)
+}
+
+/// The scripted PX4 as a loopback TCP server (the daemon's `tcpout`), one client at a time.
+pub fn start_autopilot_tcp(vehicle: Arc<Mutex<Vehicle>>, seen: Arc<Mutex<Seen>>) -> Peer {
+    let listener = TcpListener::bind("127.0.0.1:0").unwrap();
+    listener.set_nonblocking(true).unwrap();
+    let port = listener.local_addr().unwrap().port();
+    let link = Link::Tcp {
+        listener,
+        stream: None,
+        cut: Arc::new(Mutex::new(false)),
+        connections: Arc::new(Mutex::new(0)),
+    };
+    start_on(link, port, vehicle, seen)
+}
+
+fn start_on(
+    mut link: Link,
+    port: u16,
+    vehicle: Arc<Mutex<Vehicle>>,
+    seen: Arc<Mutex<Seen>>,
+) -> Peer {
+    let (cut, connections) = match &link {
+        Link::Tcp {
+            cut, connections, ..
+        } => (cut.clone(), connections.clone()),
+        Link::Udp { .. } => Default::default(),
+    };
     let stop = Arc::new(Mutex::new(false));
     let (v, s, st) = (vehicle.clone(), seen.clone(), stop.clone());
     std::thread::spawn(move || {
         let mut dec = Decoder::new();
-        let mut peer = None;
         let mut seq = 0u8;
         let mut buf = [0u8; 2048];
         let mut last_hb = Instant::now() - Duration::from_secs(2);
         let mut last_pos = Instant::now();
         let mut last_step = Instant::now();
         let mut last_setpoint: Option<Instant> = None;
-        let mut send = |sock: &UdpSocket, peer: Option<std::net::SocketAddr>, m: &MavMessage| {
-            if let Some(p) = peer {
-                let b = encode(1, 1, seq, m);
-                seq = seq.wrapping_add(1);
-                let _ = sock.send_to(&b, p);
-            }
+        let mut send = |link: &mut Link, m: &MavMessage| {
+            let b = encode(1, 1, seq, m);
+            seq = seq.wrapping_add(1);
+            link.send(&b);
         };
         while !*st.lock().unwrap() {
-            if let Ok((n, from)) = sock.recv_from(&mut buf) {
-                peer = Some(from);
+            if let Some(n) = link.recv(&mut buf) {
                 dec.push(&buf[..n]);
             }
             let now = Instant::now();
@@ -185,7 +300,7 @@ pub fn start_autopilot(vehicle: Arc<Mutex<Vehicle>>, seen: Arc<Mutex<Seen>>) -> 
                 }
             }
             for r in replies {
-                send(&sock, peer, &r);
+                send(&mut link, &r);
             }
             let mut v = v.lock().unwrap();
             // Offboard loss: a second without setpoints drops PX4 to POSCTL.
@@ -225,7 +340,7 @@ pub fn start_autopilot(vehicle: Arc<Mutex<Vehicle>>, seen: Arc<Mutex<Seen>>) -> 
                     system_status: MavState::MAV_STATE_STANDBY,
                     mavlink_version: 3,
                 });
-                send(&sock, peer, &hb);
+                send(&mut link, &hb);
             }
             if now.duration_since(last_pos) >= Duration::from_millis(100) {
                 last_pos = now;
@@ -239,7 +354,7 @@ pub fn start_autopilot(vehicle: Arc<Mutex<Vehicle>>, seen: Arc<Mutex<Seen>>) -> 
                     vy: 0.0,
                     vz: 0.0,
                 });
-                send(&sock, peer, &m);
+                send(&mut link, &m);
             }
         }
     });
@@ -247,6 +362,8 @@ pub fn start_autopilot(vehicle: Arc<Mutex<Vehicle>>, seen: Arc<Mutex<Seen>>) -> 
         vehicle,
         port,
         stop,
+        cut,
+        connections,
     }
 }
 
@@ -315,6 +432,11 @@ pub fn start_dwm(master: OwnedFd, vehicle: Arc<Mutex<Vehicle>>, stop: Arc<Mutex<
 }
 
 pub fn write_config(dir: &Path, serial: &Path, port: u16) -> PathBuf {
+    write_config_at(dir, serial, &format!("udpout:127.0.0.1:{port}"))
+}
+
+/// The daemon's configuration with MAVLink at `address` (any scheme).
+pub fn write_config_at(dir: &Path, serial: &Path, address: &str) -> PathBuf {
     let scen = dir.join("mission.toml");
     std::fs::write(&scen, SCENARIO).unwrap();
     let cfg = dir.join("ganpd.toml");
@@ -328,7 +450,7 @@ altitude_m = 1.5
 [serial]
 port = "{}"
 [mavlink]
-address = "udpout:127.0.0.1:{port}"
+address = "{address}"
 start = "auto"
 [state]
 dir = "{}"
