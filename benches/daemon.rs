@@ -12,28 +12,19 @@
 
 #[path = "../tests/common/peer.rs"]
 mod peer;
+#[path = "../tests/common/procfs.rs"]
+mod procfs;
 
 use peer::*;
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
 fn proc_cpu_s(pid: u32) -> f64 {
-    let stat = std::fs::read_to_string(format!("/proc/{pid}/stat")).unwrap();
-    // Fields after the command name in parentheses: utime is field 14, stime 15 (1-based).
-    let rest = &stat[stat.rfind(')').unwrap() + 2..];
-    let f: Vec<&str> = rest.split_whitespace().collect();
-    let ticks: f64 = f[11].parse::<f64>().unwrap() + f[12].parse::<f64>().unwrap();
-    let hz = 100.0; // USER_HZ on Linux
-    ticks / hz
+    procfs::cpu_s(pid)
 }
 
 fn proc_mem_kib(pid: u32, key: &str) -> f64 {
-    let s = std::fs::read_to_string(format!("/proc/{pid}/status")).unwrap();
-    s.lines()
-        .find(|l| l.starts_with(key))
-        .and_then(|l| l.split_whitespace().nth(1))
-        .and_then(|v| v.parse().ok())
-        .unwrap()
+    procfs::status(pid, key).unwrap()
 }
 
 fn percentile(sorted: &[f64], p: f64) -> f64 {

@@ -120,6 +120,10 @@ enum Command {
         /// Seconds from a release until the tag can range to the new module.
         #[arg(long, default_value_t = 2.0)]
         join_delay: f64,
+        /// Flight time of the simulated battery from full to empty, seconds (the daemon lands
+        /// below `mission.battery_land_percent`).
+        #[arg(long, default_value_t = 3600.0)]
+        endurance: f64,
         /// The vehicle serves the scenario's path as its mission (the daemon downloads it:
         /// mission.path_source = "autopilot").
         #[arg(long)]
@@ -448,10 +452,12 @@ fn dispatch(cli: Cli) -> Result<()> {
             log_dir,
             seed,
             join_delay,
+            endurance,
             serve_mission,
             set,
             json,
         } => run_sitl(SitlArgs {
+            endurance_s: endurance,
             serve_mission,
             set,
             params: Vec::new(),
@@ -481,6 +487,7 @@ fn dispatch(cli: Cli) -> Result<()> {
             params,
             json,
         } => run_sitl(SitlArgs {
+            endurance_s: 3600.0,
             serve_mission,
             set: Vec::new(),
             params,
@@ -590,6 +597,7 @@ struct SitlArgs {
     log_dir: PathBuf,
     seed: u64,
     join_delay: f64,
+    endurance_s: f64,
     serve_mission: bool,
     set: Vec<(String, String)>,
     params: Vec<(String, f64)>,
@@ -632,11 +640,15 @@ fn run_sitl(a: SitlArgs) -> Result<()> {
         log_dir,
         seed,
         join_delay,
+        endurance_s,
         serve_mission,
         set,
         params,
         json,
     } = a;
+    if !(endurance_s.is_finite() && endurance_s >= 60.0) {
+        anyhow::bail!("--endurance {endurance_s}: must be at least 60 seconds");
+    }
     if !(join_delay.is_finite() && (0.0..=60.0).contains(&join_delay)) {
         anyhow::bail!("--join-delay {join_delay}: must be within 0..=60 seconds");
     }
@@ -665,6 +677,7 @@ fn run_sitl(a: SitlArgs) -> Result<()> {
         interface,
         external_port,
         join_delay_s: join_delay,
+        endurance_s,
         params,
         serve_mission,
         config_set: set,

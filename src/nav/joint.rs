@@ -265,18 +265,6 @@ impl JointEstimator {
         }
     }
 
-    /// Forget an anchor (it left the map): its ranges and unknowns go, its information with
-    /// them.
-    pub fn forget(&mut self, id: u16) {
-        for e in &mut self.epochs {
-            e.ranges.retain(|r| r.id != id);
-        }
-        if self.active.iter().any(|a| a.id == id) {
-            self.marginalise_var(Var::Anchor(id));
-            self.active.retain(|a| a.id != id);
-        }
-    }
-
     /// One epoch: the fix fusion accepted at time `t` (the new position's first guess), the
     /// ranges it used, the vehicle's velocity if known, and `info(id)` for the anchors (the
     /// map). Ranges to ids `info` does not know are ignored.
@@ -591,14 +579,7 @@ impl JointEstimator {
         let h = &hrr - &hrm * &hmm_inv * hrm.transpose();
         let b = &br - &hrm * &hmm_inv * &bm;
         let vars: Vec<Var> = keep.iter().map(|&i| sys.vars[i]).collect();
-        let x0 = vars
-            .iter()
-            .map(|v| match *v {
-                Var::Pose(s) => self.epochs.iter().find(|e| e.seq == s).map(|e| e.p),
-                Var::Anchor(id) => self.active.iter().find(|a| a.id == id).map(|a| a.x),
-            })
-            .map(|x| x.expect("kept variables exist"))
-            .collect();
+        let x0 = vars.iter().map(|v| self.value(*v)).collect();
         self.prior = Prior {
             vars,
             x0,

@@ -52,6 +52,8 @@ pub struct SitlOptions {
     /// A released module joins the UWB network (the tag can range to it) this long after it
     /// leaves the drone, seconds: the reference says "plan for seconds".
     pub join_delay_s: f64,
+    /// The simulated battery's flight time from full to empty, seconds.
+    pub endurance_s: f64,
     /// Autopilot parameters that differ from the README's settings (NAME, value): a
     /// misconfigured vehicle for `ganpd check`.
     pub params: Vec<(String, f64)>,
@@ -80,6 +82,7 @@ impl SitlOptions {
             interface: crate::dwm::Interface::Shell,
             external_port: None,
             join_delay_s: 2.0,
+            endurance_s: 3600.0,
             params: Vec::new(),
             serve_mission: false,
             config_set: Vec::new(),
@@ -626,13 +629,16 @@ async fn fly(o: &SitlOptions, scen_path: &Path) -> Result<SitlReport, String> {
             let released = world.lock().expect("world").vehicle.released().len();
             status_line(now, state, &rows, released, path_pts.len());
         }
+        // Over when the vehicle is down and disarmed after the mission ended, or after a
+        // landing the daemon commanded for another reason (a failsafe, the battery).
         let done = flew
             && landed
             && !armed
-            && matches!(
-                state,
-                Some(crate::mission::State::Finished | crate::mission::State::Failed)
-            );
+            && (landing_at.is_some()
+                || matches!(
+                    state,
+                    Some(crate::mission::State::Finished | crate::mission::State::Failed)
+                ));
         let why = if done {
             Some(None)
         } else if now > t_max {

@@ -83,7 +83,7 @@ impl World {
                 payload,
                 start: s.waypoints[0],
                 ned,
-                endurance_s: 3600.0,
+                endurance_s: o.endurance_s,
             }),
             dwm: DwmEmulator::new(DwmConfig {
                 calibration: s.ranging,

@@ -1,4 +1,5 @@
 pub mod debian;
 pub mod peer;
+pub mod procfs;
 pub mod pydeps;
 pub mod rig;
