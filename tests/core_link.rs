@@ -1,7 +1,7 @@
 //! The promises of the MAVLink side, shown on the daemon core (`common::rig`: simulated clock,
 //! every byte through the real codecs): the operator's start on PX4 and ArduPilot, frames from
 //! other systems, signing (replays, timestamps across a restart), the three release mechanisms,
-//! ODOMETRY output and the low-battery landing.
+//! ODOMETRY output, the low-battery landing, and how often the state file is written.
 
 use ganpd::config::{Autopilot, DropMechanism, StartMode, VisionMessage};
 use ganpd::daemon::core::{Core, Output};
@@ -459,4 +459,62 @@ fn frames_are_encoded_as_the_vehicles_system_and_our_component() {
         n += 1;
     }
     assert!(n > 50);
+}
+
+/// The joint estimator refines the dropped anchors a few times a second; those refinements
+/// reach the state file at most once a second, while a drop goes out at once, and the last
+/// refinement is written when the daemon stops.
+#[test]
+fn refinements_reach_the_state_file_once_a_second_and_drops_at_once() {
+    let mut r = Rig::new(config(), SCENARIO);
+    r.flying();
+    r.run_until("two anchors bound", 60.0, |r| {
+        r.core.mission().map().index_of(0x2002).is_some()
+    });
+    r.run(20.0);
+    let (mut refinements, mut others) = (0, 0);
+    for w in r.persists.windows(2) {
+        let ((ta, a), (tb, b)) = (&w[0], &w[1]);
+        if a.without_estimates() == b.without_estimates() {
+            refinements += 1;
+            assert!(tb - ta >= 1.0 - 1e-9, "refinements {:.2} s apart", tb - ta);
+        } else {
+            others += 1;
+        }
+    }
+    assert!(refinements >= 5, "{refinements} refinements written");
+    assert!(others >= 2, "{others} other changes");
+    // Each drop is in a snapshot written at the time of its release's acknowledgement step.
+    for id in ["2001", "2002"] {
+        let first = r
+            .persists
+            .iter()
+            .find(|(_, s)| s.dropped.iter().any(|d| d.id == id))
+            .map(|(t, _)| *t)
+            .unwrap();
+        let bound = r
+            .records
+            .iter()
+            .find_map(|x| match x {
+                Record::Mission {
+                    event: ganpd::mission::Event::AnchorBound { t, id: a, .. },
+                } if a.0 == u16::from_str_radix(id, 16).unwrap() => Some(*t),
+                Record::Mission {
+                    event: ganpd::mission::Event::Dropped { t, id: a, .. },
+                } if a.0 == u16::from_str_radix(id, 16).unwrap() => Some(*t),
+                _ => None,
+            })
+            .unwrap();
+        assert!((first - bound).abs() < 0.02, "{id}: written {first:.2}, event {bound:.2}");
+    }
+    // Stopping writes the held-back refinement: the state then matches the map.
+    r.run(0.35);
+    r.core.flush_state();
+    r.drain();
+    let last = r.last_persist.clone().unwrap();
+    let map = r.core.mission().map();
+    for d in &last.dropped {
+        let a = &map.anchors()[map.index_of(u16::from_str_radix(&d.id, 16).unwrap()).unwrap()];
+        assert_eq!([a.position.x, a.position.y], d.position, "{}", d.id);
+    }
 }

@@ -43,6 +43,12 @@ use mavlink::Message;
 /// moved every 10 s: a restart never reuses a timestamp.
 const SIGNING_PERSIST_MARGIN: u64 = 20 * 100_000;
 
+/// A change that only refines the dropped anchors' estimates (the joint estimator moves them a
+/// few times a second) reaches the state file and the `anchors` record at most this often,
+/// seconds; a drop, a binding or progress goes out at once. (Unthrottled, a soak wrote the
+/// state file, with its fsync, 2.5 to 4.5 times a second.)
+const REFINE_PERSIST_S: f64 = 1.0;
+
 /// What the core wants done.
 #[derive(Debug, Clone)]
 pub enum Output {
@@ -93,6 +99,11 @@ pub struct Core {
     status_id: u16,
     now: f64,
     last_anchor_rows: Vec<AnchorRow>,
+    /// When the last snapshot and the last `anchors` record went out.
+    last_persist_t: f64,
+    last_rows_t: f64,
+    /// A refinement held back until then.
+    refine_due: Option<f64>,
     /// MAVLink 2 signing and the signing timestamp at core time 0.
     signing: Option<(Signing, u64)>,
     signing_persisted: Option<u64>,
@@ -218,6 +229,9 @@ impl Core {
             mission_watch: None,
             early_status: Vec::new(),
             last_anchor_rows: Vec::new(),
+            last_persist_t: f64::NEG_INFINITY,
+            last_rows_t: f64::NEG_INFINITY,
+            refine_due: None,
             cfg,
         };
         let start = Record::Start {
@@ -928,6 +942,7 @@ impl Core {
             .min(self.next_second)
             .min(self.link.poll_timeout());
         t = t.min(self.uwb.poll_timeout());
+        t = t.min(self.refine_due.unwrap_or(f64::INFINITY));
         t.min(self.fs.poll_timeout(self.last_fix_t))
     }
 
@@ -1081,6 +1096,11 @@ impl Core {
     }
 
     fn persist_if_changed(&mut self) {
+        self.persist(false);
+    }
+
+    /// Snapshot and `anchors` record of what changed; `force`: refinements too, at once.
+    fn persist(&mut self, force: bool) {
         let mut snap = Snapshot::of(
             &self.scenario_name,
             self.mission.map(),
@@ -1113,16 +1133,40 @@ impl Core {
                     .map(|c| [c[(0, 0)], c[(0, 1)], c[(1, 1)]]),
             })
             .collect();
+        let now = self.now;
+        self.refine_due = None;
         if rows != self.last_anchor_rows {
-            self.last_anchor_rows = rows.clone();
-            self.record(Record::Anchors {
-                t: self.now,
-                anchors: rows,
-            });
+            let refine = rows.len() == self.last_anchor_rows.len()
+                && rows
+                    .iter()
+                    .zip(&self.last_anchor_rows)
+                    .all(|(a, b)| a.id == b.id && a.source == b.source);
+            if !refine || force || now >= self.last_rows_t + REFINE_PERSIST_S {
+                self.last_anchor_rows = rows.clone();
+                self.last_rows_t = now;
+                self.record(Record::Anchors { t: now, anchors: rows });
+            } else {
+                self.refine_due = Some(self.last_rows_t + REFINE_PERSIST_S);
+            }
         }
         if self.last_snapshot.as_ref() != Some(&snap) {
-            self.last_snapshot = Some(snap.clone());
-            self.out.push_back(Output::Persist(Box::new(snap)));
+            let refine = self
+                .last_snapshot
+                .as_ref()
+                .is_some_and(|l| l.without_estimates() == snap.without_estimates());
+            if !refine || force || now >= self.last_persist_t + REFINE_PERSIST_S {
+                self.last_snapshot = Some(snap.clone());
+                self.last_persist_t = now;
+                self.out.push_back(Output::Persist(Box::new(snap)));
+            } else {
+                let due = self.last_persist_t + REFINE_PERSIST_S;
+                self.refine_due = Some(self.refine_due.map_or(due, |d: f64| d.min(due)));
+            }
         }
+    }
+
+    /// Write out whatever refinement is held back (the daemon is stopping).
+    pub fn flush_state(&mut self) {
+        self.persist(true);
     }
 }

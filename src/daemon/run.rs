@@ -401,6 +401,7 @@ pub async fn run(
     let mut next_watchdog = Instant::now();
     let mut serial_out: Option<mpsc::UnboundedSender<Vec<u8>>> = None;
     let mut buf = vec![0u8; 65536];
+    let mut stopping = false;
     tokio::pin!(shutdown);
     loop {
         // Outputs first: everything the last input produced leaves before the next wait.
@@ -439,6 +440,9 @@ pub async fn run(
         }
         // Flushed every turn of the loop: a SIGKILL loses at most what one turn produced.
         logs.flush();
+        if stopping {
+            break;
+        }
         if let Some(period) = watchdog {
             if Instant::now() >= next_watchdog {
                 let _ = sd_notify::notify(&[sd_notify::NotifyState::Watchdog]);
@@ -457,7 +461,11 @@ pub async fn run(
         };
         tokio::select! {
             biased;
-            _ = &mut shutdown => break,
+            // One more turn writes out what the core still held back.
+            _ = &mut shutdown, if !stopping => {
+                core.flush_state();
+                stopping = true;
+            }
             ev = serial_rx.recv() => match ev {
                 Some(SerialEvent::Up(tx)) => {
                     serial_out = Some(tx);

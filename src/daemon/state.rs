@@ -124,6 +124,19 @@ impl Snapshot {
         }
     }
 
+    /// This snapshot with the dropped anchors' estimates blanked (position in use, its
+    /// covariance, offset status): two snapshots equal this way differ only by a refinement
+    /// of estimates, never by a drop, a binding or the mission's progress.
+    pub fn without_estimates(&self) -> Snapshot {
+        let mut s = self.clone();
+        for d in &mut s.dropped {
+            d.position = [0.0; 2];
+            d.map_covariance = None;
+            d.offset = OffsetStatus::Joint;
+        }
+        s
+    }
+
     /// Put the persisted anchors into `map` (which holds the surveyed ones).
     pub fn restore_into(&self, map: &mut AnchorMap) -> Result<(), String> {
         for r in &self.dropped {

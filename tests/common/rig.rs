@@ -70,6 +70,8 @@ pub struct Rig {
     pub signer_base: u64,
     /// The last state the core asked to persist.
     pub last_persist: Option<Snapshot>,
+    /// Every state the core asked to persist, with the time.
+    pub persists: Vec<(f64, Box<Snapshot>)>,
 }
 
 impl Rig {
@@ -114,6 +116,7 @@ impl Rig {
             signer: None,
             signer_base: 1_000_000,
             last_persist: None,
+            persists: Vec::new(),
         }
     }
 
@@ -181,7 +184,10 @@ impl Rig {
                     let out = planner::plan(&request);
                     self.core.handle_plan(self.t, id, out);
                 }
-                Output::Persist(snap) => self.last_persist = Some(*snap),
+                Output::Persist(snap) => {
+                    self.persists.push((self.t, snap.clone()));
+                    self.last_persist = Some(*snap);
+                }
                 Output::Received(_) => {}
                 Output::Record(r) => self.records.push(r),
             }
