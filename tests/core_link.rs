@@ -505,7 +505,10 @@ fn refinements_reach_the_state_file_once_a_second_and_drops_at_once() {
                 _ => None,
             })
             .unwrap();
-        assert!((first - bound).abs() < 0.02, "{id}: written {first:.2}, event {bound:.2}");
+        assert!(
+            (first - bound).abs() < 0.02,
+            "{id}: written {first:.2}, event {bound:.2}"
+        );
     }
     // Stopping writes the held-back refinement: the state then matches the map.
     r.run(0.35);
@@ -514,7 +517,9 @@ fn refinements_reach_the_state_file_once_a_second_and_drops_at_once() {
     let last = r.last_persist.clone().unwrap();
     let map = r.core.mission().map();
     for d in &last.dropped {
-        let a = &map.anchors()[map.index_of(u16::from_str_radix(&d.id, 16).unwrap()).unwrap()];
+        let a = &map.anchors()[map
+            .index_of(u16::from_str_radix(&d.id, 16).unwrap())
+            .unwrap()];
         assert_eq!([a.position.x, a.position.y], d.position, "{}", d.id);
     }
 }

@@ -1144,7 +1144,10 @@ impl Core {
             if !refine || force || now >= self.last_rows_t + REFINE_PERSIST_S {
                 self.last_anchor_rows = rows.clone();
                 self.last_rows_t = now;
-                self.record(Record::Anchors { t: now, anchors: rows });
+                self.record(Record::Anchors {
+                    t: now,
+                    anchors: rows,
+                });
             } else {
                 self.refine_due = Some(self.last_rows_t + REFINE_PERSIST_S);
             }

@@ -564,7 +564,13 @@ impl Mission {
         self.observe_bindings(ranges, altitude_m, prior);
         let fused = fuse(&self.map, ranges, altitude_m, prior, None, &self.cfg.fusion)?;
         if let (Some(p), Some(t0)) = (prior, self.fix_t) {
-            crate::nav::fusion::plausible_step(&self.cfg.fusion, p, fused.fix.position, now - t0)?;
+            crate::nav::fusion::plausible_step(
+                &self.cfg.fusion,
+                p,
+                fused.fix.position,
+                now - t0,
+                fused.used.len() + fused.rejected.len(),
+            )?;
         }
         if self.joint.is_some() {
             self.observe_joint(&fused, ranges);

@@ -49,9 +49,17 @@ pub struct FusionSettings {
     pub max_speed_m_s: f64,
     /// Slack on that distance for the fixes' own noise, metres.
     pub jump_floor_m: f64,
-    /// After this long without an accepted fix, seconds, the next fix is taken whatever it is
-    /// (shorter than the UWB-loss failsafe's 1 s, so refusals alone never trigger it).
+    /// After this long without an accepted fix, seconds, the next fix from 4 ranges or more is
+    /// taken whatever it is (shorter than the UWB-loss failsafe's 1 s, so refusals alone never
+    /// trigger it).
     pub jump_window_s: f64,
+    /// The same when only 3 ranges were usable, seconds. Three ranges fit the mirror image of the
+    /// position across the anchors' line as well as the position: a far 3-range fix is the
+    /// other branch more often than a real displacement, and taking it sends the vehicle the
+    /// wrong way (a SITL flight did, 14 m off, when a newly released module took one of the
+    /// tag's 4 slots and two doubtful anchors held two more). It waits for a fourth range or
+    /// this long.
+    pub jump_window_three_s: f64,
 }
 
 impl Default for FusionSettings {
@@ -67,6 +75,7 @@ impl Default for FusionSettings {
             max_speed_m_s: 5.0,
             jump_floor_m: 0.5,
             jump_window_s: 0.5,
+            jump_window_three_s: 5.0,
         }
     }
 }
@@ -128,16 +137,24 @@ pub enum FusionError {
     Position(#[from] PositionError),
 }
 
-/// Whether a fix at `to` can follow the accepted fix at `from`, `dt_s` earlier: at most
-/// `max_speed_m_s * dt_s + jump_floor_m` away. Past `jump_window_s` without an accepted fix
-/// any fix is taken (a refused truth must not lock the estimate out for good).
+/// Whether a fix at `to` from `ranges` usable ranges (used or rejected by the residual test)
+/// can follow the accepted fix at `from`, `dt_s` earlier: at most `max_speed_m_s * dt_s +
+/// jump_floor_m` away. Past `jump_window_s` without an accepted fix any fix from 4 usable
+/// ranges or more is taken, past `jump_window_three_s` one from only 3 (a refused truth must
+/// not lock the estimate out for good).
 pub fn plausible_step(
     settings: &FusionSettings,
     from: Vec2,
     to: Vec2,
     dt_s: f64,
+    ranges: usize,
 ) -> Result<(), FusionError> {
-    if !(dt_s >= 0.0 && dt_s < settings.jump_window_s) {
+    let window = if ranges >= 4 {
+        settings.jump_window_s
+    } else {
+        settings.jump_window_three_s
+    };
+    if !(dt_s >= 0.0 && dt_s < window) {
         return Ok(());
     }
     let allowed_m = settings.max_speed_m_s * dt_s + settings.jump_floor_m;
@@ -524,12 +541,17 @@ mod tests {
         let f = fuse(&m, &r, 1.5, Some(prior), None, &st).unwrap();
         let jump = (f.fix.position - prior).norm();
         assert!(jump > 3.0, "the three ranges fit {:?}", f.fix.position);
-        let e = plausible_step(&st, prior, f.fix.position, 0.12).unwrap_err();
+        let n = f.used.len();
+        assert_eq!(n, 3);
+        let e = plausible_step(&st, prior, f.fix.position, 0.12, n).unwrap_err();
         assert!(matches!(e, FusionError::Jump { .. }), "{e}");
         assert!(e.to_string().contains("refused"), "{e}");
-        // A flyable step passes; so does anything after the window.
-        assert!(plausible_step(&st, prior, prior + v2(0.5, 0.3), 0.12).is_ok());
-        assert!(plausible_step(&st, prior, f.fix.position, st.jump_window_s).is_ok());
+        // A flyable step passes; a far fix from 4 ranges after the short window, from 3 only
+        // after the long one (3 ranges fit the mirror image too).
+        assert!(plausible_step(&st, prior, prior + v2(0.5, 0.3), 0.12, n).is_ok());
+        assert!(plausible_step(&st, prior, f.fix.position, st.jump_window_s, 4).is_ok());
+        assert!(plausible_step(&st, prior, f.fix.position, st.jump_window_s, n).is_err());
+        assert!(plausible_step(&st, prior, f.fix.position, st.jump_window_three_s, n).is_ok());
     }
 
     #[test]

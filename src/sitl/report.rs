@@ -67,6 +67,7 @@ pub(super) fn report(o: &SitlOptions, w: &World, e: Ended) -> Result<SitlReport,
         .unwrap_or_default();
     let mut anchors = Vec::new();
     let (mut drop_err, mut map_err, mut corrected) = (Rms::default(), Rms::default(), 0usize);
+    let (mut bound_err, mut ambiguous_errors) = (Rms::default(), Vec::new());
     for (id, a) in &w.truth {
         let rec = dropped.iter().find(|r| parse_id(&r.id) == Some(*id));
         if let Some(r) = rec {
@@ -79,6 +80,12 @@ pub(super) fn report(o: &SitlOptions, w: &World, e: Ended) -> Result<SitlReport,
             let truth = Vec2::new(a[0], a[1]);
             drop_err.add_between(Vec2::new(r.estimate[0], r.estimate[1]), truth);
             map_err.add_between(Vec2::new(r.position[0], r.position[1]), truth);
+            if r.ambiguous {
+                let e = (Vec2::new(r.position[0], r.position[1]) - truth).norm();
+                ambiguous_errors.push((r.id.clone(), e));
+            } else {
+                bound_err.add_between(Vec2::new(r.position[0], r.position[1]), truth);
+            }
             anchors.push(AnchorReport::dropped(
                 fmt_id(*id),
                 (a[0], a[1]),
@@ -270,6 +277,8 @@ pub(super) fn report(o: &SitlOptions, w: &World, e: Ended) -> Result<SitlReport,
             bound_right,
             wrong_bindings,
             ambiguous_ids,
+            bound_map_error_rms_m: bound_err.value(),
+            ambiguous_errors_m: ambiguous_errors,
             takeovers,
             statustext: v.statustext.iter().map(|(_, t)| t.clone()).collect(),
             mode_requests: v.mode_requests.clone(),

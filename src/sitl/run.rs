@@ -139,6 +139,11 @@ pub struct DaemonFigures {
     pub wrong_bindings: Vec<String>,
     /// Ids the daemon kept as an ambiguous release (used by fusion, bound to no drop).
     pub ambiguous_ids: Vec<String>,
+    /// Map error RMS against the truth over the dropped anchors bound to a release (the map
+    /// error of `metrics.anchor_error_rms_m` without the ambiguous ids), metres.
+    pub bound_map_error_rms_m: f64,
+    /// Each ambiguous id's map error against the module of that address, metres.
+    pub ambiguous_errors_m: Vec<(String, f64)>,
     /// Each pilot takeover of the fault script: the companion's target before it and in force
     /// 1.5 s after the handback (the daemon hears the mode in the 1 Hz heartbeat).
     pub takeovers: Vec<Takeover>,
