@@ -475,7 +475,7 @@ fn refinements_reach_the_state_file_once_a_second_and_drops_at_once() {
     let (mut refinements, mut others) = (0, 0);
     for w in r.persists.windows(2) {
         let ((ta, a), (tb, b)) = (&w[0], &w[1]);
-        if a.without_estimates() == b.without_estimates() {
+        if a.differs_only_in_estimates(b) {
             refinements += 1;
             assert!(tb - ta >= 1.0 - 1e-9, "refinements {:.2} s apart", tb - ta);
         } else {

@@ -1134,14 +1134,18 @@ impl Core {
             })
             .collect();
         let now = self.now;
-        self.refine_due = None;
+        // Whether a change goes out now: anything but a refinement at once, a refinement a
+        // second after the last one of its kind; otherwise when it falls due.
+        let goes_now =
+            |refine: bool, last_t: f64| !refine || force || now >= last_t + REFINE_PERSIST_S;
+        let mut due: Option<f64> = None;
         if rows != self.last_anchor_rows {
             let refine = rows.len() == self.last_anchor_rows.len()
                 && rows
                     .iter()
                     .zip(&self.last_anchor_rows)
                     .all(|(a, b)| a.id == b.id && a.source == b.source);
-            if !refine || force || now >= self.last_rows_t + REFINE_PERSIST_S {
+            if goes_now(refine, self.last_rows_t) {
                 self.last_anchor_rows = rows.clone();
                 self.last_rows_t = now;
                 self.record(Record::Anchors {
@@ -1149,23 +1153,24 @@ impl Core {
                     anchors: rows,
                 });
             } else {
-                self.refine_due = Some(self.last_rows_t + REFINE_PERSIST_S);
+                due = Some(self.last_rows_t + REFINE_PERSIST_S);
             }
         }
         if self.last_snapshot.as_ref() != Some(&snap) {
             let refine = self
                 .last_snapshot
                 .as_ref()
-                .is_some_and(|l| l.without_estimates() == snap.without_estimates());
-            if !refine || force || now >= self.last_persist_t + REFINE_PERSIST_S {
+                .is_some_and(|l| l.differs_only_in_estimates(&snap));
+            if goes_now(refine, self.last_persist_t) {
                 self.last_snapshot = Some(snap.clone());
                 self.last_persist_t = now;
                 self.out.push_back(Output::Persist(Box::new(snap)));
             } else {
-                let due = self.last_persist_t + REFINE_PERSIST_S;
-                self.refine_due = Some(self.refine_due.map_or(due, |d: f64| d.min(due)));
+                let d = self.last_persist_t + REFINE_PERSIST_S;
+                due = Some(due.map_or(d, |x| x.min(d)));
             }
         }
+        self.refine_due = due;
     }
 
     /// Write out whatever refinement is held back (the daemon is stopping).

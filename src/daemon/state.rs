@@ -124,17 +124,25 @@ impl Snapshot {
         }
     }
 
-    /// This snapshot with the dropped anchors' estimates blanked (position in use, its
-    /// covariance, offset status): two snapshots equal this way differ only by a refinement
-    /// of estimates, never by a drop, a binding or the mission's progress.
-    pub fn without_estimates(&self) -> Snapshot {
-        let mut s = self.clone();
-        for d in &mut s.dropped {
-            d.position = [0.0; 2];
-            d.map_covariance = None;
-            d.offset = OffsetStatus::Joint;
-        }
-        s
+    /// Whether `other` differs from this snapshot at most in the dropped anchors' estimates
+    /// (position in use, its covariance, offset status): a refinement of estimates, never a
+    /// drop, a binding or the mission's progress. Compared in place: it runs on every change.
+    pub fn differs_only_in_estimates(&self, other: &Snapshot) -> bool {
+        self.version == other.version
+            && self.scenario == other.scenario
+            && self.progress == other.progress
+            && self.added == other.added
+            && self.lost == other.lost
+            && self.signing_timestamp == other.signing_timestamp
+            && self.dropped.len() == other.dropped.len()
+            && self.dropped.iter().zip(&other.dropped).all(|(a, b)| {
+                a.id == b.id
+                    && a.t == b.t
+                    && a.estimate == b.estimate
+                    && a.covariance == b.covariance
+                    && a.z == b.z
+                    && a.ambiguous == b.ambiguous
+            })
     }
 
     /// Put the persisted anchors into `map` (which holds the surveyed ones).
@@ -331,6 +339,36 @@ mod tests {
         };
         assert_eq!(back.progress.last_reached, 7);
         std::fs::remove_dir_all(&dir).unwrap();
+    }
+
+    #[test]
+    fn a_refinement_is_told_from_a_drop_or_progress() {
+        let mut map = AnchorMap::surveyed([(1, Vec2::new(0.0, 0.0), 0.0)]);
+        map.add_dropped(
+            0x2000,
+            1.0,
+            Vec2::new(3.0, 4.0),
+            Matrix2::identity() * 0.01,
+            0.0,
+        );
+        let a = Snapshot::of("s", &map, progress(), &[], &[]);
+        let mut moved = a.clone();
+        moved.dropped[0].position = [3.1, 4.0];
+        moved.dropped[0].map_covariance = Some([0.01, 0.0, 0.0, 0.01]);
+        moved.dropped[0].offset = OffsetStatus::Joint;
+        assert!(a.differs_only_in_estimates(&moved));
+        let mut progressed = moved.clone();
+        progressed.progress.last_reached += 1;
+        assert!(!a.differs_only_in_estimates(&progressed));
+        map.add_dropped(
+            0x2001,
+            2.0,
+            Vec2::new(6.0, 4.0),
+            Matrix2::identity() * 0.01,
+            0.0,
+        );
+        let dropped = Snapshot::of("s", &map, progress(), &[], &[]);
+        assert!(!a.differs_only_in_estimates(&dropped));
     }
 
     #[test]

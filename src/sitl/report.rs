@@ -78,13 +78,13 @@ pub(super) fn report(o: &SitlOptions, w: &World, e: Ended) -> Result<SitlReport,
             );
             corrected += usize::from(corr);
             let truth = Vec2::new(a[0], a[1]);
+            let in_map = Vec2::new(r.position[0], r.position[1]);
             drop_err.add_between(Vec2::new(r.estimate[0], r.estimate[1]), truth);
-            map_err.add_between(Vec2::new(r.position[0], r.position[1]), truth);
+            map_err.add_between(in_map, truth);
             if r.ambiguous {
-                let e = (Vec2::new(r.position[0], r.position[1]) - truth).norm();
-                ambiguous_errors.push((r.id.clone(), e));
+                ambiguous_errors.push((r.id.clone(), (in_map - truth).norm()));
             } else {
-                bound_err.add_between(Vec2::new(r.position[0], r.position[1]), truth);
+                bound_err.add_between(in_map, truth);
             }
             anchors.push(AnchorReport::dropped(
                 fmt_id(*id),

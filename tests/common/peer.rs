@@ -523,17 +523,22 @@ pub fn open_pty() -> (OwnedFd, OwnedFd, PathBuf) {
     (pty.master, pty.slave, path)
 }
 
+/// [`SCENARIO`]'s start (map x, y, height), surveyed anchors and spare modules in drop order.
+pub const START: [f64; 3] = [2.5, 2.5, 0.0];
+pub const SURVEYED: [(u16, [f64; 2]); 4] = [
+    (0x1001, [0.0, 0.0]),
+    (0x1002, [5.0, 0.0]),
+    (0x1003, [5.0, 5.0]),
+    (0x1004, [0.0, 5.0]),
+];
+pub const SPARES: [u16; 4] = [0x2001, 0x2002, 0x2003, 0x2004];
+
 /// The vehicle at the start of the shipped test scenario, with its surveyed anchors.
 pub fn vehicle_at_start() -> Arc<Mutex<Vehicle>> {
     Arc::new(Mutex::new(Vehicle {
-        pos: [2.5, 2.5, 0.0],
-        anchors: vec![
-            (0x1001, [0.0, 0.0]),
-            (0x1002, [5.0, 0.0]),
-            (0x1003, [5.0, 5.0]),
-            (0x1004, [0.0, 5.0]),
-        ],
-        spares: vec![0x2001, 0x2002, 0x2003, 0x2004],
+        pos: START,
+        anchors: SURVEYED.to_vec(),
+        spares: SPARES.to_vec(),
         ..Vehicle::default()
     }))
 }

@@ -84,15 +84,10 @@ impl Rig {
             core,
             t: 0.0,
             flavour,
-            pos: [2.5, 2.5, 0.0],
+            pos: super::peer::START,
             target: None,
-            anchors: vec![
-                (0x1001, [0.0, 0.0]),
-                (0x1002, [5.0, 0.0]),
-                (0x1003, [5.0, 5.0]),
-                (0x1004, [0.0, 5.0]),
-            ],
-            spares: vec![0x2001, 0x2002, 0x2003, 0x2004],
+            anchors: super::peer::SURVEYED.to_vec(),
+            spares: super::peer::SPARES.to_vec(),
             mode: match flavour {
                 Flavour::Px4 => PX4_POSCTL,
                 Flavour::Ardupilot => AP_STABILIZE,
