@@ -381,6 +381,62 @@ pub fn best_subset_with(
     s: Vec2,
     range_max: f64,
 ) -> Option<BestSubset> {
+    best_subset_until(scratch, anchors, s, range_max, f64::NEG_INFINITY)
+}
+
+/// The resultant |S|^2 that PDoP `limit` allows for 4 bearings: N^2 - 4N / limit^2.
+fn resultant_allowed(limit: f64) -> f64 {
+    let n = SUBSET_SIZE as f64;
+    if limit > 0.0 {
+        n * n - 4.0 * n / (limit * limit)
+    } else {
+        f64::NEG_INFINITY
+    }
+}
+
+/// Whether the PDoP a planner counts on at `s` ([`planning_pdop`]) is within `limit`; under
+/// the best 4 the search stops at the first subset that is.
+pub fn planning_within(
+    scratch: &mut PdopScratch,
+    anchors: &[Vec2],
+    s: Vec2,
+    range_max: f64,
+    sel: Selection,
+    tie_m: f64,
+    limit: f64,
+) -> bool {
+    if sel == Selection::Best {
+        let stop2 = resultant_allowed(limit);
+        return best_resultant(scratch, anchors, s, range_max, stop2).is_some_and(|(_, s2)| {
+            let p = pdop_of_resultant(SUBSET_SIZE, s2);
+            p.is_finite() && (s2 <= stop2 || p <= limit)
+        });
+    }
+    planning_pdop(scratch, anchors, s, range_max, sel, tie_m) <= limit
+}
+
+/// [`best_subset_with`] that may stop at the first subset with |S|^2 at most `stop2`.
+fn best_subset_until(
+    scratch: &mut PdopScratch,
+    anchors: &[Vec2],
+    s: Vec2,
+    range_max: f64,
+    stop2: f64,
+) -> Option<BestSubset> {
+    let (indices, s2) = best_resultant(scratch, anchors, s, range_max, stop2)?;
+    let pdop = pdop_of_resultant(SUBSET_SIZE, s2);
+    pdop.is_finite().then_some(BestSubset { indices, pdop })
+}
+
+/// The best subset's anchor indices (sorted) and |S|^2, or the first found with |S|^2 at most
+/// `stop2`.
+fn best_resultant(
+    scratch: &mut PdopScratch,
+    anchors: &[Vec2],
+    s: Vec2,
+    range_max: f64,
+    stop2: f64,
+) -> Option<([usize; SUBSET_SIZE], f64)> {
     scratch.zx.clear();
     scratch.zy.clear();
     scratch.idx.clear();
@@ -398,21 +454,151 @@ pub fn best_subset_with(
             scratch.idx.push(i);
         }
     }
-    let (local, s2) = min_resultant4(&scratch.zx, &scratch.zy)?;
-    let pdop = pdop_of_resultant(SUBSET_SIZE, s2);
-    if !pdop.is_finite() {
-        return None;
-    }
+    let (local, s2) = min_resultant4(&scratch.zx, &scratch.zy, stop2)?;
     let mut indices = local.map(|k| scratch.idx[k]);
     indices.sort_unstable();
-    Some(BestSubset { indices, pdop })
+    Some((indices, s2))
+}
+
+/// A fixed anchor map's bearings at one point, for the best-4 PDoP there with one more anchor
+/// added: what a planner asks of every candidate site at every path point, against the limit
+/// of that point. Whether the map alone is within the limit is found once, stopping at the
+/// first subset that is (an added anchor never raises the best 4's PDoP); a site then needs
+/// only the subsets that contain it, i.e. the triples of the map's bearings with the site's
+/// added last, by the same branch-and-bound. [`BestBase::pdop_with`]`(site, true)` is bit for
+/// bit the [`best_subset`] PDoP of the map with `site` appended.
+#[derive(Debug, Clone)]
+pub struct BestBase {
+    s: Vec2,
+    r2max: f64,
+    zx: Vec<f64>,
+    zy: Vec<f64>,
+    limit: f64,
+    /// The resultant |S|^2 that `limit` allows.
+    stop2: f64,
+    /// The map alone has a subset within `limit`.
+    within: bool,
+    /// |S|^2 of the map's own best subset, +inf when it has none (found when first needed).
+    base2: std::sync::OnceLock<f64>,
+}
+
+impl BestBase {
+    /// The bearings at `s` of the anchors within `range_max`, to be judged against `limit`.
+    pub fn new(anchors: &[Vec2], s: Vec2, range_max: f64, limit: f64) -> Self {
+        let r2max = range_max * range_max;
+        let (mut zx, mut zy) = (Vec::new(), Vec::new());
+        for a in anchors {
+            let r2 = (s - *a).norm_squared();
+            if r2 > r2max || !r2.is_finite() {
+                continue;
+            }
+            if let Some(u) = unit_from(*a, s) {
+                let (x, y) = doubled(u);
+                zx.push(x);
+                zy.push(y);
+            }
+        }
+        let stop2 = resultant_allowed(limit);
+        let first = min_resultant4(&zx, &zy, stop2).map_or(f64::INFINITY, |b| b.1);
+        let within = first <= stop2;
+        let base2 = std::sync::OnceLock::new();
+        if !within {
+            // Searched to the end: the minimum.
+            let _ = base2.set(first);
+        }
+        Self {
+            s,
+            r2max,
+            zx,
+            zy,
+            limit,
+            stop2,
+            within,
+            base2,
+        }
+    }
+
+    fn base2(&self) -> f64 {
+        *self.base2.get_or_init(|| {
+            min_resultant4(&self.zx, &self.zy, f64::NEG_INFINITY).map_or(f64::INFINITY, |b| b.1)
+        })
+    }
+
+    /// The map's own best-4 PDoP at the point (+inf when it has no subset).
+    pub fn base_pdop(&self) -> f64 {
+        finite_or_inf(pdop_of_resultant(SUBSET_SIZE, self.base2()))
+    }
+
+    /// The best-4 PDoP at the point with `site` added: exact when `exact`, else any value at
+    /// most the limit stands for every value within it (and one above it is exact).
+    pub fn pdop_with(&self, site: Vec2, exact: bool) -> f64 {
+        if self.within && !exact {
+            return self.limit;
+        }
+        let r2 = (self.s - site).norm_squared();
+        let bearing = (r2 <= self.r2max && r2.is_finite())
+            .then(|| unit_from(site, self.s))
+            .flatten();
+        let Some(u) = bearing else {
+            return self.base_pdop();
+        };
+        let stop2 = if exact { f64::NEG_INFINITY } else { self.stop2 };
+        let best2 = min_resultant_last(&self.zx, &self.zy, doubled(u), self.base2(), stop2);
+        let p = finite_or_inf(pdop_of_resultant(SUBSET_SIZE, best2));
+        if best2 <= stop2 { p.min(self.limit) } else { p }
+    }
+}
+
+fn finite_or_inf(p: f64) -> f64 {
+    if p.is_finite() { p } else { f64::INFINITY }
+}
+
+/// min(`best2`, the smallest |z_a + z_b + z_c + f|^2 over the triples of (zx, zy)), summed in
+/// that order as [`min_resultant4`] sums a subset whose last member is f; returns as soon as a
+/// value at most `stop2` is found.
+fn min_resultant_last(zx: &[f64], zy: &[f64], f: (f64, f64), best2: f64, stop2: f64) -> f64 {
+    let k = zx.len();
+    let mut best2 = best2;
+    if k < 3 {
+        return best2;
+    }
+    let mut bestn = best2.sqrt();
+    for a in 0..k - 2 {
+        for b in a + 1..k - 1 {
+            let px = zx[a] + zx[b];
+            let py = zy[a] + zy[b];
+            if (px * px + py * py).sqrt() - 2.0 >= bestn {
+                continue;
+            }
+            for c in b + 1..k {
+                let tx = px + zx[c];
+                let ty = py + zy[c];
+                let tn = (tx * tx + ty * ty).sqrt();
+                if (tn - 1.0).abs() >= bestn {
+                    continue;
+                }
+                let x = tx + f.0;
+                let y = ty + f.1;
+                let v = x * x + y * y;
+                if v < best2 {
+                    best2 = v;
+                    bestn = v.sqrt();
+                    if best2 <= stop2 {
+                        return best2;
+                    }
+                }
+            }
+        }
+    }
+    best2
 }
 
 /// Over all 4-subsets of the unit vectors (zx, zy), the one with the smallest |sum|^2.
 ///
 /// Exact branch-and-bound: with a partial sum T of k vectors and 4 - k still to add, the final
 /// norm is at least |T| - (4 - k), so a branch whose bound cannot beat the best found is cut.
-fn min_resultant4(zx: &[f64], zy: &[f64]) -> Option<([usize; 4], f64)> {
+/// Returns as soon as a subset with |sum|^2 at most `stop2` is found (-inf: search to the end).
+fn min_resultant4(zx: &[f64], zy: &[f64], stop2: f64) -> Option<([usize; 4], f64)> {
     let k = zx.len();
     if k < 4 {
         return None;
@@ -423,6 +609,9 @@ fn min_resultant4(zx: &[f64], zy: &[f64]) -> Option<([usize; 4], f64)> {
     let sy = zy[0] + zy[1] + zy[2] + zy[3];
     let mut best2 = sx * sx + sy * sy;
     let mut bestn = best2.sqrt();
+    if best2 <= stop2 {
+        return Some((best, best2));
+    }
     for a in 0..k - 3 {
         for b in a + 1..k - 2 {
             let px = zx[a] + zx[b];
@@ -453,6 +642,9 @@ fn min_resultant4(zx: &[f64], zy: &[f64]) -> Option<([usize; 4], f64)> {
                     best2 = local_best;
                     bestn = best2.sqrt();
                     best = [a, b, c, local_d];
+                    if best2 <= stop2 {
+                        return Some((best, best2));
+                    }
                 }
             }
         }
@@ -495,6 +687,69 @@ pub fn best_subset_brute_force(anchors: &[Vec2], s: Vec2, range_max: f64) -> Opt
 mod tests {
     use super::*;
     use crate::math::geometry::v2;
+
+    #[test]
+    fn best_base_with_a_site_is_the_full_best_subset_bit_for_bit() {
+        use rand::{Rng, SeedableRng};
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(11);
+        let mut checked = 0;
+        for case in 0..400 {
+            let n = case % 12;
+            let map: Vec<Vec2> = (0..n)
+                .map(|_| v2(rng.random_range(-40.0..40.0), rng.random_range(-40.0..40.0)))
+                .collect();
+            let s = v2(rng.random_range(-10.0..10.0), rng.random_range(-10.0..10.0));
+            // Some sites on the point itself or out of range.
+            let site = match case % 7 {
+                0 => s,
+                1 => v2(200.0, 0.0),
+                _ => v2(rng.random_range(-40.0..40.0), rng.random_range(-40.0..40.0)),
+            };
+            let enough = 1.3;
+            let base = BestBase::new(&map, s, 30.0, enough);
+            assert_eq!(base.base_pdop(), best_pdop(&map, s, 30.0), "case {case}");
+            let mut all = map.clone();
+            all.push(site);
+            let full = best_pdop(&all, s, 30.0);
+            let exact = base.pdop_with(site, true);
+            assert_eq!(
+                exact.to_bits(),
+                full.to_bits(),
+                "case {case}: {exact} vs {full}"
+            );
+            // Against the limit: a value within it when the exact one is, else the exact one.
+            let quick = BestBase::new(&map, s, 30.0, enough).pdop_with(site, false);
+            if full <= enough {
+                assert!(quick <= enough, "case {case}");
+            } else {
+                assert_eq!(quick.to_bits(), full.to_bits(), "case {case}");
+            }
+            checked += full.is_finite() as usize;
+        }
+        assert!(checked > 100, "{checked} finite cases");
+    }
+
+    #[test]
+    fn planning_within_agrees_with_planning_pdop_against_the_limit() {
+        use rand::{Rng, SeedableRng};
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(12);
+        let (mut yes, mut no) = (0, 0);
+        for case in 0..600 {
+            let map: Vec<Vec2> = (0..4 + case % 10)
+                .map(|_| v2(rng.random_range(-30.0..30.0), rng.random_range(-30.0..30.0)))
+                .collect();
+            let s = v2(rng.random_range(-10.0..10.0), rng.random_range(-10.0..10.0));
+            let limit = rng.random_range(1.05..2.0);
+            for sel in [Selection::Best, Selection::Nearest] {
+                let mut sc = PdopScratch::default();
+                let p = planning_pdop(&mut sc, &map, s, 35.0, sel, 0.3);
+                let w = planning_within(&mut sc, &map, s, 35.0, sel, 0.3, limit);
+                assert_eq!(w, p <= limit, "case {case} {sel:?}: {p} vs {limit}");
+                if w { yes += 1 } else { no += 1 }
+            }
+        }
+        assert!(yes > 100 && no > 100, "{yes} within, {no} not");
+    }
 
     #[test]
     fn square_centre_is_optimal() {

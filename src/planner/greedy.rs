@@ -26,7 +26,7 @@
 use super::manoeuvre::{Manoeuvre, Timeline, choose, junction_for};
 use super::{Limits, Plan, PlanOutcome, PlanRequest, PlanStats};
 use crate::math::geometry::{Vec2, distance_to_segment, v2};
-use crate::math::pdop::{PdopScratch, Selection, planning_pdop};
+use crate::math::pdop::{BestBase, PdopScratch, Selection, planning_pdop};
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 
@@ -198,22 +198,33 @@ fn anchors_near(
 /// The base anchors that can matter at each path point `from..=to` once one more anchor is
 /// added: under the nearest 4, those within the 4th nearest's distance plus the tie margin
 /// (a new anchor only moves the 4th nearer), in their original order so that ties break as
-/// in a full evaluation; under the best 4, every one in range.
+/// in a full evaluation; under the best 4, every one in range, held as their bearings with
+/// the map's own best subset found once ([`BestBase`]: a site then costs only the subsets
+/// that contain it).
 struct NearLists {
     from: usize,
     lists: Vec<Vec<Vec2>>,
+    best: Vec<BestBase>,
 }
 
 impl NearLists {
-    fn new(anchors: &[Vec2], path: &[Vec2], from: usize, to: usize, limits: &Limits) -> Self {
+    fn new(req: &PlanRequest, anchors: &[Vec2], from: usize, to: usize, limits: &Limits) -> Self {
+        let path = &req.path;
         let range = limits.planning_range_m();
+        if limits.selection == Selection::Best {
+            let best = (from..=to)
+                .map(|k| BestBase::new(anchors, path[k], range, path_limit(req, limits, k)))
+                .collect();
+            return Self {
+                from,
+                lists: Vec::new(),
+                best,
+            };
+        }
         let lists = (from..=to)
             .map(|k| {
                 let q = path[k];
                 let in_range = anchors.iter().copied().filter(|a| (q - a).norm() <= range);
-                if limits.selection == Selection::Best {
-                    return in_range.collect();
-                }
                 let mut d: Vec<f64> = in_range.clone().map(|a| (q - a).norm()).collect();
                 if d.len() <= 4 {
                     return in_range.collect();
@@ -223,10 +234,15 @@ impl NearLists {
                 in_range.filter(|a| (q - a).norm() <= keep).collect()
             })
             .collect();
-        Self { from, lists }
+        Self {
+            from,
+            lists,
+            best: Vec::new(),
+        }
     }
 
-    /// PDoP at path point `k` with `site` added, as the planner judges it.
+    /// PDoP at path point `k` with `site` added, as the planner judges it. Under the best 4,
+    /// unless `exact`, any value within the point's limit stands for every such value.
     fn pdop_with(
         &self,
         scratch: &mut Scratch,
@@ -234,7 +250,11 @@ impl NearLists {
         k: usize,
         site: Vec2,
         limits: &Limits,
+        exact: bool,
     ) -> f64 {
+        if let Some(b) = self.best.get(k - self.from) {
+            return b.pdop_with(site, exact);
+        }
         scratch.pts.clear();
         scratch.pts.extend_from_slice(&self.lists[k - self.from]);
         scratch.pts.push(site);
@@ -270,7 +290,7 @@ fn extent_of(
 ) -> (usize, f64) {
     extent_from(req, limits, junction + 1, cap, |k| {
         *evals += 1;
-        near.pdop_with(scratch, &req.path, k, site, limits)
+        near.pdop_with(scratch, &req.path, k, site, limits, false)
     })
 }
 
@@ -337,7 +357,7 @@ pub fn rank(
     };
     let i = req.index;
     let cands = lattice_near(&req.path[i..b], s.reach_m, s.grid_m);
-    let near = NearLists::new(&anchors, &req.path, i, cap, limits);
+    let near = NearLists::new(req, &anchors, i, cap, limits);
     let scene = Scene {
         req,
         limits,
@@ -395,8 +415,11 @@ impl Scene<'_> {
         for probe in [self.b, at_least] {
             if probe > junction && probe <= self.cap {
                 *evals += 1;
-                if self.near.pdop_with(scratch, &req.path, probe, site, limits)
-                    > path_limit(req, limits, probe)
+                let limit = path_limit(req, limits, probe);
+                if self
+                    .near
+                    .pdop_with(scratch, &req.path, probe, site, limits, false)
+                    > limit
                 {
                     return None;
                 }
@@ -494,7 +517,9 @@ impl Scene<'_> {
             .map_init(Scratch::default, |scratch, &site| {
                 let junction = junction_for(&req.path, req.index, b - 1, site);
                 let mut n = 1;
-                let at_b = self.near.pdop_with(scratch, &req.path, b, site, limits);
+                let at_b = self
+                    .near
+                    .pdop_with(scratch, &req.path, b, site, limits, true);
                 // (NaN or no gain: no help.)
                 if at_b.is_nan() || at_b >= 0.99 * base_b {
                     return (None, n);

@@ -12,7 +12,7 @@
 
 use super::Limits;
 use crate::math::geometry::Vec2;
-use crate::math::pdop::{PdopScratch, Selection, planning_pdop};
+use crate::math::pdop::{PdopScratch, Selection, planning_pdop, planning_within};
 use serde::Serialize;
 
 /// Which shape a manoeuvre has.
@@ -166,6 +166,10 @@ pub struct Timeline {
     base_pdop: Vec<f64>,
     selection: Selection,
     tie_m: f64,
+    /// Pass or fail only ([`Timeline::detour_ok`]): each sample is asked whether it is within
+    /// its limit (the best-4 search stops at the first subset that is), the first violation
+    /// counts 1 and ends the evaluation.
+    pass_fail: bool,
 }
 
 impl Timeline {
@@ -327,9 +331,10 @@ impl Timeline {
         spacing: f64,
     ) -> bool {
         let m = Manoeuvre::single(site, junction);
-        self.check(anchors, path, junction, junction, &m, limits, spacing, None)
-            .violation
-            == 0.0
+        self.pass_fail = true;
+        let c = self.check(anchors, path, junction, junction, &m, limits, spacing, None);
+        self.pass_fail = false;
+        c.violation == 0.0
     }
 
     /// PDoP of the base anchors plus `extra` at point `s` (a helper for fitness sums).
@@ -353,6 +358,22 @@ impl Timeline {
     }
 
     fn sample(&mut self, s: Vec2, limit: f64, range_max: f64, acc: &mut TimelineCheck) {
+        if self.pass_fail {
+            if acc.violation == 0.0 {
+                acc.samples += 1;
+                let within = planning_within(
+                    &mut self.scratch,
+                    &self.anchors,
+                    s,
+                    range_max,
+                    self.selection,
+                    self.tie_m,
+                    limit,
+                );
+                acc.violation = if within { 0.0 } else { 1.0 };
+            }
+            return;
+        }
         let p = self.eval(s, range_max);
         record(p, limit, acc);
     }
@@ -455,5 +476,32 @@ mod tests {
         };
         let c2 = t.check(&base, &path, 0, 30, &m, &tight, 0.5, None);
         assert!(c2.violation > 0.0);
+    }
+
+    #[test]
+    fn detour_ok_is_the_full_check_without_a_violation() {
+        // Pass-or-fail evaluation (early stops) against the full timeline, both selections,
+        // sites on both sides of a corridor from four anchors at its start.
+        let base = [v2(-5.0, -5.0), v2(-5.0, 5.0), v2(5.0, -5.0), v2(5.0, 5.0)];
+        let path: Vec<Vec2> = (0..41).map(|k| v2(k as f64, 0.0)).collect();
+        let (mut ok, mut not) = (0, 0);
+        for sel in [Selection::Best, Selection::Nearest] {
+            let mut limits = Limits::new(1.5, 60.0, &crate::planner::GanpSettings::default());
+            limits.selection = sel;
+            limits.tie_margin_m = 0.3;
+            let mut t = Timeline::for_limits(&limits);
+            for x in (2..30).step_by(3) {
+                for y in [-9.0, -4.0, -1.0, 2.0, 6.0, 11.0] {
+                    let site = v2(x as f64, y);
+                    let j = junction_for(&path, 0, 39, site);
+                    let m = Manoeuvre::single(site, j);
+                    let full = t.check(&base, &path, j, j, &m, &limits, 0.5, None);
+                    let quick = t.detour_ok(&base, &path, site, j, &limits, 0.5);
+                    assert_eq!(quick, full.violation == 0.0, "{sel:?} {site:?}");
+                    if quick { ok += 1 } else { not += 1 }
+                }
+            }
+        }
+        assert!(ok > 10 && not > 10, "{ok} pass, {not} fail");
     }
 }
