@@ -193,7 +193,7 @@ fn state_text(scenario: &str, version: u32) -> String {
         0.0,
     );
     let progress = Progress {
-        path: vec![[0.0, 0.0], [30.0, 0.0]],
+        path: vec![[0.0, 0.0], [30.0, 0.0]].into(),
         last_reached: 1,
         spares: vec![0xD002],
         state: State::Mission,

@@ -263,7 +263,7 @@ mod tests {
 
     fn progress() -> Progress {
         Progress {
-            path: vec![[0.0, 0.0], [1.0, 0.0]],
+            path: vec![[0.0, 0.0], [1.0, 0.0]].into(),
             last_reached: 1,
             spares: vec![0x2001],
             state: State::Mission,

@@ -295,8 +295,9 @@ impl Event {
 /// Mission progress, as persisted by the daemon.
 #[derive(Debug, Clone, PartialEq, Serialize, serde::Deserialize)]
 pub struct Progress {
-    /// The path points q_i in use (the continued path after a `continue` end action).
-    pub path: Vec<[f64; 2]>,
+    /// The path points q_i in use (the continued path after a `continue` end action); shared
+    /// with the mission, so that a snapshot taken after every datagram copies no path.
+    pub path: Arc<[[f64; 2]]>,
     /// Index of the last path point reached.
     pub last_reached: usize,
     /// Short addresses of the anchors still carried, in drop order.
@@ -358,11 +359,17 @@ fn settled(fixes: &[(Vec2, Matrix2<f64>)], n: usize) -> Option<(Vec2, Matrix2<f6
         .then(|| (mean, fixes.iter().map(|s| s.1).sum::<Matrix2<f64>>() / k))
 }
 
+fn points_of(path: &[Vec2]) -> Arc<[[f64; 2]]> {
+    path.iter().map(|p| [p.x, p.y]).collect()
+}
+
 /// The mission state machine.
 #[derive(Debug)]
 pub struct Mission {
     cfg: MissionConfig,
     path: Arc<[Vec2]>,
+    /// `path` as [`Progress`] holds it (kept with it by [`Mission::set_path`]).
+    path_points: Arc<[[f64; 2]]>,
     map: AnchorMap,
     state: State,
     next: usize,
@@ -418,6 +425,7 @@ impl Mission {
         let path = resample(&cfg.waypoints, cfg.path_spacing_m);
         let spares = cfg.spare_ids.iter().copied().collect();
         let mut m = Self {
+            path_points: points_of(&path),
             path,
             map,
             state: State::Mission,
@@ -585,7 +593,7 @@ impl Mission {
     /// Mission progress for persistence: enough to continue after a restart.
     pub fn progress(&self) -> Progress {
         Progress {
-            path: self.path.iter().map(|p| [p.x, p.y]).collect(),
+            path: self.path_points.clone(),
             last_reached: self.last_reached,
             spares: self.spares.iter().copied().collect(),
             state: self.state,
@@ -599,13 +607,18 @@ impl Mission {
         }
     }
 
+    fn set_path(&mut self, path: Arc<[Vec2]>) {
+        self.path_points = points_of(&path);
+        self.path = path;
+    }
+
     /// A mission resumed from persisted progress, with `map` holding the surveyed and every
     /// dropped anchor. Pending legs are not restored: the drone returns to the stored path
     /// point q_i and the planner is asked again there with the anchors left.
     pub fn restore(cfg: MissionConfig, map: AnchorMap, p: &Progress) -> Self {
         let mut m = Self::new(cfg, map);
         if p.path.len() >= 2 {
-            m.path = p.path.iter().map(|q| Vec2::new(q[0], q[1])).collect();
+            m.set_path(p.path.iter().map(|q| Vec2::new(q[0], q[1])).collect());
         }
         m.last_reached = p.last_reached.min(m.path.len() - 1);
         m.next = m.last_reached;
@@ -1159,7 +1172,7 @@ impl Mission {
                 let here = self.path[self.last_reached];
                 let mut w = vec![here];
                 w.extend(path.iter().map(|p| Vec2::new(p[0], p[1])));
-                self.path = resample(&w, self.cfg.path_spacing_m);
+                self.set_path(resample(&w, self.cfg.path_spacing_m));
                 self.verified_until = None;
                 self.set_state(State::Mission, "end of path: continue with the next path");
                 self.at_path_point(0);
