@@ -124,6 +124,10 @@ enum Command {
         /// below `mission.battery_land_percent`).
         #[arg(long, default_value_t = 3600.0)]
         endurance: f64,
+        /// Heading error of the simulated EKF, degrees (a compass bias): it turns the velocity
+        /// of LOCAL_POSITION_NED, which `ranging.joint.autopilot_velocity` feeds the map.
+        #[arg(long, default_value_t = 0.0, allow_negative_numbers = true)]
+        heading_error_deg: f64,
         /// The vehicle serves the scenario's path as its mission (the daemon downloads it:
         /// mission.path_source = "autopilot").
         #[arg(long)]
@@ -453,11 +457,13 @@ fn dispatch(cli: Cli) -> Result<()> {
             seed,
             join_delay,
             endurance,
+            heading_error_deg,
             serve_mission,
             set,
             json,
         } => run_sitl(SitlArgs {
             endurance_s: endurance,
+            heading_error_deg,
             serve_mission,
             set,
             params: Vec::new(),
@@ -488,6 +494,7 @@ fn dispatch(cli: Cli) -> Result<()> {
             json,
         } => run_sitl(SitlArgs {
             endurance_s: 3600.0,
+            heading_error_deg: 0.0,
             serve_mission,
             set: Vec::new(),
             params,
@@ -598,6 +605,7 @@ struct SitlArgs {
     seed: u64,
     join_delay: f64,
     endurance_s: f64,
+    heading_error_deg: f64,
     serve_mission: bool,
     set: Vec<(String, String)>,
     params: Vec<(String, f64)>,
@@ -641,11 +649,15 @@ fn run_sitl(a: SitlArgs) -> Result<()> {
         seed,
         join_delay,
         endurance_s,
+        heading_error_deg,
         serve_mission,
         set,
         params,
         json,
     } = a;
+    if !(heading_error_deg.is_finite() && heading_error_deg.abs() <= 180.0) {
+        anyhow::bail!("--heading-error-deg {heading_error_deg}: must be within -180..=180");
+    }
     if !(endurance_s.is_finite() && endurance_s >= 60.0) {
         anyhow::bail!("--endurance {endurance_s}: must be at least 60 seconds");
     }
@@ -678,6 +690,7 @@ fn run_sitl(a: SitlArgs) -> Result<()> {
         external_port,
         join_delay_s: join_delay,
         endurance_s,
+        heading_error_deg,
         params,
         serve_mission,
         config_set: set,

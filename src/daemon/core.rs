@@ -49,6 +49,10 @@ const SIGNING_PERSIST_MARGIN: u64 = 20 * 100_000;
 /// state file, with its fsync, 2.5 to 4.5 times a second.)
 const REFINE_PERSIST_S: f64 = 1.0;
 
+/// The autopilot's velocity (LOCAL_POSITION_NED, 10 Hz or more when configured as README
+/// says) is used for at most this long after it arrived, seconds.
+const VELOCITY_MAX_AGE_S: f64 = 0.5;
+
 /// What the core wants done.
 #[derive(Debug, Clone)]
 pub enum Output {
@@ -451,6 +455,9 @@ impl Core {
                 }
             }
         };
+        let velocity = self.link.velocity_ned(now, VELOCITY_MAX_AGE_S);
+        self.mission
+            .set_velocity(velocity.map(|v| self.ned.map_vector(v)));
         let steering = self.link.flying() && !self.fs.in_control();
         let res = if steering {
             self.mission.handle_ranges(now, &samples, height)

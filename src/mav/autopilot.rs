@@ -18,6 +18,7 @@
 //! - the mode is never re-requested after the autopilot left OFFBOARD/GUIDED on its own: the
 //!   link pauses and resumes only when the vehicle is back in that mode (the operator's call).
 
+use crate::math::geometry::Vec2;
 use mavlink::MavHeader;
 use mavlink::dialects::common::*;
 use serde::{Deserialize, Serialize};
@@ -213,6 +214,8 @@ pub struct Autopilot {
     out: VecDeque<LinkOutput>,
     plane_down_m: f64,
     height_m: Option<f64>,
+    /// The last LOCAL_POSITION_NED velocity (north, east), m/s, with its arrival time.
+    velocity_ned: Option<(f64, Vec2)>,
     was_in_our_mode: bool,
     mode_retried: bool,
 }
@@ -234,6 +237,7 @@ impl Autopilot {
             out: VecDeque::new(),
             plane_down_m,
             height_m: None,
+            velocity_ned: None,
             was_in_our_mode: false,
             mode_retried: false,
         }
@@ -262,6 +266,14 @@ impl Autopilot {
     /// The vehicle's height above the anchors' plane, if reported.
     pub fn height_m(&self) -> Option<f64> {
         self.height_m
+    }
+
+    /// The vehicle's horizontal velocity in local NED (north, east), m/s, from its EKF, when
+    /// the last LOCAL_POSITION_NED arrived at most `max_age_s` before `now`.
+    pub fn velocity_ned(&self, now: f64, max_age_s: f64) -> Option<Vec2> {
+        self.velocity_ned
+            .filter(|(t, v)| now - t <= max_age_s && v.x.is_finite() && v.y.is_finite())
+            .map(|(_, v)| v)
     }
 
     /// True while the autopilot is in OFFBOARD (PX4) or GUIDED (ArduPilot).
@@ -338,6 +350,7 @@ impl Autopilot {
             MavMessage::LOCAL_POSITION_NED(p) => {
                 let height = self.plane_down_m - f64::from(p.z);
                 self.height_m = Some(height);
+                self.velocity_ned = Some((now, Vec2::new(f64::from(p.vx), f64::from(p.vy))));
                 self.event(LinkEvent::Height { height_m: height });
             }
             MavMessage::DISTANCE_SENSOR(d)
@@ -861,6 +874,27 @@ mod tests {
                 _ => None,
             })
             .collect()
+    }
+
+    #[test]
+    fn the_ekf_velocity_is_kept_while_fresh() {
+        let mut a = Autopilot::new(settings(Flavour::Px4, true), 0.0);
+        a.handle_frame(0.0, &hdr(1, 1), &hb(0, false));
+        assert_eq!(a.velocity_ned(0.0, 0.5), None);
+        let lp = MavMessage::LOCAL_POSITION_NED(LOCAL_POSITION_NED_DATA {
+            vx: 1.5,
+            vy: -0.5,
+            z: -1.0,
+            ..Default::default()
+        });
+        a.handle_frame(1.0, &hdr(1, 1), &lp);
+        assert_eq!(a.velocity_ned(1.2, 0.5), Some(Vec2::new(1.5, -0.5)));
+        assert_eq!(a.velocity_ned(1.6, 0.5), None, "stale");
+        // Another system's is not ours.
+        let mut b = Autopilot::new(settings(Flavour::Px4, true), 0.0);
+        b.handle_frame(0.0, &hdr(1, 1), &hb(0, false));
+        b.handle_frame(1.0, &hdr(2, 1), &lp);
+        assert_eq!(b.velocity_ned(1.0, 0.5), None);
     }
 
     #[test]

@@ -48,6 +48,11 @@ impl NedFromMap {
         (map, self.plane_down_m - ned[2])
     }
 
+    /// A horizontal vector in local NED (north, east), e.g. a velocity, in the map frame.
+    pub fn map_vector(&self, ne: Vec2) -> Vec2 {
+        self.rotation().transpose() * ne
+    }
+
     /// A horizontal covariance in the map frame, expressed in NED (north, east).
     pub fn covariance(&self, map_cov: &Matrix2<f64>) -> Matrix2<f64> {
         let r = self.rotation();
@@ -86,6 +91,21 @@ mod tests {
         let q = t(0.0).point(Vec2::new(1.0, 2.0), 0.0);
         assert!((q[0] - 11.0).abs() < 1e-12);
         assert!((q[1] - -7.0).abs() < 1e-12);
+    }
+
+    #[test]
+    fn a_ned_velocity_in_the_map_frame() {
+        // x east (heading 90): moving north is map +y, moving east map +x.
+        let v = t(90.0).map_vector(Vec2::new(1.0, 0.0));
+        assert!((v - Vec2::new(0.0, 1.0)).norm() < 1e-12, "{v:?}");
+        for h in [0.0, 37.0, 200.0] {
+            let tr = t(h);
+            let m = Vec2::new(0.7, -1.3);
+            let ned = tr.point(m, 0.0);
+            let o = tr.point(Vec2::zeros(), 0.0);
+            let back = tr.map_vector(Vec2::new(ned[0] - o[0], ned[1] - o[1]));
+            assert!((back - m).norm() < 1e-12, "heading {h}: {back:?}");
+        }
     }
 
     #[test]

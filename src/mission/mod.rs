@@ -400,6 +400,8 @@ pub struct Mission {
     awaiting: Option<usize>,
     /// The joint estimator of the dropped anchors (`cfg.joint`).
     joint: Option<JointEstimator>,
+    /// The vehicle's velocity in the map frame, for the joint estimator ([`Mission::set_velocity`]).
+    velocity: Option<Vec2>,
     /// The measured ranges of the last epoch it was fed (id, range bits).
     joint_last: Vec<(u16, u64)>,
 }
@@ -451,6 +453,7 @@ impl Mission {
             binder: cfg.binding.map(|b| Binder::new(b, Vec::new())),
             awaiting: None,
             joint: cfg.joint.map(JointEstimator::new),
+            velocity: None,
             joint_last: Vec::new(),
             cfg,
         };
@@ -639,6 +642,12 @@ impl Mission {
         m
     }
 
+    /// The vehicle's velocity (map frame, m/s) for the next epochs, from its autopilot; used by
+    /// the joint estimator when `ranging.joint.autopilot_velocity` is on. `None`: not known.
+    pub fn set_velocity(&mut self, v: Option<Vec2>) {
+        self.velocity = v;
+    }
+
     /// Feed the joint estimator the ranges an accepted fix used, and take its estimates into
     /// the map where they moved (at least [`JOINT_APPLY_M`], or the covariance's trace by
     /// [`JOINT_APPLY_TRACE`]) or froze: the map, and with it the persisted state and the
@@ -665,7 +674,10 @@ impl Mission {
                 sigma_m: u.sigma_m,
             })
             .collect();
-        let update = joint.update(self.now, fused.fix.position, None, &ranges, |id| {
+        let velocity = self
+            .velocity
+            .filter(|_| joint.settings().autopilot_velocity);
+        let update = joint.update(self.now, fused.fix.position, velocity, &ranges, |id| {
             let a = &map.anchors()[map.index_of(id)?];
             Some(match &a.dropped {
                 None => AnchorInfo::Surveyed(a.position),

@@ -60,6 +60,10 @@ pub struct JointSettings {
     pub release_sigma_m: f64,
     /// Largest move of any unknown in one iteration, metres (a guard against a bad epoch).
     pub max_step_m: f64,
+    /// Feed the autopilot's LOCAL_POSITION_NED velocity to the motion factor (turned into the
+    /// map frame by `frame.map_x_heading_deg`): its EKF's heading, from the compass, then holds
+    /// the map's rotation, to the compass's accuracy (README "Map accuracy": off by default).
+    pub autopilot_velocity: bool,
 }
 
 impl Default for JointSettings {
@@ -73,6 +77,7 @@ impl Default for JointSettings {
             motion_floor_m: 0.05,
             release_sigma_m: 0.05,
             max_step_m: 0.5,
+            autopilot_velocity: false,
         }
     }
 }

@@ -54,6 +54,8 @@ pub struct SitlOptions {
     pub join_delay_s: f64,
     /// The simulated battery's flight time from full to empty, seconds.
     pub endurance_s: f64,
+    /// The simulated EKF's heading error, degrees ([`super::vehicle::VehicleConfig`]).
+    pub heading_error_deg: f64,
     /// Autopilot parameters that differ from the README's settings (NAME, value): a
     /// misconfigured vehicle for `ganpd check`.
     pub params: Vec<(String, f64)>,
@@ -83,6 +85,7 @@ impl SitlOptions {
             external_port: None,
             join_delay_s: 2.0,
             endurance_s: 3600.0,
+            heading_error_deg: 0.0,
             params: Vec::new(),
             serve_mission: false,
             config_set: Vec::new(),

@@ -43,6 +43,9 @@ pub struct VehicleConfig {
     pub ned: NedFromMap,
     /// Flight time from full to empty battery, seconds.
     pub endurance_s: f64,
+    /// Error of the EKF's heading, degrees (a compass bias): LOCAL_POSITION_NED's velocity and
+    /// ATTITUDE's yaw are turned by it, as a real EKF's are by its yaw error.
+    pub heading_error_deg: f64,
 }
 
 /// What the injected faults did at the vehicle: each counter is the proof that a fault of
@@ -746,19 +749,23 @@ impl SimVehicle {
             // Velocities through the same transform (a difference of points).
             let o = self.c.ned.point(Vec2::zeros(), 0.0);
             let v = self.c.ned.point(vm, vh);
+            // The EKF's yaw error turns its horizontal velocity (clockwise, as NED yaw).
+            let (se, ce) = self.c.heading_error_deg.to_radians().sin_cos();
+            let (vn, ve) = (v[0] - o[0], v[1] - o[1]);
+            let (vn, ve) = (ce * vn - se * ve, se * vn + ce * ve);
             self.out
                 .push_back(MavMessage::LOCAL_POSITION_NED(LOCAL_POSITION_NED_DATA {
                     time_boot_ms: (now * 1e3) as u32,
                     x: ned[0] as f32,
                     y: ned[1] as f32,
                     z: ned[2] as f32,
-                    vx: (v[0] - o[0]) as f32,
-                    vy: (v[1] - o[1]) as f32,
+                    vx: vn as f32,
+                    vy: ve as f32,
                     vz: (v[2] - o[2]) as f32,
                 }));
             self.out.push_back(MavMessage::ATTITUDE(ATTITUDE_DATA {
                 time_boot_ms: (now * 1e3) as u32,
-                yaw: self.c.ned.yaw(0.0) as f32,
+                yaw: (self.c.ned.yaw(0.0) + self.c.heading_error_deg.to_radians()) as f32,
                 ..Default::default()
             }));
         }

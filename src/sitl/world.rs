@@ -84,6 +84,7 @@ impl World {
                 start: s.waypoints[0],
                 ned,
                 endurance_s: o.endurance_s,
+                heading_error_deg: o.heading_error_deg,
             }),
             dwm: DwmEmulator::new(DwmConfig {
                 calibration: s.ranging,
