@@ -581,6 +581,7 @@ impl Mission {
                 fused.fix.position,
                 now - t0,
                 fused.used.len() + fused.rejected.len(),
+                fused.pdop,
             )?;
         }
         if self.joint.is_some() {

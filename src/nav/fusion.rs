@@ -60,6 +60,12 @@ pub struct FusionSettings {
     /// tag's 4 slots and two doubtful anchors held two more). It waits for a fourth range or
     /// this long.
     pub jump_window_three_s: f64,
+    /// A fix from only 3 usable ranges whose PDoP is above this is refused within
+    /// `jump_window_three_s` of an accepted fix: three anchors nearly in line fit a position
+    /// that the noise moves by metres (a SITL spiral flight sent one 1.18 m off, PDoP 16.3,
+    /// when the tag reported 3 of its 4 ranges for one epoch). 4: a 3 cm range then moves the
+    /// fix 0.12 m.
+    pub three_range_pdop_max: f64,
 }
 
 impl Default for FusionSettings {
@@ -76,6 +82,7 @@ impl Default for FusionSettings {
             jump_floor_m: 0.5,
             jump_window_s: 0.5,
             jump_window_three_s: 5.0,
+            three_range_pdop_max: 4.0,
         }
     }
 }
@@ -132,6 +139,10 @@ pub enum FusionError {
         dt_s: f64,
         allowed_m: f64,
     },
+    /// Only 3 usable ranges, from anchors so nearly in line that the fix is noise
+    /// (`three_range_pdop_max`), while an accepted fix is recent.
+    #[error("3 usable ranges with PDoP {pdop:.1} (at most {max:.1} from 3): refused")]
+    PoorGeometry { pdop: f64, max: f64 },
     /// The estimator failed.
     #[error(transparent)]
     Position(#[from] PositionError),
@@ -141,13 +152,15 @@ pub enum FusionError {
 /// can follow the accepted fix at `from`, `dt_s` earlier: at most `max_speed_m_s * dt_s +
 /// jump_floor_m` away. Past `jump_window_s` without an accepted fix any fix from 4 usable
 /// ranges or more is taken, past `jump_window_three_s` one from only 3 (a refused truth must
-/// not lock the estimate out for good).
+/// not lock the estimate out for good). Within that window a fix from 3 usable ranges whose
+/// PDoP (`pdop`) is above `three_range_pdop_max` is refused too.
 pub fn plausible_step(
     settings: &FusionSettings,
     from: Vec2,
     to: Vec2,
     dt_s: f64,
     ranges: usize,
+    pdop: f64,
 ) -> Result<(), FusionError> {
     let window = if ranges >= 4 {
         settings.jump_window_s
@@ -156,6 +169,12 @@ pub fn plausible_step(
     };
     if !(dt_s >= 0.0 && dt_s < window) {
         return Ok(());
+    }
+    if ranges < 4 && (pdop.is_nan() || pdop > settings.three_range_pdop_max) {
+        return Err(FusionError::PoorGeometry {
+            pdop,
+            max: settings.three_range_pdop_max,
+        });
     }
     let allowed_m = settings.max_speed_m_s * dt_s + settings.jump_floor_m;
     let distance_m = (to - from).norm();
@@ -543,15 +562,25 @@ mod tests {
         assert!(jump > 3.0, "the three ranges fit {:?}", f.fix.position);
         let n = f.used.len();
         assert_eq!(n, 3);
-        let e = plausible_step(&st, prior, f.fix.position, 0.12, n).unwrap_err();
+        let e = plausible_step(&st, prior, f.fix.position, 0.12, n, 1.5).unwrap_err();
         assert!(matches!(e, FusionError::Jump { .. }), "{e}");
         assert!(e.to_string().contains("refused"), "{e}");
         // A flyable step passes; a far fix from 4 ranges after the short window, from 3 only
         // after the long one (3 ranges fit the mirror image too).
-        assert!(plausible_step(&st, prior, prior + v2(0.5, 0.3), 0.12, n).is_ok());
-        assert!(plausible_step(&st, prior, f.fix.position, st.jump_window_s, 4).is_ok());
-        assert!(plausible_step(&st, prior, f.fix.position, st.jump_window_s, n).is_err());
-        assert!(plausible_step(&st, prior, f.fix.position, st.jump_window_three_s, n).is_ok());
+        assert!(plausible_step(&st, prior, prior + v2(0.5, 0.3), 0.12, n, 1.5).is_ok());
+        assert!(plausible_step(&st, prior, f.fix.position, st.jump_window_s, 4, 1.5).is_ok());
+        assert!(plausible_step(&st, prior, f.fix.position, st.jump_window_s, n, 1.5).is_err());
+        let late = st.jump_window_three_s;
+        assert!(plausible_step(&st, prior, f.fix.position, late, n, 1.5).is_ok());
+        // Three nearly collinear anchors: a flyable step is refused for its geometry while a
+        // fix is recent, taken after the window; from 4 ranges PDoP is not judged here.
+        let near = prior + v2(0.5, 0.3);
+        let e = plausible_step(&st, prior, near, 0.12, 3, 16.3).unwrap_err();
+        assert!(matches!(e, FusionError::PoorGeometry { .. }), "{e}");
+        assert!(e.to_string().contains("PDoP 16.3"), "{e}");
+        assert!(plausible_step(&st, prior, near, 0.12, 3, 3.9).is_ok());
+        assert!(plausible_step(&st, prior, near, 0.12, 4, 16.3).is_ok());
+        assert!(plausible_step(&st, prior, near, late, 3, 16.3).is_ok());
     }
 
     #[test]

@@ -867,6 +867,47 @@ mod tests {
     }
 
     #[test]
+    fn a_velocity_moves_the_positions_its_way_against_weak_ranges() {
+        // Ranges as from a drone standing still, but with a sigma of 1 m; the autopilot says
+        // it moves east at 1 m/s. With the velocity the window's positions spread east
+        // (0.1 m per epoch, the motion factor's sigma 0.08 m), without it they stay put.
+        let w = [
+            (1u16, v2(0.0, 0.0)),
+            (2, v2(0.0, 8.0)),
+            (3, v2(12.0, 0.0)),
+            (4, v2(12.0, 8.0)),
+        ];
+        let info = |q: u16| {
+            w.iter()
+                .find(|a| a.0 == q)
+                .map(|a| AnchorInfo::Surveyed(a.1))
+        };
+        let p = v2(5.0, 3.0);
+        let rs: Vec<JointRange> = w
+            .iter()
+            .map(|(id, a)| JointRange {
+                id: *id,
+                range_m: (a - p).norm(),
+                sigma_m: 1.0,
+            })
+            .collect();
+        let spread = |velocity: Option<Vec2>| {
+            let mut est = JointEstimator::new(JointSettings::default());
+            let mut last = p;
+            for k in 0..10 {
+                last = est.update(k as f64 * 0.1, p, velocity, &rs, info).position;
+            }
+            // The oldest position of the window against the newest.
+            let oldest = est.epochs.front().map_or(p, |e| e.p);
+            (last - oldest).x
+        };
+        let moving = spread(Some(v2(1.0, 0.0)));
+        let still = spread(None);
+        assert!(moving > 0.5, "with the velocity: {moving}");
+        assert!(still.abs() < 0.05, "without: {still}");
+    }
+
+    #[test]
     fn an_anchor_out_of_the_window_is_frozen_and_heard_again_reactivated() {
         let s = [(1u16, v2(0.0, 0.0)), (2, v2(10.0, 0.0)), (3, v2(0.0, 10.0))];
         let mut est = JointEstimator::new(JointSettings::default());
