@@ -19,14 +19,18 @@
 //!   (the Schur complement `H_rr - H_rm H_mm^-1 H_mr`). A quadratic prior re-expands exactly
 //!   about any point, so it is carried about the current estimate.
 //!
-//! An anchor no range of the window reaches is frozen: marginalised out of the prior, its
-//! estimate and marginal covariance handed back (the map keeps them and fusion inflates that
-//! anchor's sigma with the covariance, eq. deltaRV). Heard again, it is reactivated with that
-//! estimate and covariance as its prior (the correlations it had with the rest are lost then;
-//! that costs a little optimism, never a wrong map).
+//! An anchor no range of the window reaches stays in the estimate (the prior holds it, with
+//! its correlations to the rest) while at most `keep_anchors` dropped anchors are; beyond
+//! that the longest unheard are frozen: marginalised out of the prior, their estimate and
+//! marginal covariance handed back (the map keeps them and fusion inflates that anchor's
+//! sigma with the covariance, eq. deltaRV). A frozen anchor heard again is reactivated with
+//! that estimate and covariance as its prior, and the correlations it had with the rest are
+//! lost. Along a chain of drops, where the drone's detours take anchors in and out of its
+//! nearest 4 all the time, freezing every unheard anchor lost them at every turn: on the
+//! 300 m tunnel the map's drift was 2.7 times larger (README "Map accuracy").
 //!
-//! The cost per epoch is bounded: a window of `window` positions and the few anchors the tag
-//! ranges to within it, a dense system of at most a few tens of unknowns. Sans-IO and
+//! The cost per epoch is bounded: a window of `window` positions and at most `keep_anchors`
+//! anchors, a dense system of at most 2 (window + keep_anchors) unknowns. Sans-IO and
 //! deterministic: the same epochs give the same estimates.
 //!
 //! What ranges alone cannot see: along a chain of drops far from the surveyed anchors, a rigid
@@ -64,6 +68,9 @@ pub struct JointSettings {
     /// map frame by `frame.map_x_heading_deg`): its EKF's heading, from the compass, then holds
     /// the map's rotation, to the compass's accuracy (README "Map accuracy": off by default).
     pub autopilot_velocity: bool,
+    /// Dropped anchors kept in the estimate once no range of the window reaches them, at most
+    /// (0: every unheard anchor is frozen at once); beyond it the longest unheard are frozen.
+    pub keep_anchors: usize,
 }
 
 impl Default for JointSettings {
@@ -78,6 +85,7 @@ impl Default for JointSettings {
             release_sigma_m: 0.05,
             max_step_m: 0.5,
             autopilot_velocity: false,
+            keep_anchors: 40,
         }
     }
 }
@@ -180,6 +188,8 @@ struct Epoch {
 struct Active {
     id: u16,
     x: Vec2,
+    /// The last epoch (sequence number) with a range to it.
+    heard: u64,
 }
 
 /// The dense prior: cost `0.5 dx' H dx - b' dx`, `dx = x - x0`, over `vars`.
@@ -306,6 +316,11 @@ impl JointEstimator {
             }
             kept.push(*r);
         }
+        for a in &mut self.active {
+            if kept.iter().any(|r| r.id == a.id) {
+                a.heard = self.seq;
+            }
+        }
         self.epochs.push_back(Epoch {
             seq: self.seq,
             t,
@@ -335,7 +350,11 @@ impl JointEstimator {
         let info = cov
             .try_inverse()
             .unwrap_or_else(|| Matrix2::identity() * 1e-2);
-        self.active.push(Active { id, x: position });
+        self.active.push(Active {
+            id,
+            x: position,
+            heard: self.seq,
+        });
         let n = self.prior.vars.len();
         let mut h = DMatrix::zeros(2 * n + 2, 2 * n + 2);
         h.view_mut((0, 0), (2 * n, 2 * n)).copy_from(&self.prior.h);
@@ -616,19 +635,24 @@ impl JointEstimator {
         self.set_prior_from(sys, m);
     }
 
-    /// Freeze the active anchors no range of the window reaches.
+    /// Freeze the active anchors no range of the window reaches, the longest unheard first,
+    /// until at most `keep_anchors` are active.
     fn freeze_unheard(&mut self) -> Vec<AnchorEstimate> {
-        let unheard: Vec<u16> = self
+        let mut unheard: Vec<(u64, u16)> = self
             .active
             .iter()
-            .map(|a| a.id)
-            .filter(|id| {
+            .filter(|a| {
                 !self
                     .epochs
                     .iter()
-                    .any(|e| e.ranges.iter().any(|r| r.id == *id))
+                    .any(|e| e.ranges.iter().any(|r| r.id == a.id))
             })
+            .map(|a| (a.heard, a.id))
             .collect();
+        unheard.sort_unstable();
+        let excess = self.active.len().saturating_sub(self.settings.keep_anchors);
+        unheard.truncate(excess);
+        let unheard: Vec<u16> = unheard.into_iter().map(|(_, id)| id).collect();
         if unheard.is_empty() {
             return Vec::new();
         }
@@ -908,9 +932,66 @@ mod tests {
     }
 
     #[test]
+    fn unheard_anchors_stay_in_the_estimate_up_to_keep_anchors_the_longest_unheard_frozen() {
+        // Three dropped anchors heard once each, in turn, then never again: with room for
+        // two, only the one unheard the longest is frozen (once the window has lost its
+        // range); the other two stay active.
+        let s = [(1u16, v2(0.0, 0.0)), (2, v2(10.0, 0.0)), (3, v2(0.0, 10.0))];
+        let drops = [
+            (7u16, v2(10.0, 10.0)),
+            (8, v2(-4.0, 6.0)),
+            (9, v2(6.0, -5.0)),
+        ];
+        let mut est = JointEstimator::new(JointSettings {
+            keep_anchors: 2,
+            ..JointSettings::default()
+        });
+        let info = |id: u16| {
+            s.iter()
+                .find(|q| q.0 == id)
+                .map(|q| AnchorInfo::Surveyed(q.1))
+                .or_else(|| {
+                    drops
+                        .iter()
+                        .find(|d| d.0 == id)
+                        .map(|d| AnchorInfo::Dropped {
+                            position: d.1,
+                            covariance: Matrix2::identity() * 0.04,
+                        })
+                })
+        };
+        let p = v2(4.0, 4.0);
+        let rs = |extra: Option<(u16, Vec2)>| -> Vec<JointRange> {
+            s.iter()
+                .chain(extra.iter())
+                .map(|(id, q)| JointRange {
+                    id: *id,
+                    range_m: (q - p).norm(),
+                    sigma_m: 0.03,
+                })
+                .collect()
+        };
+        let mut frozen = Vec::new();
+        for k in 0..30 {
+            let u = est.update(k as f64 * 0.1, p, None, &rs(drops.get(k).copied()), info);
+            frozen.extend(u.frozen.iter().map(|e| (k, e.id)));
+            // Beyond keep_anchors only while the window still hears them all.
+            assert!(est.unknowns() <= 2 * (10 + 3), "{}", est.unknowns());
+        }
+        // Anchor 7's range leaves the window with the 11th epoch after it (k = 10); by then
+        // 8 and 9 are active too, one more than there is room for.
+        assert_eq!(frozen, vec![(10, 7)]);
+        assert_eq!(est.active_ids(), vec![8, 9]);
+        assert_eq!(est.unknowns(), 2 * (10 + 2));
+    }
+
+    #[test]
     fn an_anchor_out_of_the_window_is_frozen_and_heard_again_reactivated() {
         let s = [(1u16, v2(0.0, 0.0)), (2, v2(10.0, 0.0)), (3, v2(0.0, 10.0))];
-        let mut est = JointEstimator::new(JointSettings::default());
+        let mut est = JointEstimator::new(JointSettings {
+            keep_anchors: 0,
+            ..JointSettings::default()
+        });
         let info = |id: u16| {
             s.iter()
                 .find(|q| q.0 == id)

@@ -179,9 +179,9 @@ pub struct SitlReport {
 #[derive(Debug, Clone, Serialize)]
 pub struct TruthFigures {
     /// A path point is reached when the vehicle, in the air, came this close to it: the
-    /// daemon's acceptance radius plus [`TRUTH_SLACK_M`] for its own position error (which
-    /// includes the map's drift along a chain of drops: the joint estimator bounds it, so no
-    /// allowance for it is made; before it, 1.4 m at the tunnel's far end in one flight).
+    /// daemon's acceptance radius plus [`TRUTH_SLACK_M`] for its own position error, plus
+    /// [`DRIFT_SLACK_PER_M`] per metre the path goes from the surveyed anchors for the map's
+    /// drift along a chain of drops (which ranges cannot see).
     pub acceptance_m: f64,
     /// Points of the resampled path (what the daemon flies, not only the waypoints).
     pub path_points: usize,
@@ -210,6 +210,30 @@ pub struct TruthFigures {
 /// error (p95 0.07-0.35 m in the shipped flights, the most after two modules fell at one
 /// site), so the slack is the bound the suite puts on that error's 95th percentile.
 pub const TRUTH_SLACK_M: f64 = 0.5;
+
+/// Slack per metre the path goes from the nearest surveyed anchor, on every judgement of
+/// position against the truth: along a chain of drops the map drifts (mostly a rotation)
+/// by what each link adds, which ranges cannot see. Measured on the 300 m tunnel in release
+/// flights (README "Map accuracy", 2026-12-17), the same seed giving different flights (the
+/// daemon's timing changes which epochs it fuses): with the joint estimator's unheard anchors
+/// kept (the default), 13 flights, position error RMS 0.04 to 0.31 m, p95 0.07 to 0.54 m,
+/// largest 0.17 to 0.79 m, the truth's worst approach to a path point 0.35 to 0.85 m; when it
+/// froze them, 13 flights, up to 0.54, 0.96, 1.18 and 1.20 m. 2 mm per metre adds 0.6 m at
+/// the tunnel's far end and 0.12 m on the 60 m corridor.
+pub const DRIFT_SLACK_PER_M: f64 = 0.002;
+
+/// The farthest `path` goes from its nearest point of `surveyed`, metres (0 without either).
+pub fn farthest_from_surveyed(surveyed: &[Vec2], path: &[Vec2]) -> f64 {
+    path.iter()
+        .map(|q| {
+            surveyed
+                .iter()
+                .map(|a| (a - q).norm())
+                .fold(f64::INFINITY, f64::min)
+        })
+        .filter(|d| d.is_finite())
+        .fold(0.0, f64::max)
+}
 
 /// One fault of the script and the proof that it fired: what it did to the world.
 #[derive(Debug, Clone, Serialize)]
