@@ -523,3 +523,46 @@ fn refinements_reach_the_state_file_once_a_second_and_drops_at_once() {
         assert_eq!([a.position.x, a.position.y], d.position, "{}", d.id);
     }
 }
+
+#[test]
+fn the_autopilots_velocity_reaches_the_mission_in_the_map_frame_while_fresh() {
+    // The core hands the mission LOCAL_POSITION_NED's velocity (north, east) turned into the
+    // map frame (default `frame.map_x_heading_deg` 90: map x east, y north), for the joint
+    // estimator's motion factor; without a fresh one (0.5 s) it hands none.
+    let mut r = operator(Autopilot::Px4);
+    r.run(2.0);
+    let still = r
+        .core
+        .mission()
+        .velocity()
+        .expect("a velocity on the ground");
+    assert!(still.norm() < 1e-6, "{still:?}");
+    r.armed = true;
+    r.mode = PX4_OFFBOARD;
+    let mut seen = 0;
+    r.run_until("moving along the path", 40.0, |r| {
+        r.core.mission().last_reached() >= 10
+    });
+    for _ in 0..20 {
+        r.run(0.3);
+        // What the rig's last LOCAL_POSITION_NED said, from its map positions (its vx, vy
+        // are north and east): the mission must hold the same vector in the map frame.
+        let [ex, ey] = r.local_velocity_map;
+        let v = r.core.mission().velocity().expect("fresh");
+        if ex.hypot(ey) > 1.0 {
+            seen += 1;
+        }
+        assert!(
+            (v.x - ex).abs() < 1e-3 && (v.y - ey).abs() < 1e-3,
+            "mission {v:?}, vehicle x {ex:.3} y {ey:.3}"
+        );
+    }
+    assert!(seen >= 5, "moving in {seen} of 20 steps");
+    r.heartbeat_on = false;
+    r.run(1.0);
+    assert_eq!(
+        r.core.mission().velocity(),
+        None,
+        "a stale velocity is kept"
+    );
+}

@@ -649,6 +649,11 @@ impl Mission {
         self.velocity = v;
     }
 
+    /// The velocity [`Mission::set_velocity`] last gave (map frame, m/s).
+    pub fn velocity(&self) -> Option<Vec2> {
+        self.velocity
+    }
+
     /// Feed the joint estimator the ranges an accepted fix used, and take its estimates into
     /// the map where they moved (at least [`JOINT_APPLY_M`], or the covariance's trace by
     /// [`JOINT_APPLY_TRACE`]) or froze: the map, and with it the persisted state and the

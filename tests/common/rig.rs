@@ -62,6 +62,10 @@ pub struct Rig {
     pub sent_raw: Vec<(f64, Vec<u8>)>,
     pub records: Vec<Record>,
     next_line: f64,
+    /// Where the vehicle was at the last LOCAL_POSITION_NED (its velocity is the step since).
+    last_local: [f64; 3],
+    /// The velocity the last LOCAL_POSITION_NED carried, in the map frame (x, y), m/s.
+    pub local_velocity_map: [f64; 2],
     next_hb: f64,
     seq: u8,
     /// The autopilot's own signing, when the link is signed.
@@ -106,6 +110,8 @@ impl Rig {
             sent_raw: Vec::new(),
             records: Vec::new(),
             next_line: 0.0,
+            last_local: [f64::NAN; 3],
+            local_velocity_map: [0.0; 2],
             next_hb: 0.0,
             seq: 0,
             signer: None,
@@ -335,12 +341,21 @@ impl Rig {
             if self.t >= self.next_line {
                 self.next_line = self.t + 0.1;
                 if self.heartbeat_on {
+                    // NED: north = map y, east = map x; the velocity over the last 0.1 s.
+                    let v = |k: usize| {
+                        let d = (self.pos[k] - self.last_local[k]) / 0.1;
+                        if d.is_finite() { d as f32 } else { 0.0 }
+                    };
                     let lp = MavMessage::LOCAL_POSITION_NED(LOCAL_POSITION_NED_DATA {
                         x: self.pos[1] as f32,
                         y: self.pos[0] as f32,
                         z: -self.pos[2] as f32,
+                        vx: v(1),
+                        vy: v(0),
                         ..Default::default()
                     });
+                    self.local_velocity_map = [f64::from(v(0)), f64::from(v(1))];
+                    self.last_local = self.pos;
                     self.send_to_core(&lp);
                 }
                 if self.uwb_on && self.lec {
