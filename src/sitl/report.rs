@@ -212,9 +212,8 @@ pub(super) fn report(o: &SitlOptions, w: &World, e: Ended) -> Result<SitlReport,
     );
     let mut own_map = Rms::default();
     own_map_err.iter().for_each(|e| own_map.add(*e));
-    let surveyed: Vec<Vec2> = s.anchors.iter().map(|a| a.position).collect();
-    let drift_m =
-        super::run::DRIFT_SLACK_PER_M * super::run::farthest_from_surveyed(&surveyed, &path_pts);
+    let drift_m = super::run::DRIFT_SLACK_PER_M
+        * super::run::farthest_from_surveyed(&s.anchor_positions(), &path_pts);
     let truth = truth_figures(
         &rows,
         &path_pts,
