@@ -440,24 +440,31 @@ fn best_resultant(
     scratch.zx.clear();
     scratch.zy.clear();
     scratch.idx.clear();
-    let r2max = range_max * range_max;
-    for (i, a) in anchors.iter().enumerate() {
-        let d = s - *a;
-        let r2 = d.norm_squared();
-        if r2 > r2max || !r2.is_finite() {
-            continue;
-        }
-        if let Some(u) = unit_from(*a, s) {
-            let (zx, zy) = doubled(u);
-            scratch.zx.push(zx);
-            scratch.zy.push(zy);
-            scratch.idx.push(i);
-        }
+    for (i, (zx, zy)) in doubled_bearings(anchors, s, range_max * range_max) {
+        scratch.zx.push(zx);
+        scratch.zy.push(zy);
+        scratch.idx.push(i);
     }
     let (local, s2) = min_resultant4(&scratch.zx, &scratch.zy, stop2)?;
     let mut indices = local.map(|k| scratch.idx[k]);
     indices.sort_unstable();
     Some((indices, s2))
+}
+
+/// The doubled-angle bearings at `s` of the anchors within `sqrt(r2max)` that give one, with
+/// their indices in `anchors`.
+fn doubled_bearings(
+    anchors: &[Vec2],
+    s: Vec2,
+    r2max: f64,
+) -> impl Iterator<Item = (usize, (f64, f64))> + '_ {
+    anchors.iter().enumerate().filter_map(move |(i, a)| {
+        let r2 = (s - *a).norm_squared();
+        if r2 > r2max || !r2.is_finite() {
+            return None;
+        }
+        unit_from(*a, s).map(|u| (i, doubled(u)))
+    })
 }
 
 /// A fixed anchor map's bearings at one point, for the best-4 PDoP there with one more anchor
@@ -486,18 +493,8 @@ impl BestBase {
     /// The bearings at `s` of the anchors within `range_max`, to be judged against `limit`.
     pub fn new(anchors: &[Vec2], s: Vec2, range_max: f64, limit: f64) -> Self {
         let r2max = range_max * range_max;
-        let (mut zx, mut zy) = (Vec::new(), Vec::new());
-        for a in anchors {
-            let r2 = (s - *a).norm_squared();
-            if r2 > r2max || !r2.is_finite() {
-                continue;
-            }
-            if let Some(u) = unit_from(*a, s) {
-                let (x, y) = doubled(u);
-                zx.push(x);
-                zy.push(y);
-            }
-        }
+        let (zx, zy): (Vec<f64>, Vec<f64>) =
+            doubled_bearings(anchors, s, r2max).map(|(_, z)| z).unzip();
         let stop2 = resultant_allowed(limit);
         let first = min_resultant4(&zx, &zy, stop2).map_or(f64::INFINITY, |b| b.1);
         let within = first <= stop2;
