@@ -29,6 +29,15 @@
 //! nearest 4 all the time, freezing every unheard anchor lost them at every turn: on the
 //! 300 m tunnel the map's drift was 2.7 times larger (README "Map accuracy").
 //!
+//! Two guards keep a factor from being linearised where its bearing is unknown. A range whose
+//! horizontal length, measured or estimated, is under `min_range_m` is left out (the drone
+//! over an anchor it just dropped). And a new anchor whose prior is wider than `init_sigma_m`
+//! (the ids of an ambiguous release carry the binding gate, 1 m) is kept out of the window:
+//! its ranges are collected with the tag's smoothed positions until
+//! [`anchor_search::search`] finds one sharp, unique minimum over the prior's 3-sigma region,
+//! which becomes its prior. Linearised about its drop estimate instead, the stranger of the
+//! SITL `double-release` fault (0.8 m from it) was held 0.5-1.9 m off in 4 of 7 flights.
+//!
 //! The cost per epoch is bounded: a window of `window` positions and at most `keep_anchors`
 //! anchors, a dense system of at most 2 (window + keep_anchors) unknowns. Sans-IO and
 //! deterministic: the same epochs give the same estimates.
@@ -38,6 +47,7 @@
 //! gave while they were in range, so the drift grows only by what each link of the chain adds;
 //! a velocity from the autopilot (whose EKF holds the compass heading) bounds it further.
 
+use super::anchor_search::{self, RangeFrom, Search, huber};
 use crate::math::geometry::Vec2;
 use nalgebra::{DMatrix, DVector, Matrix2};
 use serde::{Deserialize, Serialize};
@@ -71,6 +81,17 @@ pub struct JointSettings {
     /// Dropped anchors kept in the estimate once no range of the window reaches them, at most
     /// (0: every unheard anchor is frozen at once); beyond it the longest unheard are frozen.
     pub keep_anchors: usize,
+    /// Range factors with a horizontal range, measured or estimated, under this are left out,
+    /// metres. Near the vertical the drone-to-anchor bearing is not known to the
+    /// linearisation: over a fresh drop (a stranger of an ambiguous release sits at the same
+    /// drop estimate) such a range pins the anchor on a circle in a direction set by noise,
+    /// and marginalised, it keeps that direction (README "Map accuracy").
+    pub min_range_m: f64,
+    /// A new anchor whose prior is wider than this (sigma of its widest axis, metres) is not
+    /// linearised about it: its ranges are collected with the tag's positions until
+    /// [`anchor_search::search`] finds one sharp (a third of this) and unique minimum, which
+    /// becomes its prior (the stranger of an ambiguous release). 0: every anchor at once.
+    pub init_sigma_m: f64,
 }
 
 impl Default for JointSettings {
@@ -86,6 +107,8 @@ impl Default for JointSettings {
             max_step_m: 0.5,
             autopilot_velocity: false,
             keep_anchors: 40,
+            min_range_m: 1.5,
+            init_sigma_m: 0.3,
         }
     }
 }
@@ -110,11 +133,14 @@ impl JointSettings {
                 return Err((key, format!("{v}: must be a positive number")));
             }
         }
-        if !(self.release_sigma_m.is_finite() && self.release_sigma_m >= 0.0) {
-            return Err((
-                "release_sigma_m",
-                format!("{}: must be 0 or more", self.release_sigma_m),
-            ));
+        for (key, v) in [
+            ("release_sigma_m", self.release_sigma_m),
+            ("min_range_m", self.min_range_m),
+            ("init_sigma_m", self.init_sigma_m),
+        ] {
+            if !(v.is_finite() && v >= 0.0) {
+                return Err((key, format!("{v}: must be 0 or more")));
+            }
         }
         Ok(())
     }
@@ -192,6 +218,28 @@ struct Active {
     heard: u64,
 }
 
+/// A new anchor with a prior too broad to linearise about (`init_sigma_m`), and its ranges
+/// so far with the tag's positions.
+#[derive(Debug, Clone)]
+struct Pending {
+    id: u16,
+    mean: Vec2,
+    covariance: Matrix2<f64>,
+    obs: Vec<RangeFrom>,
+    /// Observations added since the last search.
+    fresh: usize,
+}
+
+/// Observations kept per pending anchor; beyond it every other one is dropped (the spread of
+/// positions is what matters, not their count).
+const PENDING_OBS: usize = 64;
+
+/// New observations between two searches of a pending anchor.
+const SEARCH_EVERY: usize = 8;
+
+/// Sigma of the tag position a pending anchor's observation is taken from, metres.
+const PENDING_POSITION_SIGMA_M: f64 = 0.05;
+
 /// The dense prior: cost `0.5 dx' H dx - b' dx`, `dx = x - x0`, over `vars`.
 #[derive(Debug, Clone, Default)]
 struct Prior {
@@ -211,6 +259,8 @@ pub struct JointEstimator {
     seq: u64,
     /// Surveyed anchors ranged in the window (fixed positions), by id.
     fixed: Vec<(u16, Vec2)>,
+    /// New anchors waiting for a first position ([`JointSettings::init_sigma_m`]).
+    pending: Vec<Pending>,
 }
 
 /// A linear system over an ordering of variables.
@@ -219,16 +269,6 @@ struct System {
     h: DMatrix<f64>,
     b: DVector<f64>,
     cost: f64,
-}
-
-fn huber(r: f64, k: f64) -> (f64, f64) {
-    // (cost, IRLS weight)
-    let a = r.abs();
-    if a <= k {
-        (0.5 * r * r, 1.0)
-    } else {
-        (k * a - 0.5 * k * k, k / a)
-    }
 }
 
 impl JointEstimator {
@@ -241,6 +281,7 @@ impl JointEstimator {
             prior: Prior::default(),
             seq: 0,
             fixed: Vec::new(),
+            pending: Vec::new(),
         }
     }
 
@@ -254,6 +295,11 @@ impl JointEstimator {
         self.active.iter().map(|a| a.id).collect()
     }
 
+    /// Ids of the new anchors waiting for a first position ([`JointSettings::init_sigma_m`]).
+    pub fn pending_ids(&self) -> Vec<u16> {
+        self.pending.iter().map(|p| p.id).collect()
+    }
+
     /// Unknowns in the current window (2 per position and per active anchor).
     pub fn unknowns(&self) -> usize {
         2 * (self.epochs.len() + self.active.len())
@@ -261,6 +307,11 @@ impl JointEstimator {
 
     /// An anchor changed its short address (a listed id rebound to the one heard).
     pub fn rename(&mut self, from: u16, to: u16) {
+        for p in &mut self.pending {
+            if p.id == from {
+                p.id = to;
+            }
+        }
         for a in &mut self.active {
             if a.id == from {
                 a.id = to;
@@ -292,6 +343,7 @@ impl JointEstimator {
         info: impl Fn(u16) -> Option<AnchorInfo>,
     ) -> JointUpdate {
         let mut kept = Vec::with_capacity(ranges.len());
+        let mut waiting = Vec::new();
         for r in ranges {
             if !(r.range_m.is_finite() && r.sigma_m.is_finite() && r.sigma_m > 0.0) {
                 continue;
@@ -308,7 +360,24 @@ impl JointEstimator {
                     position,
                     covariance,
                 }) => {
+                    if self.pending.iter().any(|p| p.id == r.id) {
+                        waiting.push(*r);
+                        continue;
+                    }
                     if !self.active.iter().any(|a| a.id == r.id) {
+                        let widest = covariance.symmetric_eigenvalues().max();
+                        let narrow = widest <= self.settings.init_sigma_m.powi(2);
+                        if self.settings.init_sigma_m > 0.0 && !narrow {
+                            self.pending.push(Pending {
+                                id: r.id,
+                                mean: position,
+                                covariance,
+                                obs: Vec::new(),
+                                fresh: 0,
+                            });
+                            waiting.push(*r);
+                            continue;
+                        }
                         self.activate(r.id, position, covariance);
                     }
                 }
@@ -335,12 +404,56 @@ impl JointEstimator {
         }
         let frozen = self.freeze_unheard();
         let position = self.epochs.back().map_or(fix, |e| e.p);
+        self.observe_pending(position, &waiting);
         JointUpdate {
             active: self.covariances(),
             frozen,
             position,
             iterations,
             cost,
+        }
+    }
+
+    /// Add this epoch's ranges to the pending anchors (from the tag's smoothed position) and
+    /// search those with enough new ones; a sharp, unique minimum activates the anchor with it
+    /// as its prior.
+    fn observe_pending(&mut self, from: Vec2, waiting: &[JointRange]) {
+        for r in waiting {
+            let Some(p) = self.pending.iter_mut().find(|p| p.id == r.id) else {
+                continue;
+            };
+            p.obs.push(RangeFrom {
+                from,
+                range_m: r.range_m,
+                sigma_m: r.sigma_m.hypot(PENDING_POSITION_SIGMA_M),
+            });
+            p.fresh += 1;
+            if p.obs.len() > PENDING_OBS {
+                let mut k = 0;
+                p.obs.retain(|_| {
+                    k += 1;
+                    k % 2 == 0
+                });
+            }
+        }
+        let sharp = self.settings.init_sigma_m / 3.0;
+        let mut found = Vec::new();
+        for p in &mut self.pending {
+            if p.fresh < SEARCH_EVERY {
+                continue;
+            }
+            p.fresh = 0;
+            if let Search::Found {
+                position,
+                covariance,
+            } = anchor_search::search(p.mean, p.covariance, &p.obs, sharp)
+            {
+                found.push((p.id, position, covariance));
+            }
+        }
+        for (id, position, covariance) in found {
+            self.pending.retain(|p| p.id != id);
+            self.activate(id, position, covariance);
         }
     }
 
@@ -440,7 +553,7 @@ impl JointEstimator {
                 };
                 let d = e.p - a;
                 let dist = d.norm();
-                if dist < 1e-6 {
+                if dist < 1e-6 || dist.min(rg.range_m) < self.settings.min_range_m {
                     continue;
                 }
                 let u = d / dist;
@@ -734,6 +847,40 @@ mod tests {
             .collect()
     }
 
+    type TestMap = Vec<(u16, Vec2, Matrix2<f64>)>;
+
+    /// One epoch against a test map (surveyed positions, dropped estimates and covariances),
+    /// the map taking the estimates back as the mission does.
+    fn step_map(
+        est: &mut JointEstimator,
+        map: &mut TestMap,
+        surveyed: &[(u16, Vec2)],
+        t: f64,
+        fix: Vec2,
+        rs: &[JointRange],
+    ) -> JointUpdate {
+        let m = map.clone();
+        let u = est.update(t, fix, None, rs, |q| {
+            surveyed
+                .iter()
+                .find(|a| a.0 == q)
+                .map(|a| AnchorInfo::Surveyed(a.1))
+                .or_else(|| {
+                    m.iter().find(|a| a.0 == q).map(|a| AnchorInfo::Dropped {
+                        position: a.1,
+                        covariance: a.2,
+                    })
+                })
+        });
+        for e in u.active.iter().chain(&u.frozen) {
+            if let Some(a) = map.iter_mut().find(|a| a.0 == e.id) {
+                a.1 = e.position;
+                a.2 = e.covariance;
+            }
+        }
+        u
+    }
+
     /// A drone flies east along y = 2 from surveyed anchors at x = 0 and x = 10, dropping
     /// anchors on the way with a drop error; the map it keeps is the estimator's.
     fn fly_chain(sigma: f64, seed: u64, with_estimator: bool) -> (f64, f64) {
@@ -748,7 +895,7 @@ mod tests {
             dropped: Vec::new(),
         };
         let drop_err = Normal::new(0.0, 0.1).unwrap();
-        let mut map: Vec<(u16, Vec2, Matrix2<f64>)> = Vec::new();
+        let mut map: TestMap = Vec::new();
         let mut est = JointEstimator::new(JointSettings::default());
         let mut t = 0.0;
         let dt = 0.1;
@@ -771,25 +918,7 @@ mod tests {
             let rs = ranges(&w, p, sigma, &mut rng);
             if with_estimator {
                 let fix = p + v2(0.02, -0.02);
-                let m = map.clone();
-                let s = w.surveyed.clone();
-                let u = est.update(t, fix, None, &rs, |q| {
-                    s.iter()
-                        .find(|a| a.0 == q)
-                        .map(|a| AnchorInfo::Surveyed(a.1))
-                        .or_else(|| {
-                            m.iter().find(|a| a.0 == q).map(|a| AnchorInfo::Dropped {
-                                position: a.1,
-                                covariance: a.2,
-                            })
-                        })
-                });
-                for e in u.active.iter().chain(&u.frozen) {
-                    if let Some(a) = map.iter_mut().find(|a| a.0 == e.id) {
-                        a.1 = e.position;
-                        a.2 = e.covariance;
-                    }
-                }
+                step_map(&mut est, &mut map, &w.surveyed, t, fix, &rs);
                 assert!(est.unknowns() <= 2 * (10 + 8), "{}", est.unknowns());
             }
             t += dt;
@@ -824,6 +953,63 @@ mod tests {
         assert!(without > 0.1, "drop estimates RMS {without}");
         assert!(with < 0.5 * without, "joint {with} vs drop {without}");
         assert!(with < 0.05, "joint RMS {with}");
+    }
+
+    /// Two new ids heard after one release, both believed at the drop (1 m sigma), one of
+    /// them truly 0.8 m east: the drone hovers there 3 s, returns to its path and flies on.
+    /// Returns each id's final map error.
+    fn fly_ambiguous_release(settings: JointSettings) -> (f64, f64) {
+        let mut rng = ChaCha8Rng::seed_from_u64(7);
+        let n = Normal::new(0.0, 0.03).unwrap();
+        let surveyed = [
+            (1u16, v2(0.0, 0.0)),
+            (2, v2(0.0, 6.0)),
+            (3, v2(10.0, 0.0)),
+            (4, v2(10.0, 6.0)),
+        ];
+        let drop = v2(5.0, 4.5);
+        let truth = [(100u16, drop + v2(0.02, -0.03)), (101, drop + v2(0.8, 0.0))];
+        let mut map: TestMap = truth
+            .iter()
+            .map(|(id, _)| (*id, drop, Matrix2::identity()))
+            .collect();
+        let mut track: Vec<Vec2> = vec![drop; 30];
+        track.extend((1..=15).map(|k| drop - v2(0.0, 0.1 * k as f64)));
+        track.extend((1..=50).map(|k| v2(5.0 + 0.2 * k as f64, 3.0)));
+        let mut est = JointEstimator::new(settings);
+        for (k, p) in track.iter().enumerate() {
+            let rs: Vec<JointRange> = surveyed
+                .iter()
+                .chain(&truth)
+                .map(|(id, a)| JointRange {
+                    id: *id,
+                    range_m: (a - p).norm() + n.sample(&mut rng),
+                    sigma_m: 0.03,
+                })
+                .collect();
+            step_map(&mut est, &mut map, &surveyed, k as f64 * 0.1, *p, &rs);
+        }
+        let err = |i: usize| (map[i].1 - truth[i].1).norm();
+        (err(0), err(1))
+    }
+
+    #[test]
+    fn a_broad_prior_anchor_is_found_by_search_before_it_is_linearised() {
+        let (ours, stranger) = fly_ambiguous_release(JointSettings::default());
+        eprintln!("searched first: ours {ours:.3} m, the stranger {stranger:.3} m");
+        assert!(ours < 0.05 && stranger < 0.05, "{ours} {stranger}");
+        // Linearised at once about the drop (the old behaviour), the stranger's hover ranges
+        // pin it on a circle about the drop and it never recovers.
+        let (_, at_once) = fly_ambiguous_release(JointSettings {
+            init_sigma_m: 0.0,
+            min_range_m: 0.0,
+            ..JointSettings::default()
+        });
+        eprintln!("linearised at once: the stranger {at_once:.3} m");
+        assert!(
+            at_once > 0.3,
+            "the case does not test the search: {at_once}"
+        );
     }
 
     #[test]
