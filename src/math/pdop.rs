@@ -314,8 +314,10 @@ fn pdop4_closed_form(pts: &[Vec2; SUBSET_SIZE], s: Vec2, blind_m: f64) -> f64 {
     (4.0 * nf / den).sqrt()
 }
 
-/// The 4 nearest anchors within `range_max` of `s` (ties by index), with their PDoP.
-pub fn nearest_subset(anchors: &[Vec2], s: Vec2, range_max: f64) -> Option<BestSubset> {
+/// Indices of the 4 nearest anchors within `range_max` of `s`, sorted (ties by index);
+/// `usize::MAX` fills the places of anchors missing when fewer than 4 are in range. Two points
+/// with different keys have the tag ranging to different anchors.
+pub fn nearest_indices(anchors: &[Vec2], s: Vec2, range_max: f64) -> [usize; SUBSET_SIZE] {
     let mut best: [(f64, usize); SUBSET_SIZE] = [(f64::INFINITY, usize::MAX); SUBSET_SIZE];
     for (i, a) in anchors.iter().enumerate() {
         let d = (s - *a).norm();
@@ -332,14 +334,17 @@ pub fn nearest_subset(anchors: &[Vec2], s: Vec2, range_max: f64) -> Option<BestS
             best[k] = (d, i);
         }
     }
-    if best[SUBSET_SIZE - 1].1 == usize::MAX {
+    let mut indices = best.map(|b| b.1);
+    indices.sort_unstable();
+    indices
+}
+
+/// The 4 nearest anchors within `range_max` of `s` (ties by index), with their PDoP.
+pub fn nearest_subset(anchors: &[Vec2], s: Vec2, range_max: f64) -> Option<BestSubset> {
+    let indices = nearest_indices(anchors, s, range_max);
+    if indices.contains(&usize::MAX) {
         return None;
     }
-    let mut indices = [0usize; SUBSET_SIZE];
-    for (k, b) in best.iter().enumerate() {
-        indices[k] = b.1;
-    }
-    indices.sort_unstable();
     let pts: [Vec2; SUBSET_SIZE] = indices.map(|i| anchors[i]);
     let p = pdop(&pts, s);
     p.is_finite().then_some(BestSubset { indices, pdop: p })

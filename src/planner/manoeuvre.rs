@@ -12,7 +12,7 @@
 
 use super::Limits;
 use crate::math::geometry::Vec2;
-use crate::math::pdop::{PdopScratch, Selection, planning_pdop, planning_within};
+use crate::math::pdop::{PdopScratch, Selection, nearest_indices, planning_pdop, planning_within};
 use serde::Serialize;
 
 /// Which shape a manoeuvre has.
@@ -285,6 +285,7 @@ impl Timeline {
                     Some(p) => record(p, path_limit(k), &mut acc),
                     None => self.sample(*q, path_limit(k), limits.planning_range_m(), &mut acc),
                 }
+                self.path_between(path, from, k, path_limit(k), limits, &mut acc);
             }
             at = at.max(leg.junction + 1);
             let q = path[leg.junction];
@@ -315,6 +316,7 @@ impl Timeline {
         }
         for (k, q) in path.iter().enumerate().take(to + 1).skip(at.max(from + 1)) {
             self.sample(*q, path_limit(k), limits.planning_range_m(), &mut acc);
+            self.path_between(path, from, k, path_limit(k), limits, &mut acc);
         }
         acc
     }
@@ -391,7 +393,52 @@ impl Timeline {
     ) {
         let n = ((b - a).norm() / spacing).ceil().max(1.0) as usize;
         // Both ends are sampled, unless the start is a path point judged already.
+        let at = |k: usize| a + (b - a) * (k as f64 / n as f64);
         for k in usize::from(skip_start)..=n {
+            self.sample(at(k), limit, range_max, acc);
+            if k > 0 {
+                self.between(at(k - 1), at(k), limit, range_max, acc);
+            }
+        }
+    }
+
+    /// [`Timeline::between`] path points `k - 1` and `k`, unless `k - 1` is where the drone
+    /// plans from (not judged, and the stretch from it neither).
+    fn path_between(
+        &mut self,
+        path: &[Vec2],
+        from: usize,
+        k: usize,
+        limit: f64,
+        limits: &Limits,
+        acc: &mut TimelineCheck,
+    ) {
+        if k > from + 1 {
+            self.between(path[k - 1], path[k], limit, limits.planning_range_m(), acc);
+        }
+    }
+
+    /// Under the nearest 4, the open stretch between two judged samples `a` and `b`: where
+    /// the tag's 4 nearest differ at its ends it switches anchors on the way, and PDoP can
+    /// peak at the switch, so the stretch is judged every half tie margin. With that step some
+    /// sample lies within half a margin of each switch, where [`planning_pdop`] takes the worse
+    /// of both choices. A stretch whose ends have the same 4 (a switch and its reverse between
+    /// them) is not looked into; without a tie margin (distances taken as exact, and records
+    /// from before it, which replay unchanged) neither is any.
+    fn between(&mut self, a: Vec2, b: Vec2, limit: f64, range_max: f64, acc: &mut TimelineCheck) {
+        if self.selection != Selection::Nearest
+            || self.tie_m <= 0.0
+            || (self.pass_fail && acc.violation != 0.0)
+        {
+            return;
+        }
+        if nearest_indices(&self.anchors, a, range_max)
+            == nearest_indices(&self.anchors, b, range_max)
+        {
+            return;
+        }
+        let n = ((b - a).norm() / (0.5 * self.tie_m)).ceil() as usize;
+        for k in 1..n {
             self.sample(a + (b - a) * (k as f64 / n as f64), limit, range_max, acc);
         }
     }
@@ -476,6 +523,48 @@ mod tests {
         };
         let c2 = t.check(&base, &path, 0, 30, &m, &tight, 0.5, None);
         assert!(c2.violation > 0.0);
+    }
+
+    #[test]
+    fn a_switch_of_the_nearest_4_between_path_points_is_judged() {
+        // Between q_1 and q_2 the tag's 4 nearest change; PDoP is 1.16 at q_1 and 1.20 at
+        // q_2, and on the way, where the new set is nearly collinear, far above p^m.
+        let base = [
+            v2(6.9, -2.4),
+            v2(-4.4, 2.9),
+            v2(-2.4, 2.9),
+            v2(3.6, 5.8),
+            v2(4.5, -2.0),
+        ];
+        let path = [v2(0.0, 0.0), v2(1.0, 0.0), v2(2.0, 0.0)];
+        let scan = (0..=100)
+            .map(|i| {
+                let s = v2(1.0 + f64::from(i) / 100.0, 0.0);
+                crate::math::pdop::selected_pdop(&base, s, 60.0, Selection::Nearest)
+            })
+            .fold(0.0, f64::max);
+        assert!(scan > 3.0, "the case has no peak: {scan}");
+        let none = Manoeuvre {
+            kind: ManoeuvreKind::BackAndForth,
+            legs: Vec::new(),
+        };
+        let mut limits = Limits::new(1.5, 60.0, &crate::planner::GanpSettings::default());
+        limits.selection = Selection::Nearest;
+        limits.margin = 1.0;
+        limits.tie_margin_m = 0.3;
+        let mut t = Timeline::for_limits(&limits);
+        let c = t.check(&base, &path, 0, 2, &none, &limits, 0.5, None);
+        assert!(
+            c.violation > 0.0 && c.max_pdop > 0.8 * scan,
+            "{c:?} (scan {scan})"
+        );
+        // q_1 and q_2, and 6 samples between them (1 m at half the 0.3 m tie margin).
+        assert_eq!(c.samples, 2 + 6);
+        // Only the path points (no tie margin, the old judgement): the peak is missed.
+        limits.tie_margin_m = 0.0;
+        let mut t = Timeline::for_limits(&limits);
+        let c = t.check(&base, &path, 0, 2, &none, &limits, 0.5, None);
+        assert_eq!((c.violation, c.samples), (0.0, 2));
     }
 
     #[test]
