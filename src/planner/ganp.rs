@@ -90,14 +90,14 @@ const ARCHIVE: usize = 6;
 pub fn horizon_violated(req: &PlanRequest, r: usize) -> bool {
     let last = req.path.len() - 1;
     let end = (req.index + r).min(last);
-    (req.index + 1..=end).any(|j| {
-        let limit = if req.verified_until.is_some_and(|v| j <= v) {
+    super::first_above(req, &req.limits, end, |j| {
+        if req.verified_until.is_some_and(|v| j <= v) {
             req.limits.pdop_max
         } else {
             req.limits.path_limit()
-        };
-        req.limits.pdop(&req.anchors, req.path[j]) > limit
+        }
     })
+    .is_some()
 }
 
 /// The search region around the horizon.

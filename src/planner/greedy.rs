@@ -23,7 +23,7 @@
 //! [`rank`] exposes the ranked feasible candidates, which [`super::lookahead`] searches over.
 //! Deterministic: no random draw; the candidate order is fixed by the lattice.
 
-use super::manoeuvre::{Manoeuvre, Timeline, choose, junction_for};
+use super::manoeuvre::{Manoeuvre, Timeline, choose, junction_for, switch_samples};
 use super::{Limits, Plan, PlanOutcome, PlanRequest, PlanStats};
 use crate::math::geometry::{Vec2, distance_to_segment, v2};
 use crate::math::pdop::{BestBase, PdopScratch, Selection, planning_pdop};
@@ -132,11 +132,11 @@ fn path_limit(req: &PlanRequest, limits: &Limits, k: usize) -> f64 {
     }
 }
 
-/// The first point of `i+1 ..= i+r` above its limit, if any.
+/// The first point of `i+1 ..= i+r` above its limit, if any, or whose way from the point
+/// before it is (under the nearest 4, where the tag's 4 nearest change on it).
 pub fn blocking_point(req: &PlanRequest, limits: &Limits, r: usize) -> Option<usize> {
     let end = (req.index + r).min(req.path.len() - 1);
-    (req.index + 1..=end)
-        .find(|&k| limits.pdop(&req.anchors, req.path[k]) > path_limit(req, limits, k))
+    super::first_above(req, limits, end, |k| path_limit(req, limits, k))
 }
 
 /// The corners (lowest x and y, highest x and y) of the box around `pts` (not empty).
@@ -241,6 +241,47 @@ impl NearLists {
         }
     }
 
+    /// Whether, with `site` added, the way from path point `k - 1` to `k` is above `limit`
+    /// where the tag's 4 nearest change on it ([`switch_samples`]; the anchors that matter at
+    /// either end). False under the best 4, and for `k - 1` before the lists.
+    fn stretch_above(
+        &self,
+        scratch: &mut Scratch,
+        path: &[Vec2],
+        k: usize,
+        site: Vec2,
+        limit: f64,
+        limits: &Limits,
+    ) -> bool {
+        if limits.selection != Selection::Nearest || k <= self.from || self.lists.is_empty() {
+            return false;
+        }
+        scratch.pts.clear();
+        scratch
+            .pts
+            .extend_from_slice(&self.lists[k - 1 - self.from]);
+        for a in &self.lists[k - self.from] {
+            if !scratch.pts.contains(a) {
+                scratch.pts.push(*a);
+            }
+        }
+        scratch.pts.push(site);
+        let range = limits.planning_range_m();
+        let Some(samples) = switch_samples(
+            &scratch.pts,
+            path[k - 1],
+            path[k],
+            range,
+            limits.tie_margin_m,
+        ) else {
+            return false;
+        };
+        let Scratch { pts, pdop } = scratch;
+        samples.into_iter().any(|s| {
+            planning_pdop(pdop, pts, s, range, limits.selection, limits.tie_margin_m) > limit
+        })
+    }
+
     /// PDoP at path point `k` with `site` added, as the planner judges it. Under the best 4,
     /// unless `exact`, any value within the point's limit stands for every such value.
     fn pdop_with(
@@ -288,26 +329,43 @@ fn extent_of(
     cap: usize,
     evals: &mut u64,
 ) -> (usize, f64) {
-    extent_from(req, limits, junction + 1, cap, |k| {
-        *evals += 1;
-        near.pdop_with(scratch, &req.path, k, site, limits, false)
-    })
+    extent_from(
+        req,
+        limits,
+        junction + 1,
+        cap,
+        |k, scratch: &mut Scratch| {
+            *evals += 1;
+            near.pdop_with(scratch, &req.path, k, site, limits, false)
+        },
+        |k, limit, scratch: &mut Scratch| {
+            near.stretch_above(scratch, &req.path, k, site, limit, limits)
+        },
+        scratch,
+    )
 }
 
-/// Walk path points `from..=cap` while `pdop_at` keeps each within its limit: the last
-/// index within (`from - 1` when the first is not) and the PDoP at the point that stops the
-/// walk (+inf when it reaches `cap`).
-fn extent_from(
+/// Walk path points `from..=cap` while `pdop_at` keeps each within its limit, and
+/// `stretch_above` the way to it (from the point before): the last index within (`from - 1`
+/// when the first is not) and the PDoP at the point that stops the walk (+inf when it reaches
+/// `cap`; the limit when the way to it stops it).
+fn extent_from<C>(
     req: &PlanRequest,
     limits: &Limits,
     from: usize,
     cap: usize,
-    mut pdop_at: impl FnMut(usize) -> f64,
+    mut pdop_at: impl FnMut(usize, &mut C) -> f64,
+    mut stretch_above: impl FnMut(usize, f64, &mut C) -> bool,
+    ctx: &mut C,
 ) -> (usize, f64) {
     for k in from..=cap {
-        let p = pdop_at(k);
-        if p > path_limit(req, limits, k) {
+        let limit = path_limit(req, limits, k);
+        let p = pdop_at(k, ctx);
+        if p > limit {
             return (k - 1, p);
+        }
+        if stretch_above(k, limit, ctx) {
+            return (k - 1, limit);
         }
     }
     (cap, f64::INFINITY)
@@ -791,9 +849,18 @@ pub fn pair_plan(req: &PlanRequest, limits: &Limits, s: &GreedySettings) -> (Opt
                 }
                 // How far past q_b both reach.
                 tl.load(&anchors, &[picked[a], picked[c]]);
-                let (k, _) = extent_from(req, limits, b + 1, cap, |k| {
-                    tl.pdop_loaded(req.path[k], limits.planning_range_m())
-                });
+                let range = limits.planning_range_m();
+                let (k, _) = extent_from(
+                    req,
+                    limits,
+                    b + 1,
+                    cap,
+                    |k, tl: &mut Timeline| tl.pdop_loaded(req.path[k], range),
+                    |k, limit, tl: &mut Timeline| {
+                        tl.stretch_above_loaded(req.path[k - 1], req.path[k], limit, range)
+                    },
+                    tl,
+                );
                 Some((k, chk.max_pdop, m))
             },
         )

@@ -145,7 +145,7 @@ pub fn choose(path: &[Vec2], from: usize, to: usize, sites: &[Vec2]) -> Manoeuvr
 
 /// PDoP over a flown timeline: the total violation (sum of excesses over the limits, each
 /// capped at 10) and the largest PDoP seen.
-#[derive(Debug, Clone, Copy, PartialEq)]
+#[derive(Debug, Clone, Copy, PartialEq, Default)]
 pub struct TimelineCheck {
     /// Sum over samples of max(0, min(pdop, limit + 10) - limit).
     pub violation: f64,
@@ -254,11 +254,7 @@ impl Timeline {
     ) -> TimelineCheck {
         self.anchors.clear();
         self.anchors.extend_from_slice(base);
-        let mut acc = TimelineCheck {
-            violation: 0.0,
-            max_pdop: 0.0,
-            samples: 0,
-        };
+        let mut acc = TimelineCheck::default();
         let path_limit = |k: usize| {
             if relaxed_until.is_some_and(|r| k <= r) {
                 limits.pdop_max
@@ -402,6 +398,24 @@ impl Timeline {
         }
     }
 
+    /// Whether, with `anchors`, the open stretch from `a` to `b` has a sample above `limit`
+    /// where the tag's 4 nearest change on it ([`Timeline::between`]; always false under the
+    /// best 4 or without a tie margin).
+    pub fn stretch_above(
+        &mut self,
+        anchors: &[Vec2],
+        a: Vec2,
+        b: Vec2,
+        limit: f64,
+        range_max: f64,
+    ) -> bool {
+        self.anchors.clear();
+        self.anchors.extend_from_slice(anchors);
+        let mut acc = TimelineCheck::default();
+        self.between(a, b, limit, range_max, &mut acc);
+        acc.violation > 0.0
+    }
+
     /// [`Timeline::between`] path points `k - 1` and `k`, unless `k - 1` is where the drone
     /// plans from (not judged, and the stretch from it neither).
     fn path_between(
@@ -432,16 +446,38 @@ impl Timeline {
         {
             return;
         }
-        if nearest_indices(&self.anchors, a, range_max)
-            == nearest_indices(&self.anchors, b, range_max)
-        {
+        let Some(samples) = switch_samples(&self.anchors, a, b, range_max, self.tie_m) else {
             return;
-        }
-        let n = ((b - a).norm() / (0.5 * self.tie_m)).ceil() as usize;
-        for k in 1..n {
-            self.sample(a + (b - a) * (k as f64 / n as f64), limit, range_max, acc);
+        };
+        for s in samples {
+            self.sample(s, limit, range_max, acc);
         }
     }
+
+    /// [`Timeline::stretch_above`] with the anchors of the last [`Timeline::load`].
+    pub fn stretch_above_loaded(&mut self, a: Vec2, b: Vec2, limit: f64, range_max: f64) -> bool {
+        switch_samples(&self.anchors, a, b, range_max, self.tie_m)
+            .is_some_and(|mut samples| samples.any(|s| self.eval(s, range_max) > limit))
+    }
+}
+
+/// The points strictly between `a` and `b`, every half tie margin, at which to judge the
+/// stretch when the tag's 4 nearest of `anchors` differ at its ends (`None` when they do not,
+/// or without a tie margin): some sample then lies within half a margin of each switch.
+pub fn switch_samples(
+    anchors: &[Vec2],
+    a: Vec2,
+    b: Vec2,
+    range_max: f64,
+    tie_m: f64,
+) -> Option<impl Iterator<Item = Vec2> + use<>> {
+    if tie_m <= 0.0
+        || nearest_indices(anchors, a, range_max) == nearest_indices(anchors, b, range_max)
+    {
+        return None;
+    }
+    let n = ((b - a).norm() / (0.5 * tie_m)).ceil() as usize;
+    Some((1..n).map(move |k| a + (b - a) * (k as f64 / n as f64)))
 }
 
 fn record(p: f64, limit: f64, acc: &mut TimelineCheck) {

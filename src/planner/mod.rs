@@ -319,13 +319,102 @@ pub fn plan(req: &PlanRequest) -> PlanOutcome {
 }
 
 fn plan_as_given(req: &PlanRequest) -> PlanOutcome {
-    match &req.planner {
-        PlannerKind::Ganp(settings) => ganp::plan(req, settings),
-        PlannerKind::Greedy(settings) => greedy::plan(req, settings),
-        PlannerKind::Lookahead(settings) => lookahead::plan(req, settings),
-        PlannerKind::Trivial { pattern } => trivial::plan(req, pattern),
-        PlannerKind::Offline { sites } => offline::plan_next(req, sites),
+    let (outcome, spacing) = match &req.planner {
+        PlannerKind::Ganp(settings) => (ganp::plan(req, settings), settings.check_spacing_m),
+        PlannerKind::Greedy(settings) => (greedy::plan(req, settings), settings.check_spacing_m),
+        PlannerKind::Lookahead(settings) => (
+            lookahead::plan(req, settings),
+            settings.greedy.check_spacing_m,
+        ),
+        PlannerKind::Trivial { pattern } => return trivial::plan(req, pattern),
+        PlannerKind::Offline { sites } => return offline::plan_next(req, sites),
+    };
+    match outcome {
+        PlanOutcome::Plan(p) => PlanOutcome::Plan(verified_horizon(req, p, spacing)),
+        other => other,
     }
+}
+
+/// The searching planners rank their candidates on the path points; under the nearest 4 the
+/// stretches between them, where the tag's 4 nearest change, are judged by the plan's full
+/// timeline check only. Where that check finds the path above its limit before the plan's
+/// horizon ends, the horizon ends before it (binary search over the end, the manoeuvre's last
+/// junction the earliest): the mission then plans again there rather than fly through it. A
+/// plan whose manoeuvre itself is not within the limits is left as it is.
+fn verified_horizon(req: &PlanRequest, mut p: Plan, spacing: f64) -> Plan {
+    if req.limits.selection != crate::math::pdop::Selection::Nearest
+        || req.limits.tie_margin_m <= 0.0
+    {
+        return p;
+    }
+    let mut limits = req.limits;
+    if p.stats.margin_relaxed {
+        limits.margin = 1.0;
+    }
+    if p.stats.detour_relaxed {
+        limits.detour_factor = 1.0;
+    }
+    let mut tl = manoeuvre::Timeline::for_limits(&limits);
+    let mut check = |end: usize| {
+        tl.check(
+            &req.anchors,
+            &req.path,
+            req.index,
+            end,
+            &p.manoeuvre,
+            &limits,
+            spacing,
+            req.verified_until,
+        )
+    };
+    if check(p.horizon_end).violation == 0.0 {
+        return p;
+    }
+    let junction = p.manoeuvre.legs.iter().map(|l| l.junction).max();
+    let mut lo = junction.unwrap_or(req.index).max(req.index);
+    let first = check(lo);
+    if first.violation > 0.0 {
+        return p;
+    }
+    let mut best = first;
+    let mut hi = p.horizon_end;
+    while hi - lo > 1 {
+        let mid = lo + (hi - lo) / 2;
+        let c = check(mid);
+        if c.violation == 0.0 {
+            lo = mid;
+            best = c;
+        } else {
+            hi = mid;
+        }
+    }
+    p.horizon_end = lo;
+    p.predicted_max_pdop = best.max_pdop;
+    p
+}
+
+/// The first path point of `index+1 ..= end` above `limit_at` it with `limits`, or whose way
+/// from the point before it is (under the nearest 4, where the tag's 4 nearest change on it;
+/// the way from where the drone stands is not judged, as in the timeline check).
+pub(crate) fn first_above(
+    req: &PlanRequest,
+    limits: &Limits,
+    end: usize,
+    limit_at: impl Fn(usize) -> f64,
+) -> Option<usize> {
+    let mut tl = manoeuvre::Timeline::for_limits(limits);
+    (req.index + 1..=end).find(|&k| {
+        let limit = limit_at(k);
+        limits.pdop(&req.anchors, req.path[k]) > limit
+            || (k > req.index + 1
+                && tl.stretch_above(
+                    &req.anchors,
+                    req.path[k - 1],
+                    req.path[k],
+                    limit,
+                    limits.planning_range_m(),
+                ))
+    })
 }
 
 /// Whether the planner must be asked at path point `index` (cheap; the mission calls it at

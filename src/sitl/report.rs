@@ -125,11 +125,28 @@ pub(super) fn report(o: &SitlOptions, w: &World, e: Ended) -> Result<SitlReport,
                     .iter()
                     .copied()
                     .find(|t| *t >= f.at_s + duration_s);
+                let before = in_force(f.at_s - 1e-6);
+                // The target the mission resumed with: the one in force at some moment of the
+                // 1.5 s after the handback (it re-engages within them) that matches the one
+                // before, if any; else the one in force at their end. A target reached
+                // within them is passed on legitimately, so the end alone does not tell.
+                let after = handback.and_then(|t| {
+                    let window = v
+                        .setpoint_changes
+                        .iter()
+                        .filter(|(at, _)| *at > t && *at <= t + 1.5)
+                        .map(|(_, q)| *q);
+                    std::iter::once(in_force(t))
+                        .flatten()
+                        .chain(window)
+                        .find(|q| Some(*q) == before)
+                        .or_else(|| in_force(t + 1.5))
+                });
                 Some(super::run::Takeover {
                     at_s: f.at_s,
                     handback_s: handback,
-                    before: in_force(f.at_s - 1e-6),
-                    after: handback.and_then(|t| in_force(t + 1.5)),
+                    before,
+                    after,
                 })
             }
             _ => None,

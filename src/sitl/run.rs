@@ -102,7 +102,8 @@ pub struct Takeover {
     pub handback_s: Option<f64>,
     /// The horizontal setpoint in force just before the takeover (map frame).
     pub before: Option<[f64; 2]>,
-    /// The one in force 1.5 s after the handback.
+    /// The target the mission resumed with: the one before if it was in force at some moment
+    /// of the 1.5 s after the handback, else the one in force at their end.
     pub after: Option<[f64; 2]>,
 }
 
