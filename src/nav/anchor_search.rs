@@ -27,9 +27,6 @@ const CELLS: i32 = 15;
 /// The widest the searched region reaches from the prior's centre, metres.
 const MAX_REACH_M: f64 = 10.0;
 
-/// Huber threshold of the range residuals, sigmas.
-const HUBER_K: f64 = 3.0;
-
 /// One observation: the drone's position, the horizontal range to the anchor, its sigma.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct RangeFrom {
@@ -65,6 +62,7 @@ pub(super) fn huber(r: f64, k: f64) -> (f64, f64) {
 }
 
 struct Problem<'a> {
+    huber_k: f64,
     mean: Vec2,
     info: Matrix2<f64>,
     obs: &'a [RangeFrom],
@@ -75,7 +73,7 @@ impl Problem<'_> {
         let d = x - self.mean;
         let mut c = 0.5 * (d.transpose() * self.info * d)[(0, 0)];
         for o in self.obs {
-            c += huber(((x - o.from).norm() - o.range_m) / o.sigma_m, HUBER_K).0;
+            c += huber(((x - o.from).norm() - o.range_m) / o.sigma_m, self.huber_k).0;
         }
         c
     }
@@ -95,7 +93,7 @@ impl Problem<'_> {
                 }
                 let u = d / n;
                 let r = (n - o.range_m) / o.sigma_m;
-                let (_, w) = huber(r, HUBER_K);
+                let (_, w) = huber(r, self.huber_k);
                 let j = u / o.sigma_m;
                 h += j * j.transpose() * w;
                 g -= j * r * w;
@@ -125,13 +123,15 @@ impl Problem<'_> {
 }
 
 /// Search the 3-sigma region of the prior (`mean`, `covariance`) for the anchor's position
-/// from `obs`; [`Search::Found`] when the best minimum's sigma is at most `sharp_sigma_m` and
-/// no other minimum farther than 3 of its sigmas comes within [`UNIQUE_COST`].
+/// from `obs`, the range residuals under a Huber kernel of `huber_k` sigmas (the joint
+/// estimator's); [`Search::Found`] when the best minimum's sigma is at most `sharp_sigma_m`
+/// and no other minimum farther than 3 of its sigmas comes within [`UNIQUE_COST`].
 pub fn search(
     mean: Vec2,
     covariance: Matrix2<f64>,
     obs: &[RangeFrom],
     sharp_sigma_m: f64,
+    huber_k: f64,
 ) -> Search {
     let Some(info) = covariance.try_inverse() else {
         return Search::Nothing;
@@ -142,7 +142,12 @@ pub fn search(
     let widest = covariance.symmetric_eigenvalues().max().max(0.0).sqrt();
     let reach = (3.0 * widest).min(MAX_REACH_M);
     let step = reach / f64::from(CELLS);
-    let p = Problem { mean, info, obs };
+    let p = Problem {
+        huber_k,
+        mean,
+        info,
+        obs,
+    };
     let side = (2 * CELLS + 1) as usize;
     let cell = |i: i32, j: i32| mean + Vec2::new(f64::from(i), f64::from(j)) * step;
     let costs: Vec<f64> = (-CELLS..=CELLS)
@@ -221,7 +226,7 @@ mod tests {
         let mut from: Vec<Vec2> = (0..10).map(|k| v2(9.0, 4.0 - 0.15 * k as f64)).collect();
         from.extend((0..30).map(|k| v2(9.0 + 0.3 * k as f64, 2.5)));
         let obs = ranges(truth, &from);
-        let s = search(v2(9.0, 4.0), Matrix2::identity(), &obs, 0.1);
+        let s = search(v2(9.0, 4.0), Matrix2::identity(), &obs, 0.1, 3.0);
         let Search::Found {
             position,
             covariance,
@@ -240,7 +245,7 @@ mod tests {
         let truth = v2(10.0, 4.0);
         let from: Vec<Vec2> = (0..40).map(|k| v2(4.0 + 0.3 * k as f64, 2.5)).collect();
         let obs = ranges(truth, &from);
-        let s = search(v2(10.0, 2.5), Matrix2::identity() * 9.0, &obs, 0.1);
+        let s = search(v2(10.0, 2.5), Matrix2::identity() * 9.0, &obs, 0.1, 3.0);
         let Search::Ambiguous { best, other } = s else {
             panic!("{s:?}");
         };
@@ -255,13 +260,13 @@ mod tests {
     #[test]
     fn ranges_from_one_spot_are_not_sharp() {
         let obs = ranges(v2(1.0, 0.0), &[v2(0.0, 0.0); 20]);
-        let s = search(v2(0.0, 0.0), Matrix2::identity(), &obs, 0.1);
+        let s = search(v2(0.0, 0.0), Matrix2::identity(), &obs, 0.1, 3.0);
         assert!(
             matches!(s, Search::NotSharp { sigma_m } if sigma_m > 0.3),
             "{s:?}"
         );
         assert_eq!(
-            search(v2(0.0, 0.0), Matrix2::identity(), &[], 0.1),
+            search(v2(0.0, 0.0), Matrix2::identity(), &[], 0.1, 3.0),
             Search::Nothing
         );
     }

@@ -295,11 +295,6 @@ impl JointEstimator {
         self.active.iter().map(|a| a.id).collect()
     }
 
-    /// Ids of the new anchors waiting for a first position ([`JointSettings::init_sigma_m`]).
-    pub fn pending_ids(&self) -> Vec<u16> {
-        self.pending.iter().map(|p| p.id).collect()
-    }
-
     /// Unknowns in the current window (2 per position and per active anchor).
     pub fn unknowns(&self) -> usize {
         2 * (self.epochs.len() + self.active.len())
@@ -437,6 +432,7 @@ impl JointEstimator {
             }
         }
         let sharp = self.settings.init_sigma_m / 3.0;
+        let huber_k = self.settings.huber_k;
         let mut found = Vec::new();
         for p in &mut self.pending {
             if p.fresh < SEARCH_EVERY {
@@ -446,7 +442,7 @@ impl JointEstimator {
             if let Search::Found {
                 position,
                 covariance,
-            } = anchor_search::search(p.mean, p.covariance, &p.obs, sharp)
+            } = anchor_search::search(p.mean, p.covariance, &p.obs, sharp, huber_k)
             {
                 found.push((p.id, position, covariance));
             }

@@ -398,24 +398,6 @@ impl Timeline {
         }
     }
 
-    /// Whether, with `anchors`, the open stretch from `a` to `b` has a sample above `limit`
-    /// where the tag's 4 nearest change on it ([`Timeline::between`]; always false under the
-    /// best 4 or without a tie margin).
-    pub fn stretch_above(
-        &mut self,
-        anchors: &[Vec2],
-        a: Vec2,
-        b: Vec2,
-        limit: f64,
-        range_max: f64,
-    ) -> bool {
-        self.anchors.clear();
-        self.anchors.extend_from_slice(anchors);
-        let mut acc = TimelineCheck::default();
-        self.between(a, b, limit, range_max, &mut acc);
-        acc.violation > 0.0
-    }
-
     /// [`Timeline::between`] path points `k - 1` and `k`, unless `k - 1` is where the drone
     /// plans from (not judged, and the stretch from it neither).
     fn path_between(
@@ -454,10 +436,13 @@ impl Timeline {
         }
     }
 
-    /// [`Timeline::stretch_above`] with the anchors of the last [`Timeline::load`].
+    /// Whether, with the anchors of the last [`Timeline::load`], the open stretch from `a` to
+    /// `b` has a sample above `limit` where the tag's 4 nearest change on it (the samples of
+    /// [`Timeline::between`]; always false under the best 4 or without a tie margin).
     pub fn stretch_above_loaded(&mut self, a: Vec2, b: Vec2, limit: f64, range_max: f64) -> bool {
-        switch_samples(&self.anchors, a, b, range_max, self.tie_m)
-            .is_some_and(|mut samples| samples.any(|s| self.eval(s, range_max) > limit))
+        self.selection == Selection::Nearest
+            && switch_samples(&self.anchors, a, b, range_max, self.tie_m)
+                .is_some_and(|mut samples| samples.any(|s| self.eval(s, range_max) > limit))
     }
 }
 

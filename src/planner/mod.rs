@@ -403,12 +403,12 @@ pub(crate) fn first_above(
     limit_at: impl Fn(usize) -> f64,
 ) -> Option<usize> {
     let mut tl = manoeuvre::Timeline::for_limits(limits);
+    tl.load(&req.anchors, &[]);
     (req.index + 1..=end).find(|&k| {
         let limit = limit_at(k);
         limits.pdop(&req.anchors, req.path[k]) > limit
             || (k > req.index + 1
-                && tl.stretch_above(
-                    &req.anchors,
+                && tl.stretch_above_loaded(
                     req.path[k - 1],
                     req.path[k],
                     limit,
