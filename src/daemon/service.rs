@@ -268,11 +268,12 @@ pub fn main(config_file: Option<PathBuf>, fresh: bool) -> Result<(), Stop> {
         .duration_since(std::time::UNIX_EPOCH)
         .map(|d| d.as_secs())
         .unwrap_or(0);
+    let flight_log = crate::record::new_flight_log(&cfg.log.dir, unix);
     let sinks = Sinks {
         state_file,
-        flight_log: Some(cfg.log.dir.join(format!("flight-{unix}.jsonl"))),
-        tlog: Some(cfg.log.dir.join(format!("flight-{unix}.tlog"))),
-        mcap: Some(cfg.log.dir.join(format!("flight-{unix}.mcap"))),
+        tlog: Some(flight_log.with_extension("tlog")),
+        mcap: Some(flight_log.with_extension("mcap")),
+        flight_log: Some(flight_log),
         notify_systemd: std::env::var_os("NOTIFY_SOCKET").is_some(),
     };
     let drivers = DriverSettings {

@@ -349,3 +349,45 @@ pub enum TruthRecord {
         released_at: Option<f64>,
     },
 }
+
+/// The path of a new flight record in `dir`: `flight-<unix>.jsonl`, or `flight-<unix>-<k>.jsonl` (k from 2)
+/// when a daemon started in the same second already holds that name (two SITL runs side by
+/// side interleaved their rows in one file). The record is created here, empty, so no other
+/// process can take the name; the tlog and MCAP files take the same stem. If `dir` cannot be
+/// written the plain name is returned, and opening it reports the error.
+pub fn new_flight_log(dir: &std::path::Path, unix: u64) -> std::path::PathBuf {
+    let _ = std::fs::create_dir_all(dir);
+    for k in 1..1000u32 {
+        let name = if k == 1 {
+            format!("flight-{unix}.jsonl")
+        } else {
+            format!("flight-{unix}-{k}.jsonl")
+        };
+        let path = dir.join(name);
+        match std::fs::OpenOptions::new()
+            .write(true)
+            .create_new(true)
+            .open(&path)
+        {
+            Ok(_) => return path,
+            Err(e) if e.kind() == std::io::ErrorKind::AlreadyExists => continue,
+            Err(_) => break,
+        }
+    }
+    dir.join(format!("flight-{unix}.jsonl"))
+}
+
+#[cfg(test)]
+mod new_flight_log_tests {
+    #[test]
+    fn two_records_started_in_the_same_second_get_two_files() {
+        let dir = std::env::temp_dir().join(format!("ganpd-newlog-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let a = super::new_flight_log(&dir, 1_797_000_000);
+        let b = super::new_flight_log(&dir, 1_797_000_000);
+        assert_eq!(a.file_name().unwrap(), "flight-1797000000.jsonl");
+        assert_eq!(b.file_name().unwrap(), "flight-1797000000-2.jsonl");
+        assert!(a.exists() && b.exists());
+        std::fs::remove_dir_all(&dir).unwrap();
+    }
+}

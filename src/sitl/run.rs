@@ -296,13 +296,14 @@ fn serial_opener(
     })
 }
 
-/// The flight log's path (`flight-<unix>.jsonl` in the log directory) and the daemon's sinks.
+/// The flight log's path (a new `flight-<unix>.jsonl` in the log directory) and the daemon's
+/// sinks.
 fn log_sinks(o: &SitlOptions, cfg: &DaemonConfig) -> (PathBuf, Sinks) {
     let unix = std::time::SystemTime::now()
         .duration_since(std::time::UNIX_EPOCH)
         .map(|d| d.as_secs())
         .unwrap_or(0);
-    let flight_log = o.log_dir.join(format!("flight-{unix}.jsonl"));
+    let flight_log = crate::record::new_flight_log(&o.log_dir, unix);
     let sinks = Sinks {
         state_file: state::state_path(&cfg.state.dir),
         flight_log: Some(flight_log.clone()),
