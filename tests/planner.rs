@@ -222,6 +222,33 @@ fn flown_and_rechecked(s: &Scenario, planner: PlannerChoice) -> SimReport {
     r
 }
 
+/// GANP under the nearest 4 stopped on the spiral (q_54, 3 anchors: a site 1.2 m from the
+/// path, the blind radius, landed on its other side) and ran out of anchors on the lawnmower
+/// (halving its horizon into points already within the limit, it dropped anchors for
+/// nothing). Both complete now, every plan re-checked.
+#[test]
+fn ganp_under_the_nearest_4_completes_the_spiral_and_the_lawnmower() {
+    use ganpd::math::pdop::Selection;
+    for name in ["spiral.toml", "lawnmower.toml"] {
+        let mut s = load(name);
+        s.selection = Selection::Nearest;
+        let r = flown_and_rechecked(&s, PlannerChoice::Ganp);
+        println!(
+            "GANP nearest {}: {} anchors, {}",
+            s.name,
+            r.metrics.anchors_deployed,
+            r.completion()
+        );
+        assert!(r.metrics.completed, "{}: {:?}", s.name, r.reason);
+        assert!(
+            r.metrics.anchors_deployed <= s.spare_ids.len(),
+            "{}: {}",
+            s.name,
+            r.metrics.anchors_deployed
+        );
+    }
+}
+
 #[test]
 fn lookahead_never_places_more_than_greedy_under_the_nearest_4_and_every_plan_rechecks() {
     use ganpd::math::pdop::Selection;

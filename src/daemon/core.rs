@@ -673,7 +673,7 @@ impl Core {
                 Some(p.horizon_end),
                 Some(p.stats.clone()),
             ),
-            PlanOutcome::Infeasible { stats, .. } => {
+            PlanOutcome::Infeasible { stats, .. } | PlanOutcome::Deferred { stats, .. } => {
                 (Vec::new(), None, None, None, Some(stats.clone()))
             }
         };

@@ -969,6 +969,10 @@ impl Mission {
                 self.set_state(State::Mission, "plan ready");
                 if self.legs.front().is_some_and(|l| l.junction <= i) {
                     if let Some(l) = self.legs.front_mut() {
+            PlanOutcome::Deferred { reason, .. } => {
+                self.set_state(State::Mission, format!("planner: {reason}"));
+                self.advance(i);
+            }
                         l.junction = i;
                     }
                     self.start_leg();

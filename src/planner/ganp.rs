@@ -31,6 +31,7 @@
 use super::manoeuvre::{Manoeuvre, Timeline, TimelineCheck, choose};
 use super::{Plan, PlanOutcome, PlanRequest, PlanStats};
 use crate::math::geometry::{Vec2, left_normal};
+use crate::math::pdop::{BLIND_PER_TIE, Selection};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use rayon::prelude::*;
@@ -88,6 +89,12 @@ const ARCHIVE: usize = 6;
 /// (points verified by an earlier plan are held to p^m itself). q_i is where the drone is: no
 /// placement can change it, so it is not judged (see [`Timeline::check`]).
 pub fn horizon_violated(req: &PlanRequest, r: usize) -> bool {
+    first_violated(req, r).is_some()
+}
+
+/// The first of q_{i+1}..q_{i+r} above its limit with the current anchors (see
+/// [`horizon_violated`]).
+fn first_violated(req: &PlanRequest, r: usize) -> Option<usize> {
     let last = req.path.len() - 1;
     let end = (req.index + r).min(last);
     super::first_above(req, &req.limits, end, |j| {
@@ -97,8 +104,11 @@ pub fn horizon_violated(req: &PlanRequest, r: usize) -> bool {
             req.limits.path_limit()
         }
     })
-    .is_some()
 }
+
+/// Path points the drone must still have before the first point above the limit for a failed
+/// search to be deferred rather than declared infeasible.
+const DEFER_POINTS: usize = 2;
 
 /// The search region around the horizon.
 #[derive(Debug, Clone)]
@@ -243,7 +253,8 @@ impl Problem<'_> {
             spacing,
             req.verified_until,
         );
-        let fitness = if check.violation == 0.0 {
+        let violation = check.violation + self.blind_edge(&sites);
+        let fitness = if violation == 0.0 {
             tl.load(&req.anchors, &sites);
             (req.index..=self.end)
                 .zip(&self.weights)
@@ -256,12 +267,36 @@ impl Problem<'_> {
             Individual {
                 genes: *genes,
                 fitness,
-                violation: check.violation,
+                violation,
             },
             sites,
             m,
             check,
         )
+    }
+
+    /// Under the nearest 4, how far the sites sit inside half a tie margin of the blind
+    /// radius ([`BLIND_PER_TIE`] tie margins) about a path point of the horizon, summed: the
+    /// drop lands up to the hover's radius off its site, and across that edge the anchor
+    /// gains or loses its bearing at the point (the plan verified on one side flies on the
+    /// other). 0 when no site is that near the edge.
+    fn blind_edge(&self, sites: &[Vec2]) -> f64 {
+        let limits = &self.req.limits;
+        if limits.selection != Selection::Nearest || limits.tie_margin_m <= 0.0 {
+            return 0.0;
+        }
+        let blind = BLIND_PER_TIE * limits.tie_margin_m;
+        let half = 0.5 * limits.tie_margin_m;
+        let mut sum = 0.0;
+        for s in sites {
+            for q in &self.req.path[self.req.index + 1..=self.end] {
+                let edge = ((s - q).norm() - blind).abs();
+                if edge < half {
+                    sum += half - edge;
+                }
+            }
+        }
+        sum
     }
 
     /// Whether no sampled point of sub-area `area` is within p* of the existing anchors.
@@ -487,27 +522,44 @@ fn mask_of(subset: &[usize]) -> u64 {
 /// margin relaxed to p^m itself (the plan's stats say so) before the request is declared
 /// infeasible: the margin is a reserve for drop offsets, and spending it is better than ending
 /// the mission.
+///
+/// The horizon is halved only down to the first point above the limit: a shorter horizon is
+/// already within it and would drop an anchor for nothing (under the nearest 4 an anchor more
+/// can also make it worse). When no placement from here keeps that point within the limit and
+/// the drone has path points left before it, the plan is deferred: the mission flies on and
+/// asks again nearer it, where the sub-areas fall differently.
 pub fn plan(req: &PlanRequest, settings: &GanpSettings) -> PlanOutcome {
     let mut stats = PlanStats::default();
-    if !horizon_violated(req, settings.horizon_points) {
+    let Some(first) = first_violated(req, settings.horizon_points) else {
         return PlanOutcome::NotNeeded;
-    }
+    };
     if req.budget == 0 {
         return PlanOutcome::Infeasible {
             reason: "no anchors left to drop".into(),
             stats,
         };
     }
-    if let Some(p) = search(req, settings, 0, &mut stats) {
+    if let Some(p) = search(req, settings, first, 0, &mut stats) {
         return PlanOutcome::Plan(p);
     }
     if req.limits.margin < 1.0 {
         let mut relaxed = req.clone();
         relaxed.limits.margin = 1.0;
-        if let Some(mut p) = search(&relaxed, settings, 32, &mut stats) {
+        if let Some(mut p) = search(&relaxed, settings, first, 32, &mut stats) {
             p.stats.margin_relaxed = true;
             return PlanOutcome::Plan(p);
         }
+    }
+    if first > req.index + DEFER_POINTS {
+        return PlanOutcome::Deferred {
+            reason: format!(
+                "no placement of at most {} anchors from path point {} keeps q_{first} within {:.3}; planning again nearer it",
+                settings.sub_areas.min(req.budget),
+                req.index,
+                req.limits.path_limit(),
+            ),
+            stats,
+        };
     }
     PlanOutcome::Infeasible {
         reason: format!(
@@ -521,18 +573,21 @@ pub fn plan(req: &PlanRequest, settings: &GanpSettings) -> PlanOutcome {
     }
 }
 
-/// One search at `req.limits`, horizon r halved down to 2 points; GA streams are numbered
-/// from `first_attempt` so a relaxed repeat draws fresh numbers.
+/// One search at `req.limits`, horizon r halved down to 2 points but never short of `first`
+/// (the first point above the limit); GA streams are numbered from `first_attempt` so a
+/// relaxed repeat draws fresh numbers.
 fn search(
     req: &PlanRequest,
     settings: &GanpSettings,
+    first: usize,
     first_attempt: u64,
     stats: &mut PlanStats,
 ) -> Option<Plan> {
     let last = req.path.len() - 1;
     let mut horizon = settings.horizon_points;
     let mut attempt = first_attempt;
-    while horizon >= 2 {
+    let shortest = 2.max(first.saturating_sub(req.index));
+    while horizon >= shortest {
         let end = (req.index + horizon).min(last);
         if end <= req.index {
             break;
@@ -624,6 +679,46 @@ mod tests {
         path.insert(0, v2(-6.0, 0.0));
         req.path = path.into();
         assert!(horizon_violated(&req, settings.horizon_points));
+    }
+
+    #[test]
+    fn a_point_no_placement_from_here_can_fix_is_deferred_until_it_is_near() {
+        use crate::math::geometry::v2;
+        use crate::planner::{Limits, PlannerKind};
+        let settings = GanpSettings::default();
+        let anchors = vec![
+            v2(-10.0, -10.0),
+            v2(10.0, -10.0),
+            v2(10.0, 10.0),
+            v2(-10.0, 10.0),
+        ];
+        // q_0..q_29 inside the square's reach, q_30 a kilometre off: 3 spares cannot put 4
+        // anchors in range there, from anywhere.
+        let mut path: Vec<Vec2> = (0..30).map(|k| v2(k as f64 * 0.2 - 3.0, 0.0)).collect();
+        path.push(v2(1000.0, 0.0));
+        let mut req = PlanRequest {
+            anchors,
+            path: path.into(),
+            index: 0,
+            budget: 3,
+            limits: Limits::new(1.5, 60.0, &settings),
+            seed: 1,
+            planner: PlannerKind::Ganp(settings),
+            pattern_start: 0,
+            verified_until: None,
+        };
+        match plan(&req, &settings) {
+            PlanOutcome::Deferred { reason, .. } => {
+                assert!(reason.contains("keeps q_30"), "{reason}")
+            }
+            other => panic!("{other:?}"),
+        }
+        // Two points before it, there is nowhere left to defer to.
+        req.index = 28;
+        assert!(matches!(
+            plan(&req, &settings),
+            PlanOutcome::Infeasible { .. }
+        ));
     }
 
     #[test]

@@ -197,6 +197,9 @@ pub enum PlanOutcome {
     Plan(Plan),
     /// No placement within the limits and the budget.
     Infeasible { reason: String, stats: PlanStats },
+    /// No placement from here, but the first point above the limit is still ahead: fly on
+    /// and ask again nearer it (GANP, whose sub-areas move with the drone).
+    Deferred { reason: String, stats: PlanStats },
 }
 
 impl PlanOutcome {
@@ -216,6 +219,7 @@ impl PlanOutcome {
                 }
             ),
             PlanOutcome::Infeasible { reason, .. } => format!("infeasible: {reason}"),
+            PlanOutcome::Deferred { reason, .. } => format!("deferred: {reason}"),
         }
     }
 }
