@@ -340,6 +340,8 @@ struct PendingDrop {
     id: u16,
     estimate: Vec2,
     covariance: Matrix2<f64>,
+    /// Every settling fix ranged surveyed anchors only ([`Dropped::independent`]).
+    independent: bool,
     tries: u32,
 }
 
@@ -347,7 +349,7 @@ struct PendingDrop {
 /// `n` of them, all within [`DROP_SETTLE_SPREAD_M`] of their mean. The covariance is the
 /// fixes' mean, not divided by `n`: their errors share the anchor map's and are far from
 /// independent.
-fn settled(fixes: &[(Vec2, Matrix2<f64>)], n: usize) -> Option<(Vec2, Matrix2<f64>)> {
+fn settled(fixes: &[SettlingFix], n: usize) -> Option<(Vec2, Matrix2<f64>, bool)> {
     if fixes.len() != n || n == 0 {
         return None;
     }
@@ -356,8 +358,17 @@ fn settled(fixes: &[(Vec2, Matrix2<f64>)], n: usize) -> Option<(Vec2, Matrix2<f6
     fixes
         .iter()
         .all(|s| (s.0 - mean).norm() <= DROP_SETTLE_SPREAD_M)
-        .then(|| (mean, fixes.iter().map(|s| s.1).sum::<Matrix2<f64>>() / k))
+        .then(|| {
+            (
+                mean,
+                fixes.iter().map(|s| s.1).sum::<Matrix2<f64>>() / k,
+                fixes.iter().all(|s| s.2),
+            )
+        })
 }
+
+/// A fix at a drop site: position, covariance, and whether it ranged surveyed anchors only.
+type SettlingFix = (Vec2, Matrix2<f64>, bool);
 
 fn points_of(path: &[Vec2]) -> Arc<[[f64; 2]]> {
     path.iter().map(|p| [p.x, p.y]).collect()
@@ -378,7 +389,9 @@ pub struct Mission {
     leg: Option<ActiveLeg>,
     drop: Option<PendingDrop>,
     /// Fixes within the acceptance radius of the current drop site (position, covariance).
-    settling: Vec<(Vec2, Matrix2<f64>)>,
+    settling: Vec<SettlingFix>,
+    /// Per drop number (from 1), whether its estimate came from surveyed anchors only.
+    drops_independent: Vec<bool>,
     spares: VecDeque<u16>,
     pattern_start: usize,
     verified_until: Option<usize>,
@@ -437,6 +450,7 @@ impl Mission {
             leg: None,
             drop: None,
             settling: Vec::new(),
+            drops_independent: Vec::new(),
             spares,
             pattern_start: 0,
             verified_until: None,
@@ -690,6 +704,8 @@ impl Mission {
                 Some(d) => AnchorInfo::Dropped {
                     position: a.position,
                     covariance: d.position_covariance(),
+                    // The joint estimate handed back, or a drop fixed from surveyed anchors.
+                    independent: d.map_covariance.is_some() || (d.independent && !d.ambiguous),
                 },
             })
         });
@@ -814,15 +830,22 @@ impl Mission {
                     self.settling.clear();
                     return;
                 }
-                let f = &self.fix.as_ref().expect("reached() needs a fix").fix;
-                self.settling.push((f.position, f.covariance));
+                let fused = self.fix.as_ref().expect("reached() needs a fix");
+                let surveyed = fused.used.iter().all(|&k| {
+                    self.map
+                        .anchors()
+                        .get(k)
+                        .is_some_and(|a| a.dropped.is_none())
+                });
+                let f = &fused.fix;
+                self.settling.push((f.position, f.covariance, surveyed));
                 let n = self.cfg.drop_settle_fixes.max(1);
                 if self.settling.len() > n {
                     self.settling.remove(0);
                 }
-                if let Some((mean, cov)) = settled(&self.settling, n) {
+                if let Some((mean, cov, independent)) = settled(&self.settling, n) {
                     self.settling.clear();
-                    self.command_drop(mean, cov);
+                    self.command_drop(mean, cov, independent);
                 }
             }
             State::Placed => {
@@ -919,7 +942,7 @@ impl Mission {
         self.set_target(first);
     }
 
-    fn command_drop(&mut self, estimate: Vec2, covariance: Matrix2<f64>) {
+    fn command_drop(&mut self, estimate: Vec2, covariance: Matrix2<f64>, independent: bool) {
         let Some(id) = self.spares.front().copied() else {
             self.fail("no anchor left to drop");
             return;
@@ -928,6 +951,7 @@ impl Mission {
             id,
             estimate,
             covariance,
+            independent,
             tries: 1,
         });
         self.outputs.push_back(Output::Drop { id, estimate });
@@ -943,6 +967,10 @@ impl Mission {
         match outcome {
             PlanOutcome::NotNeeded => {
                 self.set_state(State::Mission, "planner: horizon within limits");
+                self.advance(i);
+            }
+            PlanOutcome::Deferred { reason, .. } => {
+                self.set_state(State::Mission, format!("planner: {reason}"));
                 self.advance(i);
             }
             PlanOutcome::Plan(p) => {
@@ -969,10 +997,6 @@ impl Mission {
                 self.set_state(State::Mission, "plan ready");
                 if self.legs.front().is_some_and(|l| l.junction <= i) {
                     if let Some(l) = self.legs.front_mut() {
-            PlanOutcome::Deferred { reason, .. } => {
-                self.set_state(State::Mission, format!("planner: {reason}"));
-                self.advance(i);
-            }
                         l.junction = i;
                     }
                     self.start_leg();
@@ -1026,8 +1050,12 @@ impl Mission {
             self.spares.pop_front();
             let number = self.cfg.spare_ids.len() - self.spares.len();
             let learned = self.cfg.learn_ids && self.binder.is_some();
+            self.drops_independent.push(d.independent);
             if !learned {
                 self.map.add_dropped(id, now, d.estimate, d.covariance, 0.0);
+                if d.independent {
+                    self.map.set_independent(id);
+                }
             }
             self.event(Event::Dropped {
                 t: now,
@@ -1111,6 +1139,10 @@ impl Mission {
                     let e = pending.estimate();
                     self.map
                         .add_dropped(id, pending.t, e, pending.covariance(), 0.0);
+                    let k = pending.drop.checked_sub(1);
+                    if k.and_then(|k| self.drops_independent.get(k)) == Some(&true) {
+                        self.map.set_independent(id);
+                    }
                     self.event(Event::AnchorBound {
                         t,
                         drop: pending.drop,
@@ -1241,22 +1273,27 @@ mod tests {
         let c = Matrix2::identity() * 0.0025;
         // Passing through at 0.5 m/s (0.05 m per 10 Hz fix): 0.1 m from the mean at the ends.
         let passing: Vec<_> = (0..5)
-            .map(|k| (v2(0.05 * k as f64 - 0.1, 0.0), c))
+            .map(|k| (v2(0.05 * k as f64 - 0.1, 0.0), c, true))
             .collect();
         assert_eq!(settled(&passing, 5).map(|s| s.0), Some(v2(0.0, 0.0)));
-        let faster: Vec<_> = (0..5).map(|k| (v2(0.06 * k as f64, 0.0), c)).collect();
+        let faster: Vec<_> = (0..5)
+            .map(|k| (v2(0.06 * k as f64, 0.0), c, true))
+            .collect();
         assert!(settled(&faster, 5).is_none());
-        // Hovering with fix noise: released at the mean, covariance the fixes' mean.
+        // Hovering with fix noise: released at the mean, covariance the fixes' mean; one fix
+        // that ranged a dropped anchor makes the drop estimate the map's.
         let hover = [
-            (v2(10.02, 5.0), c),
-            (v2(9.97, 5.03), c * 2.0),
-            (v2(10.01, 4.98), c),
-            (v2(10.0, 4.99), c),
-            (v2(10.0, 5.0), c),
+            (v2(10.02, 5.0), c, true),
+            (v2(9.97, 5.03), c * 2.0, true),
+            (v2(10.01, 4.98), c, false),
+            (v2(10.0, 4.99), c, true),
+            (v2(10.0, 5.0), c, true),
         ];
-        let (p, cov) = settled(&hover, 5).unwrap();
+        let (p, cov, independent) = settled(&hover, 5).unwrap();
         assert!((p - v2(10.0, 5.0)).norm() < 1e-12, "{p:?}");
         assert!((cov[(0, 0)] - 0.0025 * 1.2).abs() < 1e-12);
+        assert!(!independent);
+        assert!(settled(&hover[3..], 2).unwrap().2, "surveyed anchors only");
         // Too few fixes yet; and n = 1 is the paper's drop at the first fix.
         assert!(settled(&hover[..4], 5).is_none());
         assert_eq!(settled(&hover[..1], 1).map(|s| s.0), Some(v2(10.02, 5.0)));

@@ -102,6 +102,10 @@ pub struct Dropped {
     /// The covariance of the position in use when an estimator other than the drop gave it
     /// (the joint estimator's marginal), m^2; `None`: the drop covariance holds.
     pub map_covariance: Option<Matrix2<f64>>,
+    /// The drop estimate came from fixes on surveyed anchors only, so its error is its own,
+    /// not the estimated map's (the joint estimator may take it as an independent prior).
+    /// Not persisted: a restored anchor is taken as made with the map.
+    pub independent: bool,
     attempts: u32,
     block_pos: Vec2,
     block_pos2: f64,
@@ -131,6 +135,7 @@ impl Dropped {
             status,
             ambiguous: false,
             map_covariance: None,
+            independent: false,
             attempts: 0,
             block_pos: Vec2::zeros(),
             block_pos2: 0.0,
@@ -262,16 +267,26 @@ impl AnchorMap {
         });
     }
 
+    /// Mark dropped anchor `id`'s drop estimate as made from surveyed anchors only
+    /// ([`Dropped::independent`]).
+    pub fn set_independent(&mut self, id: u16) {
+        if let Some(d) = self.dropped_mut(id) {
+            d.independent = true;
+        }
+    }
+
     /// Mark dropped anchor `id` as one of an ambiguous release ([`Dropped::ambiguous`]).
     pub fn set_ambiguous(&mut self, id: u16) {
-        if let Some(d) = self
-            .anchors
+        if let Some(d) = self.dropped_mut(id) {
+            d.ambiguous = true;
+        }
+    }
+
+    fn dropped_mut(&mut self, id: u16) -> Option<&mut Dropped> {
+        self.anchors
             .iter_mut()
             .find(|a| a.id == id)
             .and_then(|a| a.dropped.as_mut())
-        {
-            d.ambiguous = true;
-        }
     }
 
     /// Give anchor `from` the short address `to` (a listed spare that answers to another

@@ -13,11 +13,20 @@
 //!   with `v` the vehicle's velocity when the caller knows it (the autopilot's EKF), else 0
 //!   with a wide `s_v` (a random walk that only keeps a position from drifting where its ranges
 //!   are few);
-//! - a dense Gaussian prior over the oldest position and the active anchors: the drop prior of
-//!   each new anchor (its drop estimate and covariance, plus the release scatter), and the
-//!   information of every epoch and anchor that left the window, passed on by marginalisation
-//!   (the Schur complement `H_rr - H_rm H_mm^-1 H_mr`). A quadratic prior re-expands exactly
-//!   about any point, so it is carried about the current estimate.
+//! - the drop of each new anchor, tied to the tag's position at the epoch it is first heard
+//!   ([`DropPrior::Tied`], the default): `a - p_k = d`, `d` the drop estimate less that
+//!   epoch's fix. Both were made by the fusion with the same map, so the map's error, which
+//!   the drop estimate carries, cancels in `d`; its covariance is the two fixes' own noise
+//!   (twice that of the fix from the ranges' sigmas) plus the release scatter. The paper's
+//!   way, an independent prior at the drop estimate with the drop covariance
+//!   ([`DropPrior::Absolute`]), counts the map's information a second time: on a 300 m chain
+//!   its far end's error was 32 of its own sigmas, against 0.7 tied (`cargo bench --bench
+//!   joint`);
+//! - a dense Gaussian prior over the oldest position and the active anchors: the information
+//!   of every epoch and anchor that left the window, passed on by marginalisation (the Schur
+//!   complement `H_rr - H_rm H_mm^-1 H_mr`), and with an absolute drop prior, that prior. A
+//!   quadratic prior re-expands exactly about any point, so it is carried about the current
+//!   estimate.
 //!
 //! An anchor no range of the window reaches stays in the estimate (the prior holds it, with
 //! its correlations to the rest) while at most `keep_anchors` dropped anchors are; beyond
@@ -42,10 +51,12 @@
 //! anchors, a dense system of at most 2 (window + keep_anchors) unknowns. Sans-IO and
 //! deterministic: the same epochs give the same estimates.
 //!
-//! What ranges alone cannot see: along a chain of drops far from the surveyed anchors, a rigid
-//! rotation of the newer part of the map. The prior carries the information the surveyed anchors
-//! gave while they were in range, so the drift grows only by what each link of the chain adds;
-//! a velocity from the autopilot (whose EKF holds the compass heading) bounds it further.
+//! What ranges alone cannot see well: along a chain of drops far from the surveyed anchors, a
+//! rigid rotation of the newer part of the map. The prior carries the information the surveyed
+//! anchors gave while they were in range, so the drift grows only by what each link of the
+//! chain adds; on the 300 m SITL tunnel it is set mostly by the first links' bearing from a
+//! 5 m surveyed square, and the tied estimator's own sigma at the far end (0.3 m) says so. A
+//! velocity from the autopilot (whose EKF holds the compass heading) bounds it further.
 
 use super::anchor_search::{self, RangeFrom, Search, huber};
 use crate::math::geometry::Vec2;
@@ -92,6 +103,24 @@ pub struct JointSettings {
     /// [`anchor_search::search`] finds one sharp (a third of this) and unique minimum, which
     /// becomes its prior (the stranger of an ambiguous release). 0: every anchor at once.
     pub init_sigma_m: f64,
+    /// How a new anchor's drop estimate enters: `tied` to the tag's position at the epoch it
+    /// is first heard (the offset between the drop estimate and that epoch's fix, whose
+    /// shared map error cancels), or `absolute` (an independent prior at the drop estimate:
+    /// counts the map's information a second time, README "Map accuracy").
+    pub drop_prior: DropPrior,
+}
+
+/// How a new anchor's drop estimate enters the estimate ([`JointSettings::drop_prior`]).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum DropPrior {
+    /// Absolute where the drop fix came from surveyed anchors only (its error is then its
+    /// own), tied everywhere else.
+    Auto,
+    /// A relative factor between the anchor and the tag's position when first heard.
+    Tied,
+    /// An independent Gaussian prior at the drop estimate.
+    Absolute,
 }
 
 impl Default for JointSettings {
@@ -109,6 +138,7 @@ impl Default for JointSettings {
             keep_anchors: 40,
             min_range_m: 1.5,
             init_sigma_m: 0.3,
+            drop_prior: DropPrior::Auto,
         }
     }
 }
@@ -163,9 +193,14 @@ pub enum AnchorInfo {
     /// Known (surveyed): a fixed position.
     Surveyed(Vec2),
     /// Dropped: the map's estimate and its covariance (the drop covariance for a new anchor).
+    /// `independent`: its error is not the estimated map's, so with [`DropPrior::Auto`] it
+    /// enters as an independent prior: a drop fix made from surveyed anchors only, or this
+    /// estimator's own estimate and marginal covariance handed back (a frozen anchor heard
+    /// again). A drop fix made with dropped anchors is not.
     Dropped {
         position: Vec2,
         covariance: Matrix2<f64>,
+        independent: bool,
     },
 }
 
@@ -208,6 +243,17 @@ struct Epoch {
     p: Vec2,
     velocity: Option<Vec2>,
     ranges: Vec<JointRange>,
+    /// New anchors tied to this epoch's position ([`DropPrior::Tied`]).
+    ties: Vec<Tie>,
+}
+
+/// `a - p = d` with information `L L'` (whitened by `L'`): a new anchor `a` relative to an
+/// epoch's position `p`.
+#[derive(Debug, Clone, Copy)]
+struct Tie {
+    id: u16,
+    d: Vec2,
+    lt: Matrix2<f64>,
 }
 
 #[derive(Debug, Clone)]
@@ -323,6 +369,11 @@ impl JointEstimator {
                     r.id = to;
                 }
             }
+            for tie in &mut e.ties {
+                if tie.id == from {
+                    tie.id = to;
+                }
+            }
         }
     }
 
@@ -339,6 +390,7 @@ impl JointEstimator {
     ) -> JointUpdate {
         let mut kept = Vec::with_capacity(ranges.len());
         let mut waiting = Vec::new();
+        let mut fresh: Vec<(u16, Vec2, Matrix2<f64>)> = Vec::new();
         for r in ranges {
             if !(r.range_m.is_finite() && r.sigma_m.is_finite() && r.sigma_m > 0.0) {
                 continue;
@@ -354,6 +406,7 @@ impl JointEstimator {
                 Some(AnchorInfo::Dropped {
                     position,
                     covariance,
+                    independent,
                 }) => {
                     if self.pending.iter().any(|p| p.id == r.id) {
                         waiting.push(*r);
@@ -373,12 +426,37 @@ impl JointEstimator {
                             waiting.push(*r);
                             continue;
                         }
-                        self.activate(r.id, position, covariance);
+                        let absolute = match self.settings.drop_prior {
+                            DropPrior::Absolute => true,
+                            DropPrior::Tied => false,
+                            DropPrior::Auto => independent,
+                        };
+                        if absolute {
+                            self.activate(r.id, position, covariance);
+                        } else {
+                            fresh.push((r.id, position, covariance));
+                        }
                     }
                 }
                 None => continue,
             }
             kept.push(*r);
+        }
+        // The tie's offset is the drop estimate less this fix, both made with the same map: the
+        // map's error cancels, and what is left is the two fixes' own noise, taken as twice
+        // this fix's from the ranges to the anchors already known (the drop covariance holds
+        // the map's error too: as the tie's, it would let a far anchor of a long chain float).
+        let mut ties = Vec::new();
+        if !fresh.is_empty() {
+            let local = self.fix_covariance(fix, &kept, &fresh) * 2.0;
+            for (id, position, covariance) in fresh {
+                let cov = if local.trace() < covariance.trace() {
+                    local
+                } else {
+                    covariance
+                };
+                ties.extend(self.tie(id, position, position - fix, cov));
+            }
         }
         for a in &mut self.active {
             if kept.iter().any(|r| r.id == a.id) {
@@ -391,6 +469,7 @@ impl JointEstimator {
             p: fix,
             velocity,
             ranges: kept,
+            ties,
         });
         self.seq += 1;
         let (iterations, cost) = self.solve();
@@ -449,8 +528,65 @@ impl JointEstimator {
         }
         for (id, position, covariance) in found {
             self.pending.retain(|p| p.id != id);
-            self.activate(id, position, covariance);
+            match (self.settings.drop_prior, self.epochs.back().map(|e| e.p)) {
+                // Found from the tag's smoothed positions: tied to the newest of them.
+                (DropPrior::Tied | DropPrior::Auto, Some(p)) => {
+                    let tie = self.tie(id, position, position - p, covariance);
+                    if let Some(e) = self.epochs.back_mut() {
+                        e.ties.extend(tie);
+                    }
+                }
+                _ => self.activate(id, position, covariance),
+            }
         }
+    }
+
+    /// A new anchor at `position`, active from now on and held by a tie `a - p = d` (with
+    /// the release scatter added to `covariance`) to the epoch it is handed to.
+    fn tie(&mut self, id: u16, position: Vec2, d: Vec2, covariance: Matrix2<f64>) -> Option<Tie> {
+        let s2 = self.settings.release_sigma_m.powi(2);
+        let cov = covariance + Matrix2::identity() * (s2 + 1e-8);
+        let info = cov
+            .try_inverse()
+            .unwrap_or_else(|| Matrix2::identity() * 1e-2);
+        let lt = info.cholesky()?.l().transpose();
+        self.active.push(Active {
+            id,
+            x: position,
+            heard: self.seq,
+        });
+        Some(Tie { id, d, lt })
+    }
+
+    /// The covariance of a fix at `at` from `ranges` to the anchors known before this epoch
+    /// (not those in `fresh`), from the ranges' own sigmas; the widest plausible one (1 m) when
+    /// they do not fix it.
+    fn fix_covariance(
+        &self,
+        at: Vec2,
+        ranges: &[JointRange],
+        fresh: &[(u16, Vec2, Matrix2<f64>)],
+    ) -> Matrix2<f64> {
+        let mut h = Matrix2::zeros();
+        for r in ranges.iter().filter(|r| !fresh.iter().any(|f| f.0 == r.id)) {
+            let a = self
+                .active
+                .iter()
+                .find(|a| a.id == r.id)
+                .map(|a| a.x)
+                .or_else(|| self.fixed.iter().find(|f| f.0 == r.id).map(|f| f.1));
+            let Some(a) = a else { continue };
+            let d = at - a;
+            let n = d.norm();
+            if n < self.settings.min_range_m.max(1e-6) {
+                continue;
+            }
+            let u = d / n;
+            h += u * u.transpose() / (r.sigma_m * r.sigma_m);
+        }
+        h.try_inverse()
+            .filter(|c| c.symmetric_eigenvalues().max() < 1.0)
+            .unwrap_or_else(Matrix2::identity)
     }
 
     fn activate(&mut self, id: u16, position: Vec2, covariance: Matrix2<f64>) {
@@ -564,6 +700,23 @@ impl JointEstimator {
                     &[(pi, jp), (ai, -jp)],
                     Vec2::new(res, 0.0),
                     w,
+                );
+            }
+            for tie in &e.ties {
+                let Some(ai) = idx(Var::Anchor(tie.id)) else {
+                    continue;
+                };
+                let Some(a) = self.active.iter().find(|a| a.id == tie.id) else {
+                    continue;
+                };
+                let res = tie.lt * (a.x - e.p - tie.d);
+                cost += 0.5 * res.norm_squared();
+                add(
+                    &mut h,
+                    &mut b,
+                    &[(Some(ai), tie.lt), (pi, -tie.lt)],
+                    res,
+                    1.0,
                 );
             }
             if let Some(next) = self.epochs.get(ei + 1) {
@@ -751,10 +904,9 @@ impl JointEstimator {
             .active
             .iter()
             .filter(|a| {
-                !self
-                    .epochs
-                    .iter()
-                    .any(|e| e.ranges.iter().any(|r| r.id == a.id))
+                !self.epochs.iter().any(|e| {
+                    e.ranges.iter().any(|r| r.id == a.id) || e.ties.iter().any(|t| t.id == a.id)
+                })
             })
             .map(|a| (a.heard, a.id))
             .collect();
@@ -843,7 +995,8 @@ mod tests {
             .collect()
     }
 
-    type TestMap = Vec<(u16, Vec2, Matrix2<f64>)>;
+    /// Id, believed position, covariance, and whether the drop fix was independent of the map.
+    type TestMap = Vec<(u16, Vec2, Matrix2<f64>, bool)>;
 
     /// One epoch against a test map (surveyed positions, dropped estimates and covariances),
     /// the map taking the estimates back as the mission does.
@@ -865,6 +1018,7 @@ mod tests {
                     m.iter().find(|a| a.0 == q).map(|a| AnchorInfo::Dropped {
                         position: a.1,
                         covariance: a.2,
+                        independent: a.3,
                     })
                 })
         });
@@ -872,14 +1026,42 @@ mod tests {
             if let Some(a) = map.iter_mut().find(|a| a.0 == e.id) {
                 a.1 = e.position;
                 a.2 = e.covariance;
+                // Now the estimator's own estimate: handed back, it enters as it is.
+                a.3 = true;
             }
         }
         u
     }
 
-    /// A drone flies east along y = 2 from surveyed anchors at x = 0 and x = 10, dropping
-    /// anchors on the way with a drop error; the map it keeps is the estimator's.
-    fn fly_chain(sigma: f64, seed: u64, with_estimator: bool) -> (f64, f64) {
+    /// How the map believes a dropped anchor (see [`fly_chain`]).
+    #[derive(Clone, Copy)]
+    enum DropModel {
+        /// At the truth plus an independent error of this sigma per axis.
+        Independent(f64),
+        /// Where the drone's fix (a weighted least squares against the map) was, as in the
+        /// daemon: the drop estimate carries the map's own error; the module lands 5 cm about
+        /// the drone.
+        AtTheFix,
+    }
+
+    struct Chain {
+        rms: f64,
+        /// Far-end anchor's error, metres, and its error over its own sigma in that direction.
+        far: f64,
+        far_nees: f64,
+    }
+
+    /// A drone flies east along a winding line from surveyed anchors at x = 0 and x = 10 to
+    /// `length`, dropping anchors 1.5 m beside it every 8 m; the map it keeps is the
+    /// estimator's (or the drop estimates without it).
+    fn fly_chain(
+        seed: u64,
+        length: f64,
+        drops: DropModel,
+        settings: Option<JointSettings>,
+    ) -> Chain {
+        use crate::math::multilateration::{RangeObs, wls};
+        let sigma = 0.03;
         let mut rng = ChaCha8Rng::seed_from_u64(seed);
         let mut w = World {
             surveyed: vec![
@@ -890,58 +1072,101 @@ mod tests {
             ],
             dropped: Vec::new(),
         };
-        let drop_err = Normal::new(0.0, 0.1).unwrap();
+        let (err_sigma, cov0) = match drops {
+            DropModel::Independent(s) => (s, s * s),
+            DropModel::AtTheFix => (0.05, 0.0025),
+        };
+        let drop_err = Normal::new(0.0, err_sigma).unwrap();
         let mut map: TestMap = Vec::new();
-        let mut est = JointEstimator::new(JointSettings::default());
+        let mut est = settings.map(JointEstimator::new);
         let mut t = 0.0;
         let dt = 0.1;
         let mut next_drop = 14.0;
         let mut id = 100u16;
         let mut x = 2.0;
-        let cov0 = Matrix2::identity() * 0.01;
-        while x < 60.0 {
+        let mut last = v2(x, 2.0);
+        while x < length {
             let p = v2(x, 2.0 + ((x / 7.0).sin()) * 2.0);
-            if x >= next_drop {
-                // The module falls where the drone is, 1 m off the path; the map believes it
-                // at that site plus the drop error.
-                let site = p + v2(0.0, if id % 2 == 0 { 1.5 } else { -1.5 });
-                w.dropped.push((id, site));
-                let believed = site + v2(drop_err.sample(&mut rng), drop_err.sample(&mut rng));
-                map.push((id, believed, cov0));
+            let side = v2(0.0, if id % 2 == 0 { 1.5 } else { -1.5 });
+            let due = x >= next_drop;
+            if due && matches!(drops, DropModel::Independent(_)) {
+                // Believed at the site plus an error of its own; ranged from this epoch on.
+                let e = v2(drop_err.sample(&mut rng), drop_err.sample(&mut rng));
+                w.dropped.push((id, p + side));
+                map.push((id, p + side + e, Matrix2::identity() * cov0, true));
+            }
+            let rs = ranges(&w, p, sigma, &mut rng);
+            let fix = match drops {
+                DropModel::Independent(_) => p + v2(0.02, -0.02),
+                DropModel::AtTheFix => {
+                    let obs: Vec<RangeObs> = rs
+                        .iter()
+                        .map(|r| RangeObs {
+                            anchor: w
+                                .surveyed
+                                .iter()
+                                .find(|a| a.0 == r.id)
+                                .map(|a| a.1)
+                                .or_else(|| map.iter().find(|m| m.0 == r.id).map(|m| m.1))
+                                .unwrap(),
+                            range_m: r.range_m,
+                            sigma_m: r.sigma_m,
+                        })
+                        .collect();
+                    wls(&obs).map_or(last, |f| f.position)
+                }
+            };
+            if due {
+                if matches!(drops, DropModel::AtTheFix) {
+                    // Believed where the fix put the drone; lands with the release scatter.
+                    let e = v2(drop_err.sample(&mut rng), drop_err.sample(&mut rng));
+                    w.dropped.push((id, p + side + e));
+                    map.push((id, fix + side, Matrix2::identity() * cov0, false));
+                }
                 id += 1;
                 next_drop += 8.0;
             }
-            let rs = ranges(&w, p, sigma, &mut rng);
-            if with_estimator {
-                let fix = p + v2(0.02, -0.02);
-                step_map(&mut est, &mut map, &w.surveyed, t, fix, &rs);
-                assert!(est.unknowns() <= 2 * (10 + 8), "{}", est.unknowns());
+            if let Some(est) = est.as_mut() {
+                let u = step_map(est, &mut map, &w.surveyed, t, fix, &rs);
+                last = u.position;
+                assert!(est.unknowns() <= 2 * (10 + 40), "{}", est.unknowns());
+            } else {
+                last = fix;
             }
             t += dt;
             x += 0.2;
         }
-        let err2: Vec<f64> = w
+        let errs: Vec<(Vec2, Matrix2<f64>)> = w
             .dropped
             .iter()
             .map(|(id, a)| {
                 let m = map.iter().find(|m| m.0 == *id).unwrap();
-                (m.1 - a).norm_squared()
+                (m.1 - a, m.2)
             })
             .collect();
-        let rms = (err2.iter().sum::<f64>() / err2.len() as f64).sqrt();
-        let last = err2.last().unwrap().sqrt();
-        (rms, last)
+        let rms = (errs.iter().map(|e| e.0.norm_squared()).sum::<f64>() / errs.len() as f64).sqrt();
+        let (e, c) = *errs.last().unwrap();
+        let far_nees = c
+            .try_inverse()
+            .map_or(f64::INFINITY, |i| (e.transpose() * i * e)[0].sqrt());
+        Chain {
+            rms,
+            far: e.norm(),
+            far_nees,
+        }
     }
 
     #[test]
     fn every_range_pulls_the_dropped_anchors_toward_the_truth() {
-        // Drop error 0.1 m per axis (RMS 0.14 m), ranges 3 cm: over 5 seeds the joint map
-        // must be at least twice as good as the drop estimates.
+        // Drop error 0.1 m per axis (RMS 0.14 m), independent of the map (so the absolute
+        // prior, which `auto` takes for such a drop, is the exact one), ranges 3 cm: over 5
+        // seeds the joint map must be at least twice as good as the drop estimates.
         let mut with = 0.0;
         let mut without = 0.0;
+        let drops = DropModel::Independent(0.1);
         for seed in 1..=5 {
-            with += fly_chain(0.03, seed, true).0;
-            without += fly_chain(0.03, seed, false).0;
+            with += fly_chain(seed, 60.0, drops, Some(JointSettings::default())).rms;
+            without += fly_chain(seed, 60.0, drops, None).rms;
         }
         with /= 5.0;
         without /= 5.0;
@@ -949,6 +1174,46 @@ mod tests {
         assert!(without > 0.1, "drop estimates RMS {without}");
         assert!(with < 0.5 * without, "joint {with} vs drop {without}");
         assert!(with < 0.05, "joint RMS {with}");
+    }
+
+    #[test]
+    fn a_drop_estimate_made_with_the_map_is_not_counted_twice() {
+        // As in the daemon, the map believes each drop where the drone's fix was, so the drop
+        // estimate carries the map's error. Entered as an independent prior (absolute) that
+        // error is counted as information a second time: the far end's error is many of its
+        // own sigmas. Tied to the tag's position, the covariance covers it, and the map is
+        // better than without the estimator.
+        let mut tied = Vec::new();
+        let mut absolute = Vec::new();
+        let mut without = Vec::new();
+        for seed in 1..=3 {
+            // The default ties every drop made with the map (`auto`).
+            let settings = JointSettings::default();
+            assert_eq!(settings.drop_prior, DropPrior::Auto, "the default");
+            tied.push(fly_chain(seed, 120.0, DropModel::AtTheFix, Some(settings)));
+            let abs = JointSettings {
+                drop_prior: DropPrior::Absolute,
+                ..settings
+            };
+            absolute.push(fly_chain(seed, 120.0, DropModel::AtTheFix, Some(abs)));
+            without.push(fly_chain(seed, 120.0, DropModel::AtTheFix, None));
+        }
+        for (name, c) in [("tied", &tied), ("absolute", &absolute), ("none", &without)] {
+            let v: Vec<String> = c
+                .iter()
+                .map(|c| {
+                    format!(
+                        "rms {:.3} far {:.3} ({:.1} sigma)",
+                        c.rms, c.far, c.far_nees
+                    )
+                })
+                .collect();
+            eprintln!("{name}: {}", v.join("; "));
+        }
+        let mean = |c: &[Chain]| c.iter().map(|c| c.rms).sum::<f64>() / c.len() as f64;
+        assert!(tied.iter().all(|c| c.far_nees < 3.0), "tied is honest");
+        assert!(absolute.iter().any(|c| c.far_nees > 5.0), "absolute is not");
+        assert!(mean(&tied) < mean(&without), "the estimator helps");
     }
 
     /// Two new ids heard after one release, both believed at the drop (1 m sigma), one of
@@ -967,7 +1232,7 @@ mod tests {
         let truth = [(100u16, drop + v2(0.02, -0.03)), (101, drop + v2(0.8, 0.0))];
         let mut map: TestMap = truth
             .iter()
-            .map(|(id, _)| (*id, drop, Matrix2::identity()))
+            .map(|(id, _)| (*id, drop, Matrix2::identity(), false))
             .collect();
         let mut track: Vec<Vec2> = vec![drop; 30];
         track.extend((1..=15).map(|k| drop - v2(0.0, 0.1 * k as f64)));
@@ -1010,7 +1275,11 @@ mod tests {
 
     #[test]
     fn the_same_epochs_give_the_same_map() {
-        assert_eq!(fly_chain(0.05, 7, true), fly_chain(0.05, 7, true));
+        let fly = || {
+            let c = fly_chain(7, 60.0, DropModel::AtTheFix, Some(JointSettings::default()));
+            (c.rms, c.far, c.far_nees)
+        };
+        assert_eq!(fly(), fly());
     }
 
     #[test]
@@ -1047,6 +1316,7 @@ mod tests {
                     .or((id == 9).then_some(AnchorInfo::Dropped {
                         position: drop,
                         covariance: cov0,
+                        independent: true,
                     }))
             });
             let e = u.active[0];
@@ -1139,6 +1409,7 @@ mod tests {
                         .map(|d| AnchorInfo::Dropped {
                             position: d.1,
                             covariance: Matrix2::identity() * 0.04,
+                            independent: true,
                         })
                 })
         };
@@ -1181,6 +1452,7 @@ mod tests {
                 .or((id == 9).then_some(AnchorInfo::Dropped {
                     position: v2(10.0, 10.0),
                     covariance: Matrix2::identity() * 0.04,
+                    independent: true,
                 }))
         };
         let p = v2(4.0, 4.0);

@@ -511,9 +511,13 @@ fn deployment(
     };
     let info = |id: u16| -> Option<AnchorInfo> {
         if id == NEW_ANCHOR {
+            // The drop fix is made against the surveyed anchors alone, so its error owes
+            // nothing to any estimate: the default (`auto`) takes it as an independent prior,
+            // the exact model here.
             Some(AnchorInfo::Dropped {
                 position: a_hat,
                 covariance: drop_fix.covariance,
+                independent: true,
             })
         } else {
             a0.get(usize::from(id)).map(|a| AnchorInfo::Surveyed(*a))
