@@ -13,15 +13,16 @@
 //!   with `v` the vehicle's velocity when the caller knows it (the autopilot's EKF), else 0
 //!   with a wide `s_v` (a random walk that only keeps a position from drifting where its ranges
 //!   are few);
-//! - the drop of each new anchor, tied to the tag's position at the epoch it is first heard
-//!   ([`DropPrior::Tied`], the default): `a - p_k = d`, `d` the drop estimate less that
-//!   epoch's fix. Both were made by the fusion with the same map, so the map's error, which
-//!   the drop estimate carries, cancels in `d`; its covariance is the two fixes' own noise
-//!   (twice that of the fix from the ranges' sigmas) plus the release scatter. The paper's
-//!   way, an independent prior at the drop estimate with the drop covariance
-//!   ([`DropPrior::Absolute`]), counts the map's information a second time: on a 300 m chain
-//!   its far end's error was 32 of its own sigmas, against 0.7 tied (`cargo bench --bench
-//!   joint`);
+//! - the drop of each new anchor, tied to the tag's position at the epoch it is first heard:
+//!   `a - p_k = d`, `d` the drop estimate less that epoch's fix. Both were made by the fusion
+//!   with the same map, so the map's error, which the drop estimate carries, cancels in `d`;
+//!   its covariance is the two fixes' own noise (twice that of the fix from the ranges'
+//!   sigmas) plus the release scatter. The paper's way, an independent prior at the drop
+//!   estimate with the drop covariance ([`DropPrior::Absolute`]), counts the map's
+//!   information a second time: on a 300 m chain its far end's error was 50.9 of its own
+//!   sigmas, against 1.0 tied (`cargo bench --bench joint`). The default,
+//!   [`DropPrior::Auto`], keeps that independent prior only for a drop fixed from surveyed
+//!   anchors alone, whose error is its own;
 //! - a dense Gaussian prior over the oldest position and the active anchors: the information
 //!   of every epoch and anchor that left the window, passed on by marginalisation (the Schur
 //!   complement `H_rr - H_rm H_mm^-1 H_mr`), and with an absolute drop prior, that prior. A
@@ -544,18 +545,29 @@ impl JointEstimator {
     /// A new anchor at `position`, active from now on and held by a tie `a - p = d` (with
     /// the release scatter added to `covariance`) to the epoch it is handed to.
     fn tie(&mut self, id: u16, position: Vec2, d: Vec2, covariance: Matrix2<f64>) -> Option<Tie> {
+        let lt = self
+            .drop_information(covariance)
+            .cholesky()?
+            .l()
+            .transpose();
+        self.push_active(id, position);
+        Some(Tie { id, d, lt })
+    }
+
+    /// The information of a new anchor's drop (`covariance` plus the release scatter).
+    fn drop_information(&self, covariance: Matrix2<f64>) -> Matrix2<f64> {
         let s2 = self.settings.release_sigma_m.powi(2);
         let cov = covariance + Matrix2::identity() * (s2 + 1e-8);
-        let info = cov
-            .try_inverse()
-            .unwrap_or_else(|| Matrix2::identity() * 1e-2);
-        let lt = info.cholesky()?.l().transpose();
+        cov.try_inverse()
+            .unwrap_or_else(|| Matrix2::identity() * 1e-2)
+    }
+
+    fn push_active(&mut self, id: u16, position: Vec2) {
         self.active.push(Active {
             id,
             x: position,
             heard: self.seq,
         });
-        Some(Tie { id, d, lt })
     }
 
     /// The covariance of a fix at `at` from `ranges` to the anchors known before this epoch
@@ -590,16 +602,8 @@ impl JointEstimator {
     }
 
     fn activate(&mut self, id: u16, position: Vec2, covariance: Matrix2<f64>) {
-        let s2 = self.settings.release_sigma_m.powi(2);
-        let cov = covariance + Matrix2::identity() * (s2 + 1e-8);
-        let info = cov
-            .try_inverse()
-            .unwrap_or_else(|| Matrix2::identity() * 1e-2);
-        self.active.push(Active {
-            id,
-            x: position,
-            heard: self.seq,
-        });
+        let info = self.drop_information(covariance);
+        self.push_active(id, position);
         let n = self.prior.vars.len();
         let mut h = DMatrix::zeros(2 * n + 2, 2 * n + 2);
         h.view_mut((0, 0), (2 * n, 2 * n)).copy_from(&self.prior.h);

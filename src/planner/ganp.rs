@@ -648,42 +648,11 @@ fn search(
 mod tests {
     use super::*;
 
-    #[test]
-    fn the_present_point_does_not_trigger_a_plan() {
-        use crate::math::geometry::v2;
-        use crate::planner::{Limits, PlannerKind};
-        let settings = GanpSettings::default();
-        let anchors = vec![
-            v2(-10.0, -10.0),
-            v2(10.0, -10.0),
-            v2(10.0, 10.0),
-            v2(-10.0, 10.0),
-        ];
-        // q_0 out of range of every anchor (no fix there), the rest inside the square.
-        let mut path: Vec<Vec2> = vec![v2(200.0, 0.0)];
-        path.extend((0..10).map(|k| v2(k as f64 - 5.0, 0.0)));
-        let mut req = PlanRequest {
-            anchors,
-            path: path.clone().into(),
-            index: 0,
-            budget: 3,
-            limits: Limits::new(1.5, 60.0, &settings),
-            seed: 1,
-            planner: PlannerKind::Ganp(settings),
-            pattern_start: 0,
-            verified_until: None,
-        };
-        assert!(!horizon_violated(&req, settings.horizon_points));
-        assert_eq!(plan(&req, &settings), PlanOutcome::NotNeeded);
-        // The same point one step ahead is judged.
-        path.insert(0, v2(-6.0, 0.0));
-        req.path = path.into();
-        assert!(horizon_violated(&req, settings.horizon_points));
-    }
+    use crate::math::geometry::v2;
 
-    #[test]
-    fn a_point_no_placement_from_here_can_fix_is_deferred_until_it_is_near() {
-        use crate::math::geometry::v2;
+    /// A request at q_0 of `path` with 4 anchors on a 20 m square about the origin, 3 spares
+    /// and the default settings.
+    fn square_request(path: Vec<Vec2>) -> (GanpSettings, PlanRequest) {
         use crate::planner::{Limits, PlannerKind};
         let settings = GanpSettings::default();
         let anchors = vec![
@@ -692,11 +661,7 @@ mod tests {
             v2(10.0, 10.0),
             v2(-10.0, 10.0),
         ];
-        // q_0..q_29 inside the square's reach, q_30 a kilometre off: 3 spares cannot put 4
-        // anchors in range there, from anywhere.
-        let mut path: Vec<Vec2> = (0..30).map(|k| v2(k as f64 * 0.2 - 3.0, 0.0)).collect();
-        path.push(v2(1000.0, 0.0));
-        let mut req = PlanRequest {
+        let req = PlanRequest {
             anchors,
             path: path.into(),
             index: 0,
@@ -707,6 +672,30 @@ mod tests {
             pattern_start: 0,
             verified_until: None,
         };
+        (settings, req)
+    }
+
+    #[test]
+    fn the_present_point_does_not_trigger_a_plan() {
+        // q_0 out of range of every anchor (no fix there), the rest inside the square.
+        let mut path: Vec<Vec2> = vec![v2(200.0, 0.0)];
+        path.extend((0..10).map(|k| v2(k as f64 - 5.0, 0.0)));
+        let (settings, mut req) = square_request(path.clone());
+        assert!(!horizon_violated(&req, settings.horizon_points));
+        assert_eq!(plan(&req, &settings), PlanOutcome::NotNeeded);
+        // The same point one step ahead is judged.
+        path.insert(0, v2(-6.0, 0.0));
+        req.path = path.into();
+        assert!(horizon_violated(&req, settings.horizon_points));
+    }
+
+    #[test]
+    fn a_point_no_placement_from_here_can_fix_is_deferred_until_it_is_near() {
+        // q_0..q_29 inside the square's reach, q_30 a kilometre off: 3 spares cannot put 4
+        // anchors in range there, from anywhere.
+        let mut path: Vec<Vec2> = (0..30).map(|k| v2(k as f64 * 0.2 - 3.0, 0.0)).collect();
+        path.push(v2(1000.0, 0.0));
+        let (settings, mut req) = square_request(path);
         match plan(&req, &settings) {
             PlanOutcome::Deferred { reason, .. } => {
                 assert!(reason.contains("keeps q_30"), "{reason}")
