@@ -152,8 +152,13 @@ pub struct SerialSection {
     pub baud: u32,
     /// PANS interface.
     pub interface: Interface,
-    /// Location update rate, Hz (1..=10; sets `aurs` and the TLV poll rate).
+    /// Location update rate, Hz (1..=10; sets `aurs`, and the TLV `dwm_loc_get` rate when the
+    /// status is not polled).
     pub update_rate_hz: f64,
+    /// TLV: `dwm_status_get` polls per second, `dwm_loc_get` as soon as a location is flagged
+    /// (0: `dwm_loc_get` at `update_rate_hz`, each answer up to an update period old).
+    #[serde(default = "default_ready_poll_hz")]
+    pub ready_poll_hz: f64,
     /// Ranges older than this are not used, seconds.
     pub stale_after_s: f64,
     /// Reconnect backoff: first delay and cap, seconds.
@@ -457,6 +462,10 @@ where
         .map_err(|e| layer_error(name, e))
 }
 
+fn default_ready_poll_hz() -> f64 {
+    50.0
+}
+
 fn range(key: &str, v: f64, lo: f64, hi: f64) -> Result<(), ConfigError> {
     if v.is_finite() && v >= lo && v <= hi {
         Ok(())
@@ -581,6 +590,9 @@ pub fn validate(c: &DaemonConfig) -> Result<(), ConfigError> {
     }
     range("serial.update_rate_hz", c.serial.update_rate_hz, 0.1, 10.0)?;
     range("serial.stale_after_s", c.serial.stale_after_s, 0.05, 10.0)?;
+    if c.serial.ready_poll_hz != 0.0 {
+        range("serial.ready_poll_hz", c.serial.ready_poll_hz, 1.0, 200.0)?;
+    }
     range(
         "serial.reconnect_initial_s",
         c.serial.reconnect_initial_s,
@@ -758,6 +770,24 @@ mod tests {
             .unwrap_err()
             .to_string();
         assert!(e.contains("both true"), "{e}");
+    }
+
+    #[test]
+    fn the_tlv_status_poll_rate_is_off_or_within_its_range() {
+        let c = load(&Sources::default()).unwrap();
+        assert_eq!(c.serial.ready_poll_hz, 50.0);
+        let off = with_override(&c, "serial.ready_poll_hz", "0.0").unwrap();
+        assert_eq!(off.serial.ready_poll_hz, 0.0);
+        for bad in ["0.5", "500.0", "-1.0"] {
+            let e = with_override(&c, "serial.ready_poll_hz", bad)
+                .unwrap_err()
+                .0;
+            assert!(e.contains("key `serial.ready_poll_hz`"), "{bad}: {e}");
+        }
+        let e = with_override(&c, "serial.ready_poll_hz", "\"fast\"")
+            .unwrap_err()
+            .0;
+        assert!(e.contains("serial.ready_poll_hz"), "{e}");
     }
 
     #[test]

@@ -618,6 +618,16 @@ fn ardupilot_flies_the_corridor_and_the_l_corridor() {
     std::fs::write(&p, listed).unwrap();
     let tag = "ardupilot-tlv-corridor-60m-listed";
     let r = fly_with(&p, Autopilot::Ardupilot, Interface::Tlv, None, tag);
+    // The module's status flags each location: it was never polled blind.
+    let log = ganpd::record::read_file(Path::new(&r.daemon.flight_log)).unwrap();
+    let fell_back: Vec<&String> = log
+        .iter()
+        .filter_map(|x| match x {
+            Record::SerialInput { what, .. } if what.contains("polling dwm_loc_get") => Some(what),
+            _ => None,
+        })
+        .collect();
+    assert!(fell_back.is_empty(), "{tag}: {fell_back:?}");
     judge(&r, tag);
     assert!(
         r.daemon.events.iter().all(|e| !matches!(

@@ -196,6 +196,7 @@ async fn check_serial(cfg: &DaemonConfig, s: &Scenario, wait_s: f64) -> Vec<Find
     let mut session = Session::new(&SessionSettings {
         interface: cfg.serial.interface,
         update_rate_hz: cfg.serial.update_rate_hz,
+        ready_poll_hz: cfg.serial.ready_poll_hz,
         stale_after_s: cfg.serial.stale_after_s,
         shell_timing: SessionTiming::default(),
     });

@@ -1,9 +1,17 @@
 //! The serial session with the onboard DWM1001, either interface, without I/O.
 //!
-//! [`TlvSession`] polls `dwm_loc_get` in generic (TLV) mode: one request per update period,
-//! the reply taken as complete when 20 ms pass without a byte, queued requests (the
-//! become-an-anchor sequence) sent one per answer, and the module's repeated answer (it repeats
-//! its last ranges when nothing new was measured) dropped once older than `stale_after_s`.
+//! [`TlvSession`] runs generic (TLV) mode. It polls `dwm_status_get` `ready_poll_hz` times a
+//! second, one request on the line at a time, and asks `dwm_loc_get` as soon as the status flags
+//! a new location: the location is then at most one status period old when it arrives, where
+//! polling `dwm_loc_get` at the module's own rate hands on answers up to a whole update period
+//! old (at 10 Hz and 1 m/s, 5 cm of lag on average, and as much scatter). A module that refuses
+//! or does not answer the status 3 times running, or never flags a location, is polled
+//! `dwm_loc_get` once per update period instead (the only mode with `ready_poll_hz = 0`); a
+//! flagging module that flags nothing for 3 update periods still gets one `dwm_loc_get`
+//! (its answer's staleness decides). A lone status reply is taken as complete when 20 ms pass
+//! without a byte; queued requests (the become-an-anchor sequence) go one per answer; the
+//! module's repeated answer (it repeats its last ranges when nothing new was measured) is
+//! dropped once older than `stale_after_s`.
 //! [`Session`] is that or the shell session ([`ShellSession`] with its `lec` decoder) behind one
 //! interface: bytes and times in; bytes for the port, locations and notes out.
 
@@ -16,6 +24,13 @@ use std::collections::VecDeque;
 const TLV_QUIET_S: f64 = 0.02;
 /// After the port opens, wait this long for the `quit` to take effect before polling, seconds.
 const TLV_FIRST_POLL_S: f64 = 0.3;
+/// A request unanswered this long is given up (the module answers within 1 s), seconds.
+const TLV_ANSWER_TIMEOUT_S: f64 = 1.0;
+/// Status requests refused or unanswered this many times running: poll the location instead.
+const STATUS_FAILURES: u32 = 3;
+/// A flagging module that flags nothing for this many update periods still gets a
+/// `dwm_loc_get`; one that never flagged a location by then is polled instead.
+const UNFLAGGED_PERIODS: f64 = 3.0;
 
 /// What the session has for the daemon.
 #[derive(Debug, Clone, PartialEq)]
@@ -31,12 +46,33 @@ pub enum SessionEvent {
 pub struct SessionSettings {
     /// Which interface.
     pub interface: Interface,
-    /// TLV: polls per second.
+    /// TLV: the module's location updates per second (the `dwm_loc_get` rate without the
+    /// status).
     pub update_rate_hz: f64,
+    /// TLV: `dwm_status_get` polls per second; 0: poll `dwm_loc_get` at the update rate.
+    pub ready_poll_hz: f64,
     /// TLV: an unchanged answer older than this is stale, seconds.
     pub stale_after_s: f64,
     /// Shell: the session's timers.
     pub shell_timing: SessionTiming,
+}
+
+/// How the TLV session learns of a new location.
+#[derive(Debug, Clone, Copy, PartialEq)]
+enum Readiness {
+    /// `dwm_status_get` asked, not yet answered with flags.
+    Probing,
+    /// The module answers its status: `dwm_loc_get` when it flags a location.
+    Flagged,
+    /// `dwm_loc_get` once per update period.
+    Polled,
+}
+
+/// A request on the line, waiting for its answer.
+#[derive(Debug, Clone, Copy, PartialEq)]
+enum Pending {
+    Status,
+    Location,
 }
 
 /// The TLV polling session.
@@ -44,6 +80,17 @@ pub struct SessionSettings {
 pub struct TlvSession {
     dec: TlvDecoder,
     period_s: f64,
+    /// Seconds between status polls (`None`: the status is not polled).
+    ready_period_s: Option<f64>,
+    readiness: Readiness,
+    /// The request waiting for its answer, and when it was sent.
+    pending: Option<(Pending, f64)>,
+    /// Status requests refused or unanswered in a row.
+    status_failures: u32,
+    /// A location was ever flagged since the port opened.
+    flagged_once: bool,
+    /// When `dwm_loc_get` was last sent (or the status polling began).
+    last_location_request: f64,
     stale_after_s: f64,
     next_poll: f64,
     last_byte: Option<f64>,
@@ -64,12 +111,20 @@ fn tlv_ranges(f: &LocationFrame) -> Vec<(u16, u32)> {
 }
 
 impl TlvSession {
-    /// A session polling `update_rate_hz` times a second; call [`TlvSession::connected`] when
-    /// the port opens.
-    pub fn new(update_rate_hz: f64, stale_after_s: f64) -> Self {
+    /// A session for a module measuring `update_rate_hz` times a second, polling its status
+    /// `ready_poll_hz` times a second (0: polling `dwm_loc_get` at `update_rate_hz`); call
+    /// [`TlvSession::connected`] when the port opens.
+    pub fn new(update_rate_hz: f64, ready_poll_hz: f64, stale_after_s: f64) -> Self {
+        let ready_period_s = (ready_poll_hz > 0.0).then(|| 1.0 / ready_poll_hz);
         Self {
             dec: TlvDecoder::new(),
             period_s: 1.0 / update_rate_hz,
+            ready_period_s,
+            readiness: Readiness::Polled,
+            pending: None,
+            status_failures: 0,
+            flagged_once: false,
+            last_location_request: 0.0,
             stale_after_s,
             next_poll: f64::INFINITY,
             last_byte: None,
@@ -89,11 +144,55 @@ impl TlvSession {
         // frame, answered with an error and otherwise harmless.
         self.out.push_back(b"quit\r".to_vec());
         self.next_poll = now + TLV_FIRST_POLL_S;
+        self.readiness = if self.ready_period_s.is_some() {
+            Readiness::Probing
+        } else {
+            Readiness::Polled
+        };
+        self.pending = None;
+        self.status_failures = 0;
+        self.flagged_once = false;
+        self.last_location_request = self.next_poll;
     }
 
     /// The port closed: no polling until it opens again.
     pub fn disconnected(&mut self) {
         self.next_poll = f64::INFINITY;
+        self.pending = None;
+    }
+
+    /// Whether the status is polled now (the session learns of locations from its flags).
+    pub fn polls_status(&self) -> bool {
+        self.readiness != Readiness::Polled
+    }
+
+    /// Give up the status: poll `dwm_loc_get` once per update period from `now`, and say why.
+    fn poll_locations(&mut self, now: f64, why: String) {
+        self.readiness = Readiness::Polled;
+        self.pending = None;
+        if self.next_poll.is_finite() {
+            self.next_poll = now;
+        }
+        self.events.push_back(SessionEvent::Unusable(format!(
+            "{why}: polling dwm_loc_get at {:.1} Hz",
+            1.0 / self.period_s
+        )));
+    }
+
+    /// A status request was refused or went unanswered at `now`.
+    fn status_failed(&mut self, now: f64, why: &str) {
+        self.status_failures += 1;
+        if self.status_failures >= STATUS_FAILURES {
+            let n = self.status_failures;
+            self.poll_locations(now, format!("dwm_status_get {why} {n} times running"));
+        }
+    }
+
+    /// Ask for the location now.
+    fn request_location(&mut self, now: f64) {
+        self.out.push_back(tlv::LOC_GET.to_vec());
+        self.pending = Some((Pending::Location, now));
+        self.last_location_request = now;
     }
 
     /// Bytes read at `now`.
@@ -113,6 +212,9 @@ impl TlvSession {
         while let Some(ev) = self.dec.next_event(end_of_burst) {
             match ev {
                 TlvEvent::Location(f) => {
+                    if matches!(self.pending, Some((Pending::Location, _))) {
+                        self.pending = None;
+                    }
                     let r = tlv_ranges(&f);
                     if r == self.last_ranges {
                         if now - self.last_change > self.stale_after_s {
@@ -130,6 +232,29 @@ impl TlvSession {
                         "TLV error {code} ({}) at byte {offset}",
                         tlv::status_text(code)
                     )));
+                    match self.pending.take() {
+                        Some((Pending::Status, _)) if self.polls_status() => {
+                            self.status_failed(now, "refused");
+                        }
+                        // A refused location request: the next poll asks again.
+                        Some((Pending::Location, _)) | Some((Pending::Status, _)) | None => {}
+                    }
+                }
+                TlvEvent::Flags { flags, .. } => {
+                    if !matches!(self.pending, Some((Pending::Status, _))) {
+                        continue;
+                    }
+                    self.pending = None;
+                    self.status_failures = 0;
+                    if self.readiness == Readiness::Probing {
+                        self.readiness = Readiness::Flagged;
+                        self.last_location_request = now;
+                    }
+                    // Asked only while polling (not in the become-an-anchor sequence).
+                    if flags & tlv::STATUS_LOC_READY != 0 && self.next_poll.is_finite() {
+                        self.flagged_once = true;
+                        self.request_location(now);
+                    }
                 }
                 TlvEvent::Skipped { offset, count } => self.events.push_back(
                     SessionEvent::Unusable(format!("{count} TLV bytes skipped at byte {offset}")),
@@ -150,15 +275,46 @@ impl TlvSession {
         self.next_poll.min(quiet)
     }
 
-    /// Advance the timers to `now`: end a reply gone quiet, send the next poll.
+    /// Advance the timers to `now`: end a reply gone quiet, give up an unanswered request,
+    /// send the next poll.
     pub fn handle_timeout(&mut self, now: f64) {
         if self.last_byte.is_some_and(|b| now >= b + TLV_QUIET_S) {
             self.last_byte = None;
             self.drain(now, true);
         }
-        if now >= self.next_poll {
-            self.out.push_back(tlv::LOC_GET.to_vec());
-            self.next_poll = now + self.period_s;
+        if let Some((what, at)) = self.pending {
+            if now - at >= TLV_ANSWER_TIMEOUT_S {
+                self.pending = None;
+                if what == Pending::Status && self.polls_status() {
+                    self.status_failed(now, "unanswered");
+                }
+            }
+        }
+        if now < self.next_poll {
+            return;
+        }
+        match (self.readiness, self.ready_period_s) {
+            (Readiness::Polled, _) | (_, None) => {
+                self.out.push_back(tlv::LOC_GET.to_vec());
+                self.last_location_request = now;
+                self.next_poll = now + self.period_s;
+            }
+            (_, Some(ready_period)) => {
+                self.next_poll = now + ready_period;
+                if self.pending.is_some() {
+                    return;
+                }
+                let quiet = now - self.last_location_request >= UNFLAGGED_PERIODS * self.period_s;
+                if quiet && self.readiness == Readiness::Flagged && !self.flagged_once {
+                    self.poll_locations(now, "dwm_status_get never flagged a location".into());
+                    self.handle_timeout(now);
+                } else if quiet && self.readiness == Readiness::Flagged {
+                    self.request_location(now);
+                } else {
+                    self.out.push_back(tlv::STATUS_GET.to_vec());
+                    self.pending = Some((Pending::Status, now));
+                }
+            }
         }
     }
 
@@ -209,7 +365,11 @@ impl Session {
                 out: VecDeque::new(),
                 events: VecDeque::new(),
             },
-            Interface::Tlv => Session::Tlv(TlvSession::new(s.update_rate_hz, s.stale_after_s)),
+            Interface::Tlv => Session::Tlv(TlvSession::new(
+                s.update_rate_hz,
+                s.ready_poll_hz,
+                s.stale_after_s,
+            )),
         }
     }
 
@@ -347,7 +507,7 @@ mod tests {
 
     #[test]
     fn tlv_polls_at_the_rate_and_drops_a_repeated_answer_once_stale() {
-        let mut s = TlvSession::new(10.0, 0.5);
+        let mut s = TlvSession::new(10.0, 0.0, 0.5);
         s.connected(0.0);
         assert_eq!(transmit(&mut s), vec![b"quit\r".to_vec()]);
         assert!((s.poll_timeout() - 0.3).abs() < 1e-12);
@@ -374,9 +534,152 @@ mod tests {
         assert_eq!(s.poll_timeout(), f64::INFINITY);
     }
 
+    /// Bytes of a status answer with the location flagged or not.
+    fn status(ready: bool) -> Vec<u8> {
+        let ready = if ready { tlv::STATUS_LOC_READY } else { 0 };
+        tlv::encode_status_response(ready | tlv::STATUS_UWBMAC_JOINED)
+    }
+
+    fn notes(s: &mut TlvSession) -> Vec<String> {
+        std::iter::from_fn(|| s.poll_event())
+            .filter_map(|e| match e {
+                SessionEvent::Unusable(w) => Some(w),
+                SessionEvent::Location(_) => None,
+            })
+            .collect()
+    }
+
+    #[test]
+    fn tlv_asks_the_location_as_soon_as_the_status_flags_it() {
+        let mut s = TlvSession::new(10.0, 50.0, 0.5);
+        s.connected(0.0);
+        transmit(&mut s);
+        s.handle_timeout(0.3);
+        assert_eq!(transmit(&mut s), vec![tlv::STATUS_GET.to_vec()]);
+        // One request on the line: nothing more while it is unanswered.
+        s.handle_timeout(0.32);
+        assert!(transmit(&mut s).is_empty());
+        s.handle_bytes(0.325, &status(false));
+        assert!(transmit(&mut s).is_empty(), "no location flagged");
+        assert!(s.polls_status());
+        s.handle_timeout(0.34);
+        assert_eq!(transmit(&mut s), vec![tlv::STATUS_GET.to_vec()]);
+        // Flagged: dwm_loc_get at once, on the answer's arrival, not at the next poll.
+        s.handle_bytes(0.345, &status(true));
+        assert_eq!(transmit(&mut s), vec![tlv::LOC_GET.to_vec()]);
+        s.handle_timeout(0.36);
+        assert!(transmit(&mut s).is_empty(), "the location is on the line");
+        s.handle_bytes(0.352, &tlv::encode_loc_get_response(&frame(3.0)));
+        assert!(matches!(s.poll_event(), Some(SessionEvent::Location(_))));
+        s.handle_timeout(0.38);
+        assert_eq!(transmit(&mut s), vec![tlv::STATUS_GET.to_vec()]);
+        // A status answer nobody asked for (a late one) asks for nothing.
+        s.handle_bytes(0.385, &status(false));
+        s.handle_bytes(0.386, &status(true));
+        assert!(transmit(&mut s).is_empty());
+    }
+
+    #[test]
+    fn tlv_polls_the_location_when_the_status_is_refused_unanswered_or_never_flags() {
+        // Refused three times running (early firmware without dwm_status_get).
+        let mut s = TlvSession::new(10.0, 50.0, 0.5);
+        s.connected(0.0);
+        transmit(&mut s);
+        let mut t = 0.3;
+        for _ in 0..STATUS_FAILURES {
+            s.handle_timeout(t);
+            assert_eq!(transmit(&mut s), vec![tlv::STATUS_GET.to_vec()]);
+            s.handle_bytes(t + 0.005, &[0x40, 0x01, 0x01]);
+            s.handle_timeout(t + 0.005 + TLV_QUIET_S);
+            t += 0.04;
+        }
+        assert!(!s.polls_status());
+        let n = notes(&mut s);
+        assert!(
+            n.last().unwrap()
+                == "dwm_status_get refused 3 times running: polling dwm_loc_get at 10.0 Hz",
+            "{n:?}"
+        );
+        s.handle_timeout(t);
+        assert_eq!(transmit(&mut s), vec![tlv::LOC_GET.to_vec()]);
+        s.handle_timeout(t + 0.05);
+        assert!(transmit(&mut s).is_empty(), "one poll per update period");
+        s.handle_timeout(t + 0.1);
+        assert_eq!(transmit(&mut s), vec![tlv::LOC_GET.to_vec()]);
+
+        // Never answered: each request is given up after a second.
+        let mut s = TlvSession::new(10.0, 50.0, 0.5);
+        s.connected(0.0);
+        transmit(&mut s);
+        let mut t = 0.3;
+        let mut sent = 0;
+        while s.polls_status() && t < 10.0 {
+            s.handle_timeout(t);
+            sent += transmit(&mut s)
+                .iter()
+                .filter(|b| **b == tlv::STATUS_GET)
+                .count();
+            t += 0.01;
+        }
+        assert_eq!(sent, 3, "one request a second");
+        assert!((3.2..3.4).contains(&t), "{t}");
+        assert!(notes(&mut s)[0].starts_with("dwm_status_get unanswered 3 times running"));
+
+        // Answered, but no location flagged in 3 update periods.
+        let mut s = TlvSession::new(10.0, 50.0, 0.5);
+        s.connected(0.0);
+        transmit(&mut s);
+        let (mut t, mut last) = (0.3, Vec::new());
+        while s.polls_status() && t < 2.0 {
+            s.handle_timeout(t);
+            last = transmit(&mut s);
+            if last.contains(&tlv::STATUS_GET.to_vec()) {
+                s.handle_bytes(t + 0.002, &status(false));
+            }
+            t += 0.005;
+        }
+        assert!((0.6..0.65).contains(&t), "{t}");
+        assert_eq!(last, vec![tlv::LOC_GET.to_vec()]);
+        assert!(notes(&mut s)[0].starts_with("dwm_status_get never flagged a location"));
+    }
+
+    #[test]
+    fn a_flagging_module_gone_quiet_still_gets_a_location_request() {
+        let mut s = TlvSession::new(10.0, 50.0, 0.5);
+        s.connected(0.0);
+        transmit(&mut s);
+        s.handle_timeout(0.3);
+        transmit(&mut s);
+        s.handle_bytes(0.302, &status(true));
+        assert_eq!(transmit(&mut s), vec![tlv::LOC_GET.to_vec()]);
+        s.handle_bytes(0.304, &tlv::encode_loc_get_response(&frame(3.0)));
+        // Then nothing flagged (a UWB dropout): a location request every 3 update periods,
+        // status polls between them, and the status is still polled.
+        let (mut t, mut locs, mut stats) = (0.32, Vec::new(), 0);
+        while t < 1.3 {
+            s.handle_timeout(t);
+            for b in transmit(&mut s) {
+                if b == tlv::LOC_GET {
+                    locs.push(t);
+                    s.handle_bytes(t + 0.002, &tlv::encode_loc_get_response(&frame(3.0)));
+                } else {
+                    stats += 1;
+                    s.handle_bytes(t + 0.002, &status(false));
+                }
+            }
+            t += 0.005;
+        }
+        assert!(s.polls_status());
+        assert_eq!(locs.len(), 3, "{locs:?}");
+        // 3 update periods after the last request (0.302), at the next status poll.
+        assert!((0.6..0.63).contains(&locs[0]), "{locs:?}");
+        assert!((locs[2] - locs[0] - 0.6).abs() < 0.03, "{locs:?}");
+        assert!(stats > 30, "{stats}");
+    }
+
     #[test]
     fn tlv_sends_queued_requests_one_per_answer_and_names_bad_bytes() {
-        let mut s = TlvSession::new(10.0, 0.5);
+        let mut s = TlvSession::new(10.0, 0.0, 0.5);
         s.connected(0.0);
         transmit(&mut s);
         s.become_anchor([1000, 2000, 0]);
@@ -416,6 +719,7 @@ mod tests {
         let settings = SessionSettings {
             interface: Interface::Shell,
             update_rate_hz: 10.0,
+            ready_poll_hz: 50.0,
             stale_after_s: 0.5,
             shell_timing: SessionTiming::default(),
         };

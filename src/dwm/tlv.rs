@@ -1,6 +1,8 @@
 //! Generic (TLV) mode: `[type u8][len u8][value; len]`, integers little-endian.
 //!
-//! The daemon polls `dwm_loc_get` (`0C 00`). A tag answers
+//! The daemon polls `dwm_status_get` (`32 00`, answered `40 01 00 5A LL flags`) and asks for
+//! the location when its bit 0 says a new one is ready, or polls `dwm_loc_get` (`0C 00`) at the
+//! update rate on a module that does not answer the status. A tag answers `dwm_loc_get`
 //!
 //! ```text
 //! 40 01 <err>                                    status, 0 = ok
@@ -20,11 +22,19 @@ use super::{AnchorRange, LocationFrame};
 pub const LOC_GET: [u8; 2] = [0x0C, 0x00];
 /// `dwm_pos_get` request.
 pub const POS_GET: [u8; 2] = [0x02, 0x00];
+/// `dwm_status_get` request: answered `40 01 00 5A LL flags` (LL 1 on early firmware, 2 on
+/// PANS R2), flag bit 0 = a new location is ready.
+pub const STATUS_GET: [u8; 2] = [0x32, 0x00];
+/// `dwm_status_get`'s "location data ready" flag.
+pub const STATUS_LOC_READY: u16 = 1 << 0;
+/// `dwm_status_get`'s "joined the UWB network" flag.
+pub const STATUS_UWBMAC_JOINED: u16 = 1 << 1;
 
 const T_STATUS: u8 = 0x40;
 const T_POS: u8 = 0x41;
 const T_RANGES_ANCHOR: u8 = 0x48;
 const T_RANGES_TAG: u8 = 0x49;
+const T_FLAGS: u8 = 0x5A;
 
 /// Status codes of the `40 01 <err>` item.
 pub fn status_text(code: u8) -> &'static str {
@@ -48,6 +58,8 @@ pub enum TlvEvent {
     Error { code: u8, offset: u64 },
     /// A status-ok answer with no location items (e.g. to another request).
     Ok { offset: u64 },
+    /// A `dwm_status_get` answer: the module's status flags ([`STATUS_LOC_READY`], ...).
+    Flags { flags: u16, offset: u64 },
     /// Bytes dropped while resynchronising, from `offset`.
     Skipped { offset: u64, count: usize },
 }
@@ -76,6 +88,7 @@ fn item(buf: &[u8]) -> Item<'_> {
         T_POS => len == 13,
         T_RANGES_TAG => len >= 1 && (len - 1) % 20 == 0,
         T_RANGES_ANCHOR => len >= 1,
+        T_FLAGS => len == 1 || len == 2,
         _ => false,
     };
     if !ok {
@@ -204,6 +217,16 @@ impl TlvDecoder {
                         continue 'answers;
                     }
                     Item::Incomplete | Item::Invalid | Item::Found(T_STATUS, _) => break,
+                    // A status answer: its one item, alone after the status.
+                    Item::Found(T_FLAGS, v) if position.is_none() => {
+                        let flags = u16::from(v[0]) | v.get(1).map_or(0, |h| u16::from(*h) << 8);
+                        k += 2 + v.len();
+                        if let Some(e) = self.flush_skipped() {
+                            return Some(e);
+                        }
+                        self.consume(k);
+                        return Some(TlvEvent::Flags { flags, offset });
+                    }
                     Item::Found(T_POS, v) => {
                         position = Some((
                             [mm(i32_at(v, 0)), mm(i32_at(v, 4)), mm(i32_at(v, 8))],
@@ -283,6 +306,12 @@ impl TlvDecoder {
             .take()
             .map(|(offset, count)| TlvEvent::Skipped { offset, count })
     }
+}
+
+/// A tag's answer to `dwm_status_get`: status ok and the flags, two bytes (PANS R2).
+pub fn encode_status_response(flags: u16) -> Vec<u8> {
+    let [lo, hi] = flags.to_le_bytes();
+    vec![T_STATUS, 1, 0, T_FLAGS, 2, lo, hi]
 }
 
 /// The TLV requests that turn the module into an anchor at `pos_mm` (millimetres):
@@ -426,6 +455,37 @@ mod tests {
             got.extend(all(&mut d, false));
         }
         assert_eq!(got, vec![TlvEvent::Location(frame())]);
+    }
+
+    #[test]
+    fn status_answers_of_one_and_two_flag_bytes_decode_between_locations() {
+        let mut d = TlvDecoder::new();
+        // Early firmware's one byte (ready), PANS R2's two (joined only), then a location.
+        d.push(&[0x40, 0x01, 0x00, 0x5A, 0x01, 0x03]);
+        d.push(&encode_status_response(STATUS_UWBMAC_JOINED | 0x0100));
+        d.push(&encode_loc_get_response(&frame()));
+        assert_eq!(
+            all(&mut d, false),
+            vec![
+                TlvEvent::Flags {
+                    flags: 0x03,
+                    offset: 0
+                },
+                TlvEvent::Flags {
+                    flags: 0x0102,
+                    offset: 6
+                },
+                TlvEvent::Location(frame()),
+            ]
+        );
+        // A flags item of 3 bytes is no status answer: skipped, and named.
+        let mut d = TlvDecoder::new();
+        d.push(&[0x40, 0x01, 0x00, 0x5A, 0x03, 0x01, 0x00, 0x00]);
+        let got = all(&mut d, true);
+        assert!(
+            got.iter().all(|e| !matches!(e, TlvEvent::Flags { .. })),
+            "{got:?}"
+        );
     }
 
     #[test]

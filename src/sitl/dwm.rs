@@ -9,14 +9,17 @@
 //!   a toggle; `quit` returns to TLV mode, and a stream left running resumes on the next entry;
 //!   the first line of a new stream sometimes carries the prompt (`dwm> DIST,...`).
 //! - TLV: `dwm_loc_get` (0C 00) answers with the latest measurement (the same one again if
-//!   polled faster than the module measures); `dwm_pos_set`, `dwm_cfg_anchor_set` and
-//!   `dwm_reset` switch the node to an anchor.
+//!   polled faster than the module measures); `dwm_status_get` (32 00) answers the flags, bit 0
+//!   set from a measurement until the next status read or `dwm_loc_get`, bit 1 (joined) always;
+//!   `dwm_pos_set`, `dwm_cfg_anchor_set` and `dwm_reset` switch the node to an anchor.
 //! - Ranges: at most 4 per update, the 4 nearest (the firmware's choice, not the best PDoP),
 //!   within rho^m, with the linear bias and Gaussian noise of the calibration, dropouts, and
 //!   long non-line-of-sight errors on an anchor during a burst.
 
 use crate::dwm::shell::encode_lec;
-use crate::dwm::tlv::encode_loc_get_response;
+use crate::dwm::tlv::{
+    STATUS_LOC_READY, STATUS_UWBMAC_JOINED, encode_loc_get_response, encode_status_response,
+};
 use crate::dwm::{AnchorRange, LocationFrame};
 use crate::math::ranging::RangeCalibration;
 use rand::{Rng, SeedableRng};
@@ -57,6 +60,8 @@ pub struct DwmEmulator {
     out: Vec<u8>,
     next_update: f64,
     latest: LocationFrame,
+    /// A measurement was made since the status or the location was last read.
+    loc_ready: bool,
     prompt_quirk_pending: bool,
     anchor_cfg: bool,
     nlos_until: HashMap<u16, f64>,
@@ -92,6 +97,7 @@ impl DwmEmulator {
                 ranges: Vec::new(),
                 position: None,
             },
+            loc_ready: false,
             prompt_quirk_pending: false,
             anchor_cfg: false,
             nlos_until: HashMap::new(),
@@ -158,8 +164,18 @@ impl DwmEmulator {
         self.lone_cr_at = None;
         match data {
             [0x0C, 0x00] => {
+                self.loc_ready = false;
                 let f = self.latest.clone();
                 self.out.extend(encode_loc_get_response(&f));
+            }
+            [0x32, 0x00] => {
+                let ready = if std::mem::take(&mut self.loc_ready) {
+                    STATUS_LOC_READY
+                } else {
+                    0
+                };
+                self.out
+                    .extend(encode_status_response(ready | STATUS_UWBMAC_JOINED));
             }
             [0x01, 13, rest @ ..] if rest.len() == 13 => {
                 let v =
@@ -290,6 +306,7 @@ impl DwmEmulator {
             ranges,
             position: None,
         };
+        self.loc_ready = true;
         if self.mode == Mode::Shell && self.streaming {
             if self.prompt_quirk_pending {
                 self.prompt_quirk_pending = false;
@@ -395,5 +412,22 @@ mod tests {
         let b = e.poll_output().unwrap();
         assert_eq!(&b[..3], &[0x40, 0x01, 0x00]);
         assert_eq!(b[3], 0x41);
+        // dwm_status_get flags a measurement once: read, the flag is down until the next one.
+        let status = |e: &mut DwmEmulator, t: f64| {
+            e.handle_input(t, &[0x32, 0x00]);
+            e.poll_output().unwrap()
+        };
+        assert_eq!(
+            status(&mut e, 1.15),
+            vec![0x40, 0x01, 0x00, 0x5A, 0x02, 0x02, 0x00]
+        );
+        e.tick(1.2, [1.0, 1.0, 1.0], &ANCHORS);
+        assert_eq!(status(&mut e, 1.21)[5], 0x03);
+        assert_eq!(status(&mut e, 1.22)[5], 0x02);
+        // ... and so does dwm_loc_get.
+        e.tick(1.3, [1.0, 1.0, 1.0], &ANCHORS);
+        e.handle_input(1.31, &[0x0C, 0x00]);
+        let _ = e.poll_output();
+        assert_eq!(status(&mut e, 1.32)[5], 0x02);
     }
 }

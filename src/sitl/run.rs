@@ -645,8 +645,21 @@ async fn fly(o: &SitlOptions, scen_path: &Path) -> Result<SitlReport, String> {
             }
         }
         if let Some((_, rx)) = device.as_mut() {
+            let mut wrote = false;
             while let Ok(b) = rx.try_recv() {
                 world.lock().expect("world").dwm.handle_input(now, &b);
+                wrote = true;
+            }
+            // A module answers a request within a millisecond or two: the answer goes out in
+            // this tick, not with the next one's measurements (20 simulated ms later at 10x,
+            // which in TLV mode put a tick of age on every polled location).
+            let answer = wrote
+                .then(|| world.lock().expect("world").dwm.poll_output())
+                .flatten();
+            if let (Some(b), Some((wr, _))) = (answer, device.as_mut()) {
+                if wr.write_all(&b).await.is_err() {
+                    device = None;
+                }
             }
         }
         if link_up {
