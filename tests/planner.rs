@@ -295,6 +295,34 @@ fn lookahead_never_places_more_than_greedy_under_the_nearest_4_and_every_plan_re
     }
 }
 
+/// The blind relief (`[lookahead] blind_relief = true, beam = 6`) flies the tight tunnel
+/// (p^m 1.3, rho^m 40 m) to its end under the nearest 4, where every planner with the paper's
+/// detour rule stops; every plan re-checked, 0 truth rows above p^m, and fewer anchors than
+/// the greedy needed there (37).
+#[test]
+fn the_blind_relief_flies_the_tight_tunnel() {
+    let f = all_scenarios()
+        .into_iter()
+        .find(|f| f.ends_with("tight-tunnel.toml"))
+        .expect("tight-tunnel.toml");
+    let mut s = Scenario::load(&f).unwrap();
+    s.selection = ganpd::math::pdop::Selection::Nearest;
+    let plain = flown_and_rechecked(&s, PlannerChoice::Lookahead);
+    s.lookahead.blind_relief = true;
+    s.lookahead.beam = 6;
+    let relieved = flown_and_rechecked(&s, PlannerChoice::Lookahead);
+    println!(
+        "tight tunnel, nearest 4: lookahead {} ({}), with the relief {} ({})",
+        plain.metrics.anchors_deployed,
+        plain.completion(),
+        relieved.metrics.anchors_deployed,
+        relieved.completion()
+    );
+    assert!(relieved.metrics.completed, "{:?}", relieved.reason);
+    assert_eq!(relieved.metrics.violations, 0);
+    assert!(relieved.metrics.anchors_deployed < 37);
+}
+
 struct GanpSettingsView {
     n: usize,
 }

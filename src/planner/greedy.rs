@@ -146,6 +146,18 @@ fn bounds(pts: &[Vec2]) -> (Vec2, Vec2) {
 }
 
 /// Lattice points within `reach` of the polyline `pts`.
+/// With [`Limits::blind_relief`], drop the sites within half a tie margin of the blind radius
+/// about any of `pts`: a drop lands a few centimetres off its site, and on the other side of
+/// that radius the point's planning PDoP is another (its bearing counted or not). Without the
+/// relief the detour's reserve covers it.
+fn off_blind_edges(cands: &mut Vec<Vec2>, pts: &[Vec2], limits: &Limits) {
+    let Some(blind) = limits.relief_radius_m() else {
+        return;
+    };
+    let half = 0.5 * limits.tie_margin_m;
+    cands.retain(|c| pts.iter().all(|q| ((c - q).norm() - blind).abs() >= half));
+}
+
 fn lattice_near(pts: &[Vec2], reach: f64, grid: f64) -> Vec<Vec2> {
     let (lo, hi) = bounds(pts);
     let (x0, x1) = (
@@ -414,7 +426,8 @@ pub fn rank(
         return Ranking::default();
     };
     let i = req.index;
-    let cands = lattice_near(&req.path[i..b], s.reach_m, s.grid_m);
+    let mut cands = lattice_near(&req.path[i..b], s.reach_m, s.grid_m);
+    off_blind_edges(&mut cands, &req.path[i + 1..=b], limits);
     let near = NearLists::new(req, &anchors, i, cap, limits);
     let scene = Scene {
         req,
@@ -670,6 +683,18 @@ pub(super) fn limit_steps(req: &PlanRequest) -> Vec<(Limits, bool)> {
     steps
 }
 
+/// [`limit_steps`] with `relief` ([`Limits::blind_relieved`], where the selection has a blind
+/// radius) in every step.
+pub(super) fn limit_steps_with(req: &PlanRequest, relief: bool) -> Vec<(Limits, bool)> {
+    let mut steps = limit_steps(req);
+    if relief {
+        for (l, _) in &mut steps {
+            *l = l.blind_relieved().unwrap_or(*l);
+        }
+    }
+    steps
+}
+
 /// The plan of dropping `r` (one anchor), judged over the whole timeline to its extent.
 pub(super) fn plan_of(
     req: &PlanRequest,
@@ -746,7 +771,7 @@ pub fn plan(req: &PlanRequest, s: &GreedySettings) -> PlanOutcome {
             return PlanOutcome::Plan(plan_of(req, &limits, r, s.check_spacing_m, stats));
         }
     }
-    fallback(req, s, blocking, stats)
+    fallback(req, s, blocking, stats, false)
 }
 
 /// What greedy and lookahead do when no single site helps: two sites at once
@@ -756,15 +781,17 @@ pub(super) fn fallback(
     s: &GreedySettings,
     blocking: Option<usize>,
     mut stats: PlanStats,
+    relief: bool,
 ) -> PlanOutcome {
     if req.budget >= 2 {
-        for (limits, relaxed) in limit_steps(req) {
+        for (limits, relaxed) in limit_steps_with(req, relief) {
             let (plan, evals) = pair_plan(req, &limits, s);
             stats.evaluations += evals;
             if let Some(mut p) = plan {
                 stats.horizon_points = p.horizon_end - req.index;
                 stats.fitness = p.horizon_end as f64;
                 stats.margin_relaxed = relaxed;
+                stats.blind_relief = limits.blind_relief;
                 p.stats = stats;
                 return PlanOutcome::Plan(p);
             }
@@ -789,7 +816,8 @@ pub fn pair_plan(req: &PlanRequest, limits: &Limits, s: &GreedySettings) -> (Opt
         return (None, 0);
     };
     let i = req.index;
-    let cands = lattice_near(&req.path[i..b], s.reach_m, s.grid_m.max(2.0));
+    let mut cands = lattice_near(&req.path[i..b], s.reach_m, s.grid_m.max(2.0));
+    off_blind_edges(&mut cands, &req.path[i + 1..=b], limits);
     // The pool: half the sites that lower PDoP at q_b the most on their own, half the sites
     // nearest to q_b (a pair there can replace two of its nearest 4 where one site cannot).
     let mut by_pdop: Vec<(f64, Vec2)> = cands

@@ -17,7 +17,7 @@
 //! last drop's extent; ties keep the first site's rank order. The margin is relaxed to p^m as
 //! in greedy before the request is infeasible.
 
-use super::greedy::{self, GreedySettings, Ranked, limit_steps, plan_of};
+use super::greedy::{self, GreedySettings, Ranked, limit_steps_with, plan_of};
 use super::{Limits, PlanOutcome, PlanRequest, PlanStats};
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
@@ -35,6 +35,12 @@ pub struct LookaheadSettings {
     pub depth: usize,
     /// Sites of the beam at least this far apart, metres.
     pub separation_m: f64,
+    /// Under the nearest 4, each search made twice, as given and with the detours judged with
+    /// [`crate::planner::Limits::blind_relief`], the further-reaching chain flown. Off by
+    /// default: it spends the reserve the vehicle's own excursions about a site need (README
+    /// "Planners under the tag's selection"); with `beam = 6` it is what flies the tight
+    /// tunnel.
+    pub blind_relief: bool,
 }
 
 impl Default for LookaheadSettings {
@@ -44,6 +50,7 @@ impl Default for LookaheadSettings {
             beam: 10,
             depth: 2,
             separation_m: 2.0,
+            blind_relief: false,
         }
     }
 }
@@ -170,22 +177,41 @@ pub fn plan(req: &PlanRequest, s: &LookaheadSettings) -> PlanOutcome {
     }
     let mut stats = PlanStats::default();
     let mut blocking = None;
-    for (limits, relaxed) in limit_steps(req) {
-        let ranking = greedy::rank(req, &limits, &s.greedy, s.beam.max(1), s.separation_m);
-        stats.evaluations += ranking.evaluations;
-        blocking = blocking.or(ranking.blocking);
-        if ranking.ranked.is_empty() {
-            continue;
+    let plain = limit_steps_with(req, false);
+    let relieved = limit_steps_with(req, s.blind_relief);
+    for (step, &(limits, relaxed)) in plain.iter().enumerate() {
+        // Each step judged as given and, with the relief, relieved: the chain that reaches
+        // further is flown (the one as given on a tie).
+        let mut best: Option<(Limits, Ranked, usize)> = None;
+        let relief = relieved[step].0;
+        let variants = if relief == limits {
+            &[limits][..]
+        } else {
+            &[limits, relief][..]
+        };
+        for l in variants {
+            let ranking = greedy::rank(req, l, &s.greedy, s.beam.max(1), s.separation_m);
+            stats.evaluations += ranking.evaluations;
+            blocking = blocking.or(ranking.blocking);
+            if ranking.ranked.is_empty() {
+                continue;
+            }
+            let (k, reached, evals) = search(req, l, &ranking.ranked, s);
+            stats.evaluations += evals;
+            if best.as_ref().is_none_or(|b| reached > b.2) {
+                best = Some((*l, ranking.ranked[k], reached));
+            }
         }
-        let (k, reached, evals) = search(req, &limits, &ranking.ranked, s);
-        stats.evaluations += evals;
-        let r = &ranking.ranked[k];
+        let Some((l, r, reached)) = best else {
+            continue;
+        };
         stats.horizon_points = r.extent - req.index;
         stats.fitness = reached as f64;
         stats.margin_relaxed = relaxed;
-        return PlanOutcome::Plan(plan_of(req, &limits, r, s.greedy.check_spacing_m, stats));
+        stats.blind_relief = l.blind_relief;
+        return PlanOutcome::Plan(plan_of(req, &l, &r, s.greedy.check_spacing_m, stats));
     }
-    greedy::fallback(req, &s.greedy, blocking, stats)
+    greedy::fallback(req, &s.greedy, blocking, stats, s.blind_relief)
 }
 
 #[cfg(test)]
@@ -205,8 +231,10 @@ mod tests {
         let PlanOutcome::Plan(g) = greedy::plan(&req, &GreedySettings::default()) else {
             panic!("greedy: no plan")
         };
+        // Depth 1 (without the blind relief, greedy's rule) is greedy.
         let one = LookaheadSettings {
             depth: 1,
+            blind_relief: false,
             ..LookaheadSettings::default()
         };
         let PlanOutcome::Plan(p1) = plan(&req, &one) else {

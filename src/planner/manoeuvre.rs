@@ -155,6 +155,36 @@ pub struct TimelineCheck {
     pub samples: u32,
 }
 
+/// The limit of a detour's samples: p*, or with [`Limits::blind_relief`] within its radius of
+/// the anchor dropped last the relief's limit.
+#[derive(Debug, Clone, Copy)]
+struct DetourLimit {
+    limit: f64,
+    /// The relief's radius and limit.
+    relief: Option<(f64, f64)>,
+    /// The anchor dropped last.
+    fresh: Option<Vec2>,
+    /// The site flown to: the drone releases when it is near, a little short of it.
+    ahead: Option<Vec2>,
+}
+
+impl DetourLimit {
+    fn at(&self, p: Vec2) -> f64 {
+        match self.relief {
+            Some((r, l)) if self.fresh.is_some_and(|f| (p - f).norm() < r) => l,
+            _ => self.limit,
+        }
+    }
+
+    /// Within the relief radius short of the site ahead, where the release may come: the
+    /// relief's limit, to be judged with the anchor already there.
+    fn released_at(&self, p: Vec2) -> Option<(Vec2, f64)> {
+        let (r, l) = self.relief?;
+        let s = self.ahead?;
+        ((p - s).norm() < r).then_some((s, l))
+    }
+}
+
 /// Evaluates flown timelines with reusable buffers.
 #[derive(Debug, Default)]
 pub struct Timeline {
@@ -286,11 +316,20 @@ impl Timeline {
             at = at.max(leg.junction + 1);
             let q = path[leg.junction];
             let mut prev = q;
+            // The anchor dropped last, with the radius and limit of its relief.
+            let mut fresh = None;
+            let relief = limits.relief_radius_m().map(|r| (r, limits.pdop_max));
             for (j, s) in leg.sites.iter().enumerate() {
+                let lim = DetourLimit {
+                    limit: detour_limit,
+                    relief,
+                    fresh,
+                    ahead: Some(*s),
+                };
                 self.segment(
                     prev,
                     *s,
-                    detour_limit,
+                    lim,
                     limits.planning_range_m(),
                     spacing,
                     j == 0,
@@ -299,11 +338,18 @@ impl Timeline {
                 // The anchor exists once it is on the ground.
                 self.anchors.push(*s);
                 prev = *s;
+                fresh = Some(*s);
             }
+            let lim = DetourLimit {
+                limit: detour_limit,
+                relief,
+                fresh,
+                ahead: None,
+            };
             self.segment(
                 prev,
                 q,
-                detour_limit,
+                lim,
                 limits.planning_range_m(),
                 spacing,
                 false,
@@ -381,7 +427,7 @@ impl Timeline {
         &mut self,
         a: Vec2,
         b: Vec2,
-        limit: f64,
+        limit: DetourLimit,
         range_max: f64,
         spacing: f64,
         skip_start: bool,
@@ -391,9 +437,18 @@ impl Timeline {
         // Both ends are sampled, unless the start is a path point judged already.
         let at = |k: usize| a + (b - a) * (k as f64 / n as f64);
         for k in usize::from(skip_start)..=n {
-            self.sample(at(k), limit, range_max, acc);
+            self.sample(at(k), limit.at(at(k)), range_max, acc);
+            // The release may come here: then the drone is over the fresh anchor (counted
+            // without its bearing wherever it landed this near) with the other anchors' PDoP.
+            if let Some((site, l)) = limit.released_at(at(k)) {
+                self.anchors.push(site);
+                self.sample(at(k), l, range_max, acc);
+                self.anchors.pop();
+            }
             if k > 0 {
-                self.between(at(k - 1), at(k), limit, range_max, acc);
+                // A stretch leaving the relief is held to the stricter limit.
+                let l = limit.at(at(k - 1)).min(limit.at(at(k)));
+                self.between(at(k - 1), at(k), l, range_max, acc);
             }
         }
     }
@@ -525,6 +580,7 @@ mod tests {
             tie_margin_m: 0.0,
             margin: 1.0,
             detour_factor: 1.0,
+            blind_relief: false,
         };
         let m = choose(&path, 0, 30, &[v2(25.0, 5.0)]);
         let mut t = Timeline::new(Selection::Best);
@@ -544,6 +600,80 @@ mod tests {
         };
         let c2 = t.check(&base, &path, 0, 30, &m, &tight, 0.5, None);
         assert!(c2.violation > 0.0);
+    }
+
+    #[test]
+    fn the_blind_relief_holds_the_fresh_drops_radius_to_p_m_and_judges_the_release_short_of_it() {
+        // Four anchors about a 10 m path, a drop 1 m off q_5: over the fresh drop the tag's
+        // nearest 4 are it (no bearing within the blind radius, 1.2 m) and 3 of the square.
+        let base = [v2(0.0, -5.0), v2(0.0, 5.0), v2(10.0, -5.0), v2(10.0, 5.0)];
+        let path = line(11);
+        let site = v2(5.0, 1.0);
+        let m = Manoeuvre::single(site, 5);
+        let mut t = Timeline::new(Selection::Nearest);
+        t.tie_m = 0.3;
+        let over_drop = t.pdop_with(&base, &[site], site, 60.0);
+        let four = t.pdop_with(&base, &[], site, 60.0);
+        assert!(four < 1.05 && over_drop > 1.2, "{four} {over_drop}");
+        let limits = |pdop_max: f64| Limits {
+            selection: Selection::Nearest,
+            pdop_max,
+            range_max_m: 60.0,
+            range_margin_m: 0.0,
+            tie_margin_m: 0.3,
+            margin: 1.0,
+            detour_factor: 1.05 / pdop_max,
+            blind_relief: false,
+        };
+        let mut check = |l: &Limits| t.check(&base, &path, 0, 10, &m, l, 0.1, None).violation;
+        // p* 1.05 cannot hold the 3 anchors' PDoP over the drop; p^m can, unless it is lower.
+        let plain = limits(over_drop + 0.005);
+        assert!(check(&plain) > 0.0);
+        let relieved = plain.blind_relieved().unwrap();
+        assert!(relieved.blind_relief && relieved.relief_radius_m() == Some(1.2));
+        assert_eq!(check(&relieved), 0.0);
+        assert!(check(&limits(over_drop - 0.005).blind_relieved().unwrap()) > 0.0);
+        // No relief under the best 4 (no blind radius).
+        let best = Limits {
+            selection: Selection::Best,
+            ..plain
+        };
+        assert_eq!(best.blind_relieved(), None);
+
+        // The release comes when the drone is near the site, a little short of it: the
+        // approach's last blind radius is judged with the anchor already down. Site (9, 1)
+        // from q_9: 1.28 over it, 1.38 at worst on the way in.
+        let site = v2(9.0, 1.0);
+        let l = limits(1.30).blind_relieved().unwrap();
+        let relief = l.relief_radius_m().map(|r| (r, l.pdop_max));
+        let mut approach = |ahead: Option<Vec2>| {
+            t.anchors.clear();
+            t.anchors.extend_from_slice(&base);
+            let mut acc = TimelineCheck::default();
+            let lim = DetourLimit {
+                limit: l.detour_limit(),
+                relief,
+                fresh: None,
+                ahead,
+            };
+            t.segment(v2(9.0, 0.0), site, lim, 60.0, 0.05, true, &mut acc);
+            acc
+        };
+        assert_eq!(
+            approach(None).violation,
+            0.0,
+            "the 4 anchors before the release"
+        );
+        let judged = approach(Some(site));
+        assert!(
+            judged.violation > 0.0 && judged.max_pdop > 1.35,
+            "{judged:?}"
+        );
+        assert_eq!(
+            t.anchors.len(),
+            base.len(),
+            "the released anchor is taken back"
+        );
     }
 
     #[test]

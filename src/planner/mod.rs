@@ -61,6 +61,11 @@ pub struct Limits {
     pub detour_factor: f64,
     /// Which 4 anchors the tag uses (the paper: the best 4; a DWM1001: the nearest 4).
     pub selection: crate::math::pdop::Selection,
+    /// Under the nearest 4 ([`Limits::blind_relieved`], lookahead's default): detour samples
+    /// within the blind radius of the anchor just dropped are held to p^m, not p*. Records
+    /// before it existed never relieved.
+    #[serde(default)]
+    pub blind_relief: bool,
 }
 
 impl Limits {
@@ -74,7 +79,31 @@ impl Limits {
             margin: g.margin,
             detour_factor: g.detour_factor,
             selection: crate::math::pdop::Selection::Best,
+            blind_relief: false,
         }
+    }
+
+    /// These limits with [`Limits::blind_relief`]: detour samples within the blind radius
+    /// ([`crate::math::pdop::BLIND_PER_TIE`] tie margins) of the anchor just dropped held to
+    /// p^m rather than p*. There the planning PDoP is that of the other anchors (the fresh
+    /// one counts no bearing), which the drop's own error cannot raise, so the reserve p*
+    /// keeps for it is not needed; the drone's own offset at the release is judged instead
+    /// ([`crate::planner::manoeuvre::Timeline::check`] also judges the approach's last blind
+    /// radius with the anchor already released). `None` under the best 4 or without a tie
+    /// margin (no blind radius).
+    pub fn blind_relieved(&self) -> Option<Limits> {
+        (self.selection == crate::math::pdop::Selection::Nearest && self.tie_margin_m > 0.0)
+            .then_some(Limits {
+                blind_relief: true,
+                ..*self
+            })
+    }
+
+    /// Radius about a fresh drop within which [`Limits::blind_relief`] holds detour samples
+    /// to p^m, metres (`None`: no relief).
+    pub fn relief_radius_m(&self) -> Option<f64> {
+        self.blind_relief
+            .then_some(crate::math::pdop::BLIND_PER_TIE * self.tie_margin_m)
     }
 
     /// The range within which the planner counts an anchor: rho^m - range_margin_m.
@@ -279,6 +308,8 @@ pub struct PlanStats {
     /// No placement kept its detours within p* either, so the plan holds path and detours to
     /// p^m itself (the last step before infeasible; see [`plan`]).
     pub detour_relaxed: bool,
+    /// The plan was judged with [`Limits::blind_relief`].
+    pub blind_relief: bool,
 }
 
 /// Run the planner the request names.
@@ -358,6 +389,7 @@ fn verified_horizon(req: &PlanRequest, mut p: Plan, spacing: f64) -> Plan {
     if p.stats.detour_relaxed {
         limits.detour_factor = 1.0;
     }
+    limits.blind_relief = p.stats.blind_relief;
     let mut tl = manoeuvre::Timeline::for_limits(&limits);
     let mut check = |end: usize| {
         tl.check(
