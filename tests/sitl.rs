@@ -501,14 +501,17 @@ fn judge_fault_effect(r: &SitlReport, log: &ganpd::record::Log, tag: &str, f: &f
 }
 
 /// A pilot takeover: paused and said so; handed back; resumed where it stood (the same
-/// target as before the takeover) and said so.
+/// target as before the takeover, unless the pilot left the vehicle on it: then it is
+/// reached at once and passed on) and said so.
 fn judge_takeover(r: &SitlReport, tag: &str) {
     assert!(!r.daemon.takeovers.is_empty(), "{tag}");
     for t in &r.daemon.takeovers {
         assert!(t.handback_s.is_some(), "{tag}: never handed back: {t:?}");
         let (b, a) = (t.before.unwrap(), t.after.unwrap());
+        // mission.acceptance_radius_m (0.3 m, judged on the fix) and the fix's error.
+        let reached = t.handback_off_m.unwrap() <= 0.3 + 0.15;
         assert!(
-            (b[0] - a[0]).hypot(b[1] - a[1]) < 0.01,
+            (b[0] - a[0]).hypot(b[1] - a[1]) < 0.01 || reached,
             "{tag}: the mission did not resume where it stood: {t:?}"
         );
     }

@@ -142,11 +142,18 @@ pub(super) fn report(o: &SitlOptions, w: &World, e: Ended) -> Result<SitlReport,
                         .find(|q| Some(*q) == before)
                         .or_else(|| in_force(t + 1.5))
                 });
+                let handback_off_m = handback.zip(before).and_then(|(t, b)| {
+                    rows.trajectory
+                        .iter()
+                        .find(|r| r[0] >= t)
+                        .map(|r| (r[1] - b[0]).hypot(r[2] - b[1]))
+                });
                 Some(super::run::Takeover {
                     at_s: f.at_s,
                     handback_s: handback,
                     before,
                     after,
+                    handback_off_m,
                 })
             }
             _ => None,

@@ -105,6 +105,9 @@ pub struct Takeover {
     /// The target the mission resumed with: the one before if it was in force at some moment
     /// of the 1.5 s after the handback, else the one in force at their end.
     pub after: Option<[f64; 2]>,
+    /// How far the vehicle truly was from `before` at the handback, metres: within the
+    /// acceptance radius that target is reached at once and passed on.
+    pub handback_off_m: Option<f64>,
 }
 
 /// The daemon's own figures, beside the truth.
