@@ -399,6 +399,8 @@ pub struct Mission {
     fix: Option<FusedFix>,
     /// When `fix` was accepted.
     fix_t: Option<f64>,
+    /// The accepted fix before the last (time, position), for the velocity they give.
+    fix_before: Option<(f64, Vec2)>,
     target: Option<Vec2>,
     route: Vec<Vec2>,
     outputs: VecDeque<Output>,
@@ -457,6 +459,7 @@ impl Mission {
             plan_calls: 0,
             fix: None,
             fix_t: None,
+            fix_before: None,
             target: None,
             route: Vec::new(),
             outputs: VecDeque::new(),
@@ -589,6 +592,12 @@ impl Mission {
         self.observe_bindings(ranges, altitude_m, prior);
         let fused = fuse(&self.map, ranges, altitude_m, prior, None, &self.cfg.fusion)?;
         if let (Some(p), Some(t0)) = (prior, self.fix_t) {
+            // The velocity of the last two accepted fixes, when they are recent and close in
+            // time (0.5 s): where the vehicle should be now.
+            let predicted = self
+                .fix_before
+                .filter(|(t, _)| t0 - t > 0.02 && t0 - t <= 0.5 && now - t0 <= 0.5)
+                .map(|(t, q)| p + (p - q) * ((now - t0) / (t0 - t)));
             crate::nav::fusion::plausible_step(
                 &self.cfg.fusion,
                 p,
@@ -596,6 +605,7 @@ impl Mission {
                 now - t0,
                 fused.used.len() + fused.rejected.len(),
                 fused.pdop,
+                predicted,
             )?;
         }
         if self.joint.is_some() {
@@ -603,6 +613,7 @@ impl Mission {
         } else {
             self.observe_offsets(ranges, altitude_m, fused.fix.position);
         }
+        self.fix_before = prior.zip(self.fix_t).map(|(p, t)| (t, p));
         self.fix = Some(fused);
         self.fix_t = Some(now);
         Ok(())

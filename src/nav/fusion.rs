@@ -139,6 +139,14 @@ pub enum FusionError {
         dt_s: f64,
         allowed_m: f64,
     },
+    /// Only 3 usable ranges, and the fix is off where the last two fixes put the vehicle now:
+    /// three ranges, one of them long (NLOS), fit the mirror image of the position across two
+    /// of the anchors nearly as well, within the flyable distance (a SITL flight took one
+    /// 1.05 m off when an NLOS burst met a dropout).
+    #[error(
+        "3 usable ranges and the fix {deviation_m:.2} m off the position the last two fixes predict (at most {allowed_m:.2} m): refused"
+    )]
+    OffPrediction { deviation_m: f64, allowed_m: f64 },
     /// Only 3 usable ranges, from anchors so nearly in line that the fix is noise
     /// (`three_range_pdop_max`), while an accepted fix is recent.
     #[error("3 usable ranges with PDoP {pdop:.1} (at most {max:.1} from 3): refused")]
@@ -153,7 +161,9 @@ pub enum FusionError {
 /// jump_floor_m` away. Past `jump_window_s` without an accepted fix any fix from 4 usable
 /// ranges or more is taken, past `jump_window_three_s` one from only 3 (a refused truth must
 /// not lock the estimate out for good). Within that window a fix from 3 usable ranges whose
-/// PDoP (`pdop`) is above `three_range_pdop_max` is refused too.
+/// PDoP (`pdop`) is above `three_range_pdop_max` is refused too, and so is one farther than
+/// `jump_floor_m` from `predicted` (where the velocity of the last two accepted fixes puts
+/// the vehicle now, when known).
 pub fn plausible_step(
     settings: &FusionSettings,
     from: Vec2,
@@ -161,6 +171,7 @@ pub fn plausible_step(
     dt_s: f64,
     ranges: usize,
     pdop: f64,
+    predicted: Option<Vec2>,
 ) -> Result<(), FusionError> {
     let window = if ranges >= 4 {
         settings.jump_window_s
@@ -175,6 +186,15 @@ pub fn plausible_step(
             pdop,
             max: settings.three_range_pdop_max,
         });
+    }
+    if let Some(q) = predicted.filter(|_| ranges < 4) {
+        let deviation_m = (to - q).norm();
+        if deviation_m > settings.jump_floor_m {
+            return Err(FusionError::OffPrediction {
+                deviation_m,
+                allowed_m: settings.jump_floor_m,
+            });
+        }
     }
     let allowed_m = settings.max_speed_m_s * dt_s + settings.jump_floor_m;
     let distance_m = (to - from).norm();
@@ -562,25 +582,48 @@ mod tests {
         assert!(jump > 3.0, "the three ranges fit {:?}", f.fix.position);
         let n = f.used.len();
         assert_eq!(n, 3);
-        let e = plausible_step(&st, prior, f.fix.position, 0.12, n, 1.5).unwrap_err();
+        let e = plausible_step(&st, prior, f.fix.position, 0.12, n, 1.5, None).unwrap_err();
         assert!(matches!(e, FusionError::Jump { .. }), "{e}");
         assert!(e.to_string().contains("refused"), "{e}");
         // A flyable step passes; a far fix from 4 ranges after the short window, from 3 only
         // after the long one (3 ranges fit the mirror image too).
-        assert!(plausible_step(&st, prior, prior + v2(0.5, 0.3), 0.12, n, 1.5).is_ok());
-        assert!(plausible_step(&st, prior, f.fix.position, st.jump_window_s, 4, 1.5).is_ok());
-        assert!(plausible_step(&st, prior, f.fix.position, st.jump_window_s, n, 1.5).is_err());
+        assert!(plausible_step(&st, prior, prior + v2(0.5, 0.3), 0.12, n, 1.5, None).is_ok());
+        assert!(plausible_step(&st, prior, f.fix.position, st.jump_window_s, 4, 1.5, None).is_ok());
+        assert!(
+            plausible_step(&st, prior, f.fix.position, st.jump_window_s, n, 1.5, None).is_err()
+        );
         let late = st.jump_window_three_s;
-        assert!(plausible_step(&st, prior, f.fix.position, late, n, 1.5).is_ok());
+        assert!(plausible_step(&st, prior, f.fix.position, late, n, 1.5, None).is_ok());
         // Three nearly collinear anchors: a flyable step is refused for its geometry while a
         // fix is recent, taken after the window; from 4 ranges PDoP is not judged here.
         let near = prior + v2(0.5, 0.3);
-        let e = plausible_step(&st, prior, near, 0.12, 3, 16.3).unwrap_err();
+        let e = plausible_step(&st, prior, near, 0.12, 3, 16.3, None).unwrap_err();
         assert!(matches!(e, FusionError::PoorGeometry { .. }), "{e}");
         assert!(e.to_string().contains("PDoP 16.3"), "{e}");
-        assert!(plausible_step(&st, prior, near, 0.12, 3, 3.9).is_ok());
-        assert!(plausible_step(&st, prior, near, 0.12, 4, 16.3).is_ok());
-        assert!(plausible_step(&st, prior, near, late, 3, 16.3).is_ok());
+        assert!(plausible_step(&st, prior, near, 0.12, 3, 3.9, None).is_ok());
+        assert!(plausible_step(&st, prior, near, 0.12, 4, 16.3, None).is_ok());
+        assert!(plausible_step(&st, prior, near, late, 3, 16.3, None).is_ok());
+    }
+
+    /// The SITL flight of 2026-12-21 (nlos-burst): flying +y at 2 m/s past (3.6, 0.4), a
+    /// dropout and a range to 1003 lengthened by NLOS left 3 ranges that fit the mirror image
+    /// across the line of 1001 and 1002, 0.80 m from the last fix (flyable in 0.12 s at 5 m/s)
+    /// and 1.04 m from where the last two fixes put the vehicle.
+    #[test]
+    fn a_three_range_fix_off_the_predicted_position_is_refused() {
+        let st = FusionSettings::default();
+        let (before, last) = (v2(3.638, 0.192), v2(3.59, 0.37));
+        let flipped = v2(3.604, -0.43);
+        let predicted = last + (last - before) * (0.121 / 0.103);
+        let e = plausible_step(&st, last, flipped, 0.121, 3, 1.27, Some(predicted)).unwrap_err();
+        assert!(matches!(e, FusionError::OffPrediction { .. }), "{e}");
+        assert!(e.to_string().contains("1.0"), "{e}");
+        // Without the prediction it passes the flyable distance: the old gate let it in.
+        assert!(plausible_step(&st, last, flipped, 0.121, 3, 1.27, None).is_ok());
+        // The true position, and any fix from 4 ranges, are not judged on the prediction.
+        let truth = v2(3.586, 0.623);
+        assert!(plausible_step(&st, last, truth, 0.121, 3, 1.27, Some(predicted)).is_ok());
+        assert!(plausible_step(&st, last, flipped, 0.121, 4, 1.27, Some(predicted)).is_ok());
     }
 
     #[test]
