@@ -209,7 +209,7 @@ impl TlvDecoder {
                     // or a range list whose length or contents do not hold together, is a
                     // damaged answer, dropped like a cut one (from its first byte, the rest
                     // scanned again), never read as an answer without ranges.
-                    Item::Invalid | Item::Found(T_STATUS, _) | Item::Incomplete
+                    Item::Invalid | Item::Found(T_STATUS | T_FLAGS, _) | Item::Incomplete
                         if position.is_some()
                             || matches!(rest.first(), Some(&(T_RANGES_TAG | T_RANGES_ANCHOR))) =>
                     {
@@ -218,7 +218,7 @@ impl TlvDecoder {
                     }
                     Item::Incomplete | Item::Invalid | Item::Found(T_STATUS, _) => break,
                     // A status answer: its one item, alone after the status.
-                    Item::Found(T_FLAGS, v) if position.is_none() => {
+                    Item::Found(T_FLAGS, v) => {
                         let flags = u16::from(v[0]) | v.get(1).map_or(0, |h| u16::from(*h) << 8);
                         k += 2 + v.len();
                         if let Some(e) = self.flush_skipped() {
@@ -477,6 +477,21 @@ mod tests {
                 },
                 TlvEvent::Location(frame()),
             ]
+        );
+        // A position followed by a flags item is a damaged location answer (a fuzz case:
+        // `49 01 00`, an empty range list, hit into `5A 01 00`), never a location without ranges.
+        let mut d = TlvDecoder::new();
+        let mut bytes = encode_loc_get_response(&LocationFrame {
+            ranges: Vec::new(),
+            position: Some(([0.0, 0.0, 0.07], 0)),
+        });
+        let n = bytes.len();
+        bytes[n - 3] = 0x5A;
+        d.push(&bytes);
+        let got = all(&mut d, true);
+        assert!(
+            got.iter().all(|e| !matches!(e, TlvEvent::Location(_))),
+            "{got:?}"
         );
         // A flags item of 3 bytes is no status answer: skipped, and named.
         let mut d = TlvDecoder::new();
