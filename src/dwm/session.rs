@@ -237,7 +237,7 @@ impl TlvSession {
                             self.status_failed(now, "refused");
                         }
                         // A refused location request: the next poll asks again.
-                        Some((Pending::Location, _)) | Some((Pending::Status, _)) | None => {}
+                        _ => {}
                     }
                 }
                 TlvEvent::Flags { flags, .. } => {

@@ -17,7 +17,7 @@
 //! last drop's extent; ties keep the first site's rank order. The margin is relaxed to p^m as
 //! in greedy before the request is infeasible.
 
-use super::greedy::{self, GreedySettings, Ranked, limit_steps_with, plan_of};
+use super::greedy::{self, GreedySettings, Ranked, limit_steps, plan_of};
 use super::{Limits, PlanOutcome, PlanRequest, PlanStats};
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
@@ -177,19 +177,12 @@ pub fn plan(req: &PlanRequest, s: &LookaheadSettings) -> PlanOutcome {
     }
     let mut stats = PlanStats::default();
     let mut blocking = None;
-    let plain = limit_steps_with(req, false);
-    let relieved = limit_steps_with(req, s.blind_relief);
-    for (step, &(limits, relaxed)) in plain.iter().enumerate() {
+    for (limits, relaxed) in limit_steps(req) {
         // Each step judged as given and, with the relief, relieved: the chain that reaches
         // further is flown (the one as given on a tie).
         let mut best: Option<(Limits, Ranked, usize)> = None;
-        let relief = relieved[step].0;
-        let variants = if relief == limits {
-            &[limits][..]
-        } else {
-            &[limits, relief][..]
-        };
-        for l in variants {
+        let relief = limits.blind_relieved().filter(|_| s.blind_relief);
+        for l in std::iter::once(&limits).chain(relief.as_ref()) {
             let ranking = greedy::rank(req, l, &s.greedy, s.beam.max(1), s.separation_m);
             stats.evaluations += ranking.evaluations;
             blocking = blocking.or(ranking.blocking);
