@@ -187,6 +187,10 @@ fn path_limit_of(req: &PlanRequest, out: &PlanOutcome, s: &Scenario) -> f64 {
     }
 }
 
+/// How far above p^m the re-check of a relieved plan's hover ring may find PDoP between the
+/// planner's samples.
+const RING_TOLERANCE: f64 = 0.005;
+
 /// Fly `s` with `planner`, re-check every plan independently, and return the report.
 fn flown_and_rechecked(s: &Scenario, planner: PlannerChoice) -> SimReport {
     let mut plans = Vec::new();
@@ -216,6 +220,18 @@ fn flown_and_rechecked(s: &Scenario, planner: PlannerChoice) -> SimReport {
             "{who}: detour PDoP {detour_max} at q_{}",
             req.index
         );
+        // A relieved plan's sites keep p^m wherever the drone may hover before the release,
+        // re-checked at 32 points of the ring where the planner takes 8: between those PDoP
+        // can rise by a few thousandths (1.5014 on rrt-random), hence the tolerance.
+        if matches!(out, PlanOutcome::Plan(p) if p.stats.blind_relief) {
+            let ring = worst_pdop_around_sites(req, out, ganpd::planner::RELEASE_HOLD_M);
+            assert!(
+                ring <= s.pdop_max + RING_TOLERANCE,
+                "{who}: PDoP {ring} within {} m of a site planned at q_{}",
+                ganpd::planner::RELEASE_HOLD_M,
+                req.index
+            );
+        }
     }
     // The truth, every 0.2 m of flight (10 Hz at 2 m/s), under the selection flown.
     assert_eq!(r.metrics.violations, 0, "{who}: rows above p^m");
@@ -295,10 +311,23 @@ fn lookahead_never_places_more_than_greedy_under_the_nearest_4_and_every_plan_re
     }
 }
 
-/// The blind relief (`[lookahead] blind_relief = true, beam = 6`) flies the tight tunnel
-/// (p^m 1.3, rho^m 40 m) to its end under the nearest 4, where every planner with the paper's
-/// detour rule stops; every plan re-checked, 0 truth rows above p^m, and fewer anchors than
-/// the greedy needed there (37).
+/// The furthest path point the true trajectory came within 0.5 m of.
+fn reached(r: &SimReport) -> usize {
+    r.path
+        .iter()
+        .rposition(|q| {
+            r.trajectory
+                .iter()
+                .any(|p| (p[1] - q[0]).hypot(p[2] - q[1]) <= 0.5)
+        })
+        .unwrap_or(0)
+}
+
+/// The blind relief (lookahead's default, `blind_relief = true, beam = 6`) flies the tight
+/// tunnel (p^m 1.3, rho^m 40 m) to its end under the nearest 4, where the paper's detour rule
+/// (lookahead without it, 2026-12-18's default) finds no placement from q_19 after 10
+/// anchors; every plan re-checked, the hover ring included, 0 truth rows above p^m, and fewer
+/// anchors than the greedy needed there (37).
 #[test]
 fn the_blind_relief_flies_the_tight_tunnel() {
     let f = all_scenarios()
@@ -307,18 +336,20 @@ fn the_blind_relief_flies_the_tight_tunnel() {
         .expect("tight-tunnel.toml");
     let mut s = Scenario::load(&f).unwrap();
     s.selection = ganpd::math::pdop::Selection::Nearest;
-    let plain = flown_and_rechecked(&s, PlannerChoice::Lookahead);
-    s.lookahead.blind_relief = true;
-    s.lookahead.beam = 6;
     let relieved = flown_and_rechecked(&s, PlannerChoice::Lookahead);
+    s.lookahead.blind_relief = false;
+    s.lookahead.beam = 10;
+    let plain = flown_and_rechecked(&s, PlannerChoice::Lookahead);
+    let (far, near) = (reached(&relieved), reached(&plain));
     println!(
-        "tight tunnel, nearest 4: lookahead {} ({}), with the relief {} ({})",
+        "tight tunnel, nearest 4: lookahead to q_{near} with {} ({}), with the relief to q_{far} with {} ({})",
         plain.metrics.anchors_deployed,
         plain.completion(),
         relieved.metrics.anchors_deployed,
         relieved.completion()
     );
     assert!(relieved.metrics.completed, "{:?}", relieved.reason);
+    assert!(far >= near + 5, "the relief q_{far}, without q_{near}");
     assert_eq!(relieved.metrics.violations, 0);
     assert!(relieved.metrics.anchors_deployed < 37);
 }

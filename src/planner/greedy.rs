@@ -683,16 +683,17 @@ pub(super) fn limit_steps(req: &PlanRequest) -> Vec<(Limits, bool)> {
     steps
 }
 
-/// [`limit_steps`] with `relief` ([`Limits::blind_relieved`], where the selection has a blind
-/// radius) in every step.
+/// [`limit_steps`], each followed, with `relief`, by itself relieved
+/// ([`Limits::blind_relieved`], where the selection has a blind radius): the relief's hover
+/// ring can refuse what the limits as given accept.
 pub(super) fn limit_steps_with(req: &PlanRequest, relief: bool) -> Vec<(Limits, bool)> {
-    let mut steps = limit_steps(req);
-    if relief {
-        for (l, _) in &mut steps {
-            *l = l.blind_relieved().unwrap_or(*l);
-        }
-    }
-    steps
+    limit_steps(req)
+        .into_iter()
+        .flat_map(|(l, relaxed)| {
+            let relieved = l.blind_relieved().filter(|_| relief);
+            std::iter::once((l, relaxed)).chain(relieved.map(|r| (r, relaxed)))
+        })
+        .collect()
 }
 
 /// The plan of dropping `r` (one anchor), judged over the whole timeline to its extent.

@@ -36,10 +36,11 @@ pub struct LookaheadSettings {
     /// Sites of the beam at least this far apart, metres.
     pub separation_m: f64,
     /// Under the nearest 4, each search made twice, as given and with the detours judged with
-    /// [`crate::planner::Limits::blind_relief`], the further-reaching chain flown. Off by
-    /// default: it spends the reserve the vehicle's own excursions about a site need (README
-    /// "Planners under the tag's selection"); with `beam = 6` it is what flies the tight
-    /// tunnel.
+    /// [`crate::planner::Limits::blind_relief`], the further-reaching chain flown. On by
+    /// default (with `beam = 6`, which keeps the doubled search within the planning-time
+    /// target): it flies the tight tunnel and spends the fewest anchors; the hover ring about
+    /// each relieved site ([`crate::planner::RELEASE_HOLD_M`]) keeps the reserve the
+    /// vehicle's own excursions there need (README "Planners under the tag's selection").
     pub blind_relief: bool,
 }
 
@@ -47,10 +48,10 @@ impl Default for LookaheadSettings {
     fn default() -> Self {
         Self {
             greedy: GreedySettings::default(),
-            beam: 10,
+            beam: 6,
             depth: 2,
             separation_m: 2.0,
-            blind_relief: false,
+            blind_relief: true,
         }
     }
 }

@@ -185,6 +185,9 @@ impl DetourLimit {
     }
 }
 
+/// Samples on the ring of [`Timeline::hold_ring`].
+const HOLD_RING_SAMPLES: usize = 8;
+
 /// Evaluates flown timelines with reusable buffers.
 #[derive(Debug, Default)]
 pub struct Timeline {
@@ -335,6 +338,9 @@ impl Timeline {
                     j == 0,
                     &mut acc,
                 );
+                if let Some((_, l)) = relief {
+                    self.hold_ring(*s, l, limits.planning_range_m(), &mut acc);
+                }
                 // The anchor exists once it is on the ground.
                 self.anchors.push(*s);
                 prev = *s;
@@ -453,6 +459,24 @@ impl Timeline {
         }
     }
 
+    /// With [`Limits::blind_relief`], the hover about a drop site before the release: the
+    /// drone may stand anywhere within [`crate::planner::RELEASE_HOLD_M`] of it (acceptance
+    /// radius, fix error, overshoot), with the anchors before the drop, and there the
+    /// relief's limit (p^m) holds. The site itself is judged at p* on the approach.
+    ///
+    /// The release itself is judged on the approach only (with the anchor down within the
+    /// blind radius short of the site), not anywhere within the acceptance radius: a ring
+    /// there with the anchor under the drone cost the tight tunnel and made a SITL flight end
+    /// with no placement (README "Planners under the tag's selection").
+    fn hold_ring(&mut self, site: Vec2, limit: f64, range_max: f64, acc: &mut TimelineCheck) {
+        for k in 0..HOLD_RING_SAMPLES {
+            let a = std::f64::consts::TAU * k as f64 / HOLD_RING_SAMPLES as f64;
+            let x =
+                site + crate::math::geometry::v2(a.cos(), a.sin()) * crate::planner::RELEASE_HOLD_M;
+            self.sample(x, limit, range_max, acc);
+        }
+    }
+
     /// [`Timeline::between`] path points `k - 1` and `k`, unless `k - 1` is where the drone
     /// plans from (not judged, and the stretch from it neither).
     fn path_between(
@@ -535,6 +559,20 @@ mod tests {
     use super::*;
     use crate::math::geometry::v2;
 
+    /// Nearest-4 limits with a 0.3 m tie margin, rho^m 60 m, no path margin, no relief.
+    fn nearest_limits(pdop_max: f64, detour_factor: f64) -> Limits {
+        Limits {
+            selection: Selection::Nearest,
+            pdop_max,
+            range_max_m: 60.0,
+            range_margin_m: 0.0,
+            tie_margin_m: 0.3,
+            margin: 1.0,
+            detour_factor,
+            blind_relief: false,
+        }
+    }
+
     fn line(n: usize) -> Vec<Vec2> {
         (0..n).map(|k| v2(k as f64, 0.0)).collect()
     }
@@ -615,16 +653,7 @@ mod tests {
         let over_drop = t.pdop_with(&base, &[site], site, 60.0);
         let four = t.pdop_with(&base, &[], site, 60.0);
         assert!(four < 1.05 && over_drop > 1.2, "{four} {over_drop}");
-        let limits = |pdop_max: f64| Limits {
-            selection: Selection::Nearest,
-            pdop_max,
-            range_max_m: 60.0,
-            range_margin_m: 0.0,
-            tie_margin_m: 0.3,
-            margin: 1.0,
-            detour_factor: 1.05 / pdop_max,
-            blind_relief: false,
-        };
+        let limits = |pdop_max: f64| nearest_limits(pdop_max, 1.05 / pdop_max);
         let mut check = |l: &Limits| t.check(&base, &path, 0, 10, &m, l, 0.1, None).violation;
         // p* 1.05 cannot hold the 3 anchors' PDoP over the drop; p^m can, unless it is lower.
         let plain = limits(over_drop + 0.005);
@@ -673,6 +702,48 @@ mod tests {
             t.anchors.len(),
             base.len(),
             "the released anchor is taken back"
+        );
+    }
+
+    #[test]
+    fn the_relief_judges_the_hover_ring_about_each_site_with_the_anchors_before_the_drop() {
+        // A site 1.6 m from the fifth anchor, off q_6: on the ring 1 m about it the drone
+        // comes within the blind radius of that anchor (1.2 m: counted without its bearing),
+        // where PDoP climbs above anything on the detour's line (1.41 against 1.22).
+        let base = [
+            v2(0.0, -4.0),
+            v2(0.0, 4.0),
+            v2(10.0, -4.0),
+            v2(10.0, 4.0),
+            v2(5.0, 3.0),
+        ];
+        let path = line(11);
+        let site = v2(5.5, 1.5);
+        let m = Manoeuvre::single(site, 6);
+        let mut t = Timeline::new(Selection::Nearest);
+        t.tie_m = 0.3;
+        let ring_max = (0..HOLD_RING_SAMPLES)
+            .map(|k| {
+                let a = std::f64::consts::TAU * k as f64 / HOLD_RING_SAMPLES as f64;
+                let x = site + v2(a.cos(), a.sin()) * crate::planner::RELEASE_HOLD_M;
+                t.pdop_with(&base, &[], x, 60.0)
+            })
+            .fold(0.0, f64::max);
+        let limits = |pdop_max: f64| nearest_limits(pdop_max, 1.0);
+        let plain = limits(ring_max - 0.01);
+        let c = t.check(&base, &path, 0, 10, &m, &plain, 0.1, None);
+        assert!(
+            c.max_pdop < ring_max - 0.01,
+            "the line alone is within: {c:?}"
+        );
+        assert_eq!(c.violation, 0.0, "no ring without the relief");
+        let relieved = plain.blind_relieved().unwrap();
+        let r = t.check(&base, &path, 0, 10, &m, &relieved, 0.1, None);
+        assert!(r.violation > 0.0 && r.max_pdop >= ring_max - 1e-12, "{r:?}");
+        let wide = limits(ring_max + 0.01).blind_relieved().unwrap();
+        assert_eq!(
+            t.check(&base, &path, 0, 10, &m, &wide, 0.1, None).violation,
+            0.0
         );
     }
 

@@ -31,6 +31,14 @@ pub use manoeuvre::{Leg, Manoeuvre, ManoeuvreKind};
 /// The tie margin [`Limits::new`] sets, metres: a few drop errors (SITL's are 0.05-0.1 m).
 pub const DEFAULT_TIE_MARGIN_M: f64 = 0.3;
 
+/// How far from a drop site (metres) the drone may stand before it releases, where
+/// [`Limits::blind_relief`] judges a ring at p^m with the anchors before the drop: the
+/// acceptance radius (0.3 m by default), the fix's own error, and the vehicle's overshoot of
+/// the site (0.68 m in SITL, 0.91 m while the fixes stopped for 2 s). Without the relief the
+/// reserve of p* about the site covered it; with the relief and a 0.5 m ring SITL flew rows
+/// above p^m there (README "Planners under the tag's selection").
+pub const RELEASE_HOLD_M: f64 = 1.0;
+
 /// Largest planner range margin the config and `ganpd replan --range-margin` accept, metres.
 pub const RANGE_MARGIN_MAX_M: f64 = 10.0;
 
