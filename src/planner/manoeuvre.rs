@@ -188,6 +188,14 @@ impl DetourLimit {
 /// Samples on the ring of [`Timeline::hold_ring`].
 const HOLD_RING_SAMPLES: usize = 8;
 
+/// The points [`Timeline::hold_ring`] judges about `site`.
+fn hold_ring_points(site: Vec2) -> impl Iterator<Item = Vec2> {
+    (0..HOLD_RING_SAMPLES).map(move |k| {
+        let a = std::f64::consts::TAU * k as f64 / HOLD_RING_SAMPLES as f64;
+        site + crate::math::geometry::v2(a.cos(), a.sin()) * crate::planner::RELEASE_HOLD_M
+    })
+}
+
 /// Evaluates flown timelines with reusable buffers.
 #[derive(Debug, Default)]
 pub struct Timeline {
@@ -469,10 +477,7 @@ impl Timeline {
     /// there with the anchor under the drone cost the tight tunnel and made a SITL flight end
     /// with no placement (README "Planners under the tag's selection").
     fn hold_ring(&mut self, site: Vec2, limit: f64, range_max: f64, acc: &mut TimelineCheck) {
-        for k in 0..HOLD_RING_SAMPLES {
-            let a = std::f64::consts::TAU * k as f64 / HOLD_RING_SAMPLES as f64;
-            let x =
-                site + crate::math::geometry::v2(a.cos(), a.sin()) * crate::planner::RELEASE_HOLD_M;
+        for x in hold_ring_points(site) {
             self.sample(x, limit, range_max, acc);
         }
     }
@@ -722,12 +727,8 @@ mod tests {
         let m = Manoeuvre::single(site, 6);
         let mut t = Timeline::new(Selection::Nearest);
         t.tie_m = 0.3;
-        let ring_max = (0..HOLD_RING_SAMPLES)
-            .map(|k| {
-                let a = std::f64::consts::TAU * k as f64 / HOLD_RING_SAMPLES as f64;
-                let x = site + v2(a.cos(), a.sin()) * crate::planner::RELEASE_HOLD_M;
-                t.pdop_with(&base, &[], x, 60.0)
-            })
+        let ring_max = hold_ring_points(site)
+            .map(|x| t.pdop_with(&base, &[], x, 60.0))
             .fold(0.0, f64::max);
         let limits = |pdop_max: f64| nearest_limits(pdop_max, 1.0);
         let plain = limits(ring_max - 0.01);
