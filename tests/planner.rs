@@ -489,17 +489,27 @@ fn a_shortfall_is_told_at_the_first_plan_and_once() {
         })
         .unwrap();
     assert_eq!(*t, first_plan);
-    // A budget that lasts is not warned about.
-    let mut ok = load("corridor-60m.toml");
-    ok.selection = ganpd::math::pdop::Selection::Nearest;
-    let r = run(&ok, PlannerChoice::Lookahead, 1);
-    assert!(r.metrics.completed);
-    assert!(
-        !r.events
-            .iter()
-            .any(|e| matches!(e, Event::BudgetShortfall { .. })),
-        "a warning on a mission that had enough"
-    );
+    // A budget that lasts is not warned about: the corridor, and the tunnel with its 40
+    // spares, whose first drops (a baseline built off the 5 m surveyed square) gain 4 to 8 m
+    // each where the later ones gain 12 (at the rate so far, 55 to 69 anchors were predicted
+    // at the second to fourth plans).
+    for name in ["corridor-60m.toml", "tunnel-300m.toml"] {
+        let mut ok = load(name);
+        ok.selection = ganpd::math::pdop::Selection::Nearest;
+        let r = run(&ok, PlannerChoice::Lookahead, 1);
+        println!(
+            "{name}: {} of {} spares dropped",
+            r.metrics.anchors_deployed,
+            ok.spare_ids.len()
+        );
+        assert!(r.metrics.completed, "{name}");
+        assert!(
+            !r.events
+                .iter()
+                .any(|e| matches!(e, Event::BudgetShortfall { .. })),
+            "{name}: a warning on a mission that had enough"
+        );
+    }
 }
 
 #[test]

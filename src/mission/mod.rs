@@ -253,8 +253,9 @@ pub enum Event {
         index: usize,
         reason: String,
     },
-    /// The spares will not last to the end of the path at the rate spent so far: `needed`
-    /// anchors predicted in all, `carried` at take-off, `left` after this plan.
+    /// The spares will not last to the end of the path even at the best gain per anchor so
+    /// far ([`predicted_need`]): `needed` anchors at least, `carried` at take-off, `left`
+    /// after this plan.
     BudgetShortfall {
         t: f64,
         index: usize,
@@ -409,6 +410,10 @@ pub struct Mission {
     failure: Option<String>,
     /// A budget shortfall was predicted (it is said once).
     shortfall_told: bool,
+    /// The most verified path a plan has gained per anchor, metres ([`predicted_need`]),
+    /// and the furthest horizon a plan has verified (kept when `verified_until` is reset).
+    best_gain_m: f64,
+    furthest_horizon: Option<usize>,
     /// The address binder (`cfg.binding`).
     binder: Option<Binder>,
     /// The drop (its number) the vehicle holds at until its address is settled.
@@ -421,19 +426,28 @@ pub struct Mission {
     joint_last: Vec<(u16, u64)>,
 }
 
-/// The anchors a mission will need in all, predicted at a plan that verifies the path to
-/// `horizon_end` with `used` anchors dropped by then (this plan's included): the rate so far,
-/// anchors per metre of verified path, carried over the rest. `None` before any path is
-/// verified.
-pub fn predicted_need(path: &[Vec2], horizon_end: usize, used: usize) -> Option<usize> {
+/// The anchors a mission will need, predicted at a plan that verifies the path to
+/// `horizon_end` with `used` anchors dropped by then (this plan's included): the rest of the
+/// path at `best_gain_m`, the most verified path a plan has gained per anchor so far. It is a
+/// lower bound while no later anchor gains more than the best one so far. The first drops,
+/// which build a baseline off the surveyed anchors, gain less than the later ones, so early
+/// in a flight it still overstates (the 300 m tunnel under the nearest 4: 38 at the first
+/// plan, 28 needed), but far less than the rate so far, anchors per metre verified, which
+/// counts those drops at their rate over the whole path (50 to 69 at the second to fourth
+/// plans, and a warning on every tunnel flight with its 40 spares). `None` before any plan
+/// has gained path.
+pub fn predicted_need(
+    path: &[Vec2],
+    horizon_end: usize,
+    used: usize,
+    best_gain_m: f64,
+) -> Option<usize> {
     let last = path.len().checked_sub(1)?;
-    let end = horizon_end.min(last);
-    let covered = arc_length(&path[..=end]);
-    if covered <= 0.0 {
+    if best_gain_m <= 0.0 {
         return None;
     }
-    let rest = arc_length(&path[end..]);
-    Some(used + (used as f64 * rest / covered).ceil() as usize)
+    let rest = arc_length(&path[horizon_end.min(last)..]);
+    Some(used + (rest / best_gain_m - 1e-9).max(0.0).ceil() as usize)
 }
 
 impl Mission {
@@ -467,6 +481,8 @@ impl Mission {
             continued: false,
             failure: None,
             shortfall_told: false,
+            best_gain_m: 0.0,
+            furthest_horizon: None,
             binder: cfg.binding.map(|b| Binder::new(b, Vec::new())),
             awaiting: None,
             joint: cfg.joint.map(JointEstimator::new),
@@ -1028,14 +1044,24 @@ impl Mission {
 
     /// Say once when the spares are predicted not to last ([`predicted_need`]).
     fn check_budget(&mut self, now: f64, index: usize, p: &planner::Plan) {
+        let planned = p.manoeuvre.anchor_count();
+        let end = p.horizon_end.min(self.path.len().saturating_sub(1));
+        if planned > 0 {
+            // Gained from the furthest point verified before (from where the first plan is
+            // asked, which the surveyed anchors cover); a replan of path already verified
+            // (after a lost anchor) gains nothing.
+            let from = self.furthest_horizon.unwrap_or(index).min(end);
+            let gained = arc_length(&self.path[from..=end]);
+            self.best_gain_m = self.best_gain_m.max(gained / planned as f64);
+        }
+        self.furthest_horizon = Some(end.max(self.furthest_horizon.unwrap_or(0)));
         if self.shortfall_told {
             return;
         }
         let carried = self.cfg.spare_ids.len();
-        let planned = p.manoeuvre.anchor_count();
         let used = carried - self.spares.len() + planned;
         let left = self.spares.len().saturating_sub(planned);
-        if let Some(needed) = predicted_need(&self.path, p.horizon_end, used) {
+        if let Some(needed) = predicted_need(&self.path, p.horizon_end, used, self.best_gain_m) {
             if needed > carried {
                 self.shortfall_told = true;
                 self.event(Event::BudgetShortfall {
@@ -1278,6 +1304,18 @@ fn resample(w: &[Vec2], spacing: f64) -> Arc<[Vec2]> {
 mod tests {
     use super::*;
     use crate::math::geometry::v2;
+
+    #[test]
+    fn the_need_is_the_rest_of_the_path_at_the_best_gain_per_anchor() {
+        // 100 m of path, 1 m apart; 2 anchors verified it to q_20, the best of them 12 m.
+        let path: Vec<Vec2> = (0..=100).map(|k| v2(k as f64, 0.0)).collect();
+        assert_eq!(predicted_need(&path, 20, 2, 12.0), Some(2 + 7)); // 80 m / 12 m
+        assert_eq!(predicted_need(&path, 20, 2, 10.0), Some(2 + 8)); // exactly 8
+        assert_eq!(predicted_need(&path, 100, 9, 10.0), Some(9));
+        assert_eq!(predicted_need(&path, 500, 9, 10.0), Some(9));
+        assert_eq!(predicted_need(&path, 20, 2, 0.0), None);
+        assert_eq!(predicted_need(&[], 0, 0, 5.0), None);
+    }
 
     #[test]
     fn a_drop_waits_for_the_vehicle_to_settle_and_uses_the_mean() {
