@@ -708,8 +708,10 @@ mod tests {
     use super::*;
 
     fn with_file(text: &str) -> Result<DaemonConfig, ConfigError> {
-        let dir =
-            std::env::temp_dir().join(format!("ganpd-cfg-{}-{}", std::process::id(), text.len()));
+        // One directory per call: tests run in parallel, and two texts may be of one length.
+        static CALLS: std::sync::atomic::AtomicUsize = std::sync::atomic::AtomicUsize::new(0);
+        let n = CALLS.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+        let dir = std::env::temp_dir().join(format!("ganpd-cfg-{}-{n}", std::process::id()));
         std::fs::create_dir_all(&dir).unwrap();
         let p = dir.join("ganpd.toml");
         std::fs::write(&p, text).unwrap();
