@@ -6,8 +6,9 @@ use std::collections::BTreeSet;
 use std::path::{Path, PathBuf};
 
 /// The top-level modules of `src/` and their layers, lowest first. Modules of one layer do not
-/// name each other (the protocols stay independent of the navigation, the daemon of the
-/// kinematic simulator). A new top-level module must be placed here.
+/// name each other (the protocols stay independent of the navigation, the configuration of
+/// the kinematic simulator). A new top-level module must be placed here. The simulator sits
+/// below the daemon, which flies it for one thing: the rehearsal before take-off.
 const LAYERS: &[(&str, u32)] = &[
     ("addr", 0),
     ("math", 0),
@@ -17,9 +18,9 @@ const LAYERS: &[(&str, u32)] = &[
     ("planner", 2),
     ("mission", 3),
     ("config", 4),
+    ("sim", 4),
     ("record", 5),
     ("daemon", 6),
-    ("sim", 6),
     ("sitl", 7),
     ("tools", 8),
 ];

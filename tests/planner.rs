@@ -266,7 +266,7 @@ fn ganp_under_the_nearest_4_completes_the_spiral_and_the_lawnmower() {
 }
 
 #[test]
-fn lookahead_never_places_more_than_greedy_under_the_nearest_4_and_every_plan_rechecks() {
+fn lookahead_never_places_more_than_greedy_and_every_plan_rechecks() {
     use ganpd::math::pdop::Selection;
     let files = all_scenarios();
     assert!(files.len() >= 12, "{files:?}");
@@ -292,11 +292,9 @@ fn lookahead_never_places_more_than_greedy_under_the_nearest_4_and_every_plan_re
                 l.reason
             );
             if l.metrics.completed && g.metrics.completed {
-                // Under the best 4 the two tie in sum (README "Planners"): only the nearest
-                // 4, what a DWM1001 ranges to, is held to fewer.
-                if sel == Selection::Nearest {
-                    assert!(nl <= ng, "{} {sel:?}: lookahead {nl} > greedy {ng}", s.name);
-                }
+                // Under both selections: the rehearsal flies greedy where lookahead would
+                // spend more (README "Planners").
+                assert!(nl <= ng, "{} {sel:?}: lookahead {nl} > greedy {ng}", s.name);
                 sum_g += ng;
                 sum_l += nl;
             }
@@ -453,63 +451,185 @@ fn a_budget_that_cannot_cover_the_path_ends_incomplete_with_a_reason() {
     );
 }
 
-#[test]
-fn a_shortfall_is_told_at_the_first_plan_and_once() {
-    // The 300 m tunnel needs about 33 anchors under the nearest 4; carry 12.
-    let mut s = load("tunnel-300m.toml");
-    s.selection = ganpd::math::pdop::Selection::Nearest;
-    s.spare_ids.truncate(12);
-    let r = run(&s, PlannerChoice::Lookahead, 1);
-    let told: Vec<&Event> = r
-        .events
+/// The shortfall events of a flight.
+fn shortfalls(r: &SimReport) -> Vec<(f64, usize, usize, usize)> {
+    r.events
         .iter()
-        .filter(|e| matches!(e, Event::BudgetShortfall { .. }))
-        .collect();
-    assert_eq!(told.len(), 1, "{told:?}");
-    let Event::BudgetShortfall {
-        t,
-        needed,
-        carried,
-        left,
-        ..
-    } = told[0]
-    else {
-        unreachable!()
-    };
-    assert_eq!(*carried, 12);
-    assert!(*needed > 12, "{needed}");
-    // Said with most spares still aboard: at the first plan, whose rate already tells.
-    assert!(*left >= 10, "told with {left} left");
-    let first_plan = r
-        .events
-        .iter()
-        .find_map(|e| match e {
-            Event::PlanReady { t, .. } => Some(*t),
+        .filter_map(|e| match e {
+            Event::BudgetShortfall {
+                t,
+                needed,
+                carried,
+                left,
+                ..
+            } => Some((*t, *needed, *carried, *left)),
             _ => None,
         })
-        .unwrap();
-    assert_eq!(*t, first_plan);
+        .collect()
+}
+
+/// The anchors the rehearsal's run of the planner flown dropped.
+fn rehearsed_need(r: &SimReport) -> Option<(String, usize, bool)> {
+    r.events.iter().find_map(|e| match e {
+        Event::Rehearsed { flown, runs, .. } => runs
+            .iter()
+            .find(|x| &x.planner == flown)
+            .map(|x| (flown.clone(), x.anchors, x.completed)),
+        _ => None,
+    })
+}
+
+#[test]
+fn a_shortfall_is_told_at_the_first_plan_and_once() {
+    // The 300 m tunnel needs about 28 anchors under the nearest 4. With the rehearsal (the
+    // default) the forecast is its count, told before take-off; without it, the in-flight
+    // bound (the best gain per anchor so far), told at the first plan.
+    for rehearse in [true, false] {
+        let mut s = load("tunnel-300m.toml");
+        s.selection = ganpd::math::pdop::Selection::Nearest;
+        s.lookahead.rehearse = rehearse;
+        s.spare_ids.truncate(12);
+        let r = run(&s, PlannerChoice::Lookahead, 1);
+        let told = shortfalls(&r);
+        assert_eq!(told.len(), 1, "rehearse {rehearse}: {told:?}");
+        let (t, needed, carried, left) = told[0];
+        assert_eq!(carried, 12);
+        assert!(needed > 12, "{needed}");
+        let first_plan = r
+            .events
+            .iter()
+            .find_map(|e| match e {
+                Event::PlanReady { t, .. } => Some(*t),
+                _ => None,
+            })
+            .unwrap();
+        assert!(t <= first_plan, "rehearse {rehearse}: told at {t} s");
+        if rehearse {
+            // Before any drop, with the rehearsal's own count.
+            assert_eq!(left, 12);
+            let (_, n, completed) = rehearsed_need(&r).unwrap();
+            assert!(completed);
+            assert_eq!(needed, n);
+        } else {
+            assert!(left >= 10, "told with {left} left");
+            assert_eq!(t, first_plan);
+            assert!(rehearsed_need(&r).is_none());
+        }
+    }
     // A budget that lasts is not warned about: the corridor, and the tunnel with its 40
     // spares, whose first drops (a baseline built off the 5 m surveyed square) gain 4 to 8 m
     // each where the later ones gain 12 (at the rate so far, 55 to 69 anchors were predicted
-    // at the second to fourth plans).
+    // at the second to fourth plans). With the rehearsal, told at take-off with one spare
+    // fewer than its own count.
     for name in ["corridor-60m.toml", "tunnel-300m.toml"] {
-        let mut ok = load(name);
-        ok.selection = ganpd::math::pdop::Selection::Nearest;
-        let r = run(&ok, PlannerChoice::Lookahead, 1);
-        println!(
-            "{name}: {} of {} spares dropped",
-            r.metrics.anchors_deployed,
-            ok.spare_ids.len()
-        );
-        assert!(r.metrics.completed, "{name}");
-        assert!(
-            !r.events
-                .iter()
-                .any(|e| matches!(e, Event::BudgetShortfall { .. })),
-            "{name}: a warning on a mission that had enough"
-        );
+        for rehearse in [true, false] {
+            let mut ok = load(name);
+            ok.selection = ganpd::math::pdop::Selection::Nearest;
+            ok.lookahead.rehearse = rehearse;
+            let r = run(&ok, PlannerChoice::Lookahead, 1);
+            println!(
+                "{name}, rehearse {rehearse}: {} of {} spares dropped",
+                r.metrics.anchors_deployed,
+                ok.spare_ids.len()
+            );
+            assert!(r.metrics.completed, "{name}");
+            assert!(
+                shortfalls(&r).is_empty(),
+                "{name}: a warning on a mission that had enough"
+            );
+            if let (true, Some((_, n, true))) = (rehearse, rehearsed_need(&r)) {
+                let mut just = ok.clone();
+                just.spare_ids.truncate(n);
+                // Not told before take-off; the flight, with its noise, may still need one
+                // more than the rehearsal, and the in-flight check then tells it.
+                let r = run(&just, PlannerChoice::Lookahead, 1);
+                assert!(
+                    shortfalls(&r).iter().all(|s| s.0 > 0.0),
+                    "{name} with {n} spares: {:?}",
+                    shortfalls(&r)
+                );
+                let mut short = ok.clone();
+                short.spare_ids.truncate(n - 1);
+                let told = shortfalls(&run(&short, PlannerChoice::Lookahead, 1));
+                assert_eq!(told.len(), 1, "{name} with {} spares", n - 1);
+                assert_eq!((told[0].0, told[0].1), (0.0, n));
+            }
+        }
     }
+}
+
+/// The rehearsal flies greedy exactly where greedy's noise-free flight spends no more than
+/// lookahead's (or lookahead's does not complete), and lookahead elsewhere; it is the same
+/// whatever the ranging noise's seed, and `rehearse = false` flies lookahead unrehearsed.
+#[test]
+fn the_rehearsal_flies_the_planner_that_spends_fewer() {
+    use ganpd::math::pdop::Selection;
+    let mut flown = Vec::new();
+    for f in all_scenarios() {
+        let mut s = Scenario::load(&f).unwrap();
+        s.selection = Selection::Nearest;
+        let r = run(&s, PlannerChoice::Lookahead, 1);
+        let Some(Event::Rehearsed {
+            flown: choice,
+            runs,
+            ..
+        }) = r
+            .events
+            .iter()
+            .find(|e| matches!(e, Event::Rehearsed { .. }))
+        else {
+            panic!("{}: no rehearsal", s.name)
+        };
+        let [l, g] = &runs[..] else {
+            panic!("{runs:?}")
+        };
+        assert_eq!(
+            (l.planner.as_str(), g.planner.as_str()),
+            ("lookahead", "greedy")
+        );
+        let greedy_flies = g.completed && (!l.completed || g.anchors <= l.anchors);
+        println!(
+            "{:<20} rehearsed lookahead {:>3} ({}), greedy {:>3} ({}): {choice}",
+            s.name, l.anchors, l.completed, g.anchors, g.completed
+        );
+        assert_eq!(
+            choice,
+            if greedy_flies { "greedy" } else { "lookahead" },
+            "{}",
+            s.name
+        );
+        // The profile ends with the run's count.
+        assert_eq!(l.profile.last().map(|p| p.1), Some(l.anchors), "{}", s.name);
+        flown.push(choice.clone());
+        if s.name == "corridor-60m" {
+            let again = run(&s, PlannerChoice::Lookahead, 7);
+            let same = again
+                .events
+                .iter()
+                .find(|e| matches!(e, Event::Rehearsed { .. }));
+            let (Some(Event::Rehearsed { runs: a, .. }), Event::Rehearsed { runs: b, .. }) = (
+                same,
+                &r.events
+                    .iter()
+                    .find(|e| matches!(e, Event::Rehearsed { .. }))
+                    .unwrap(),
+            ) else {
+                unreachable!()
+            };
+            assert_eq!(a, b, "the rehearsal depends on the noise seed");
+            let mut plain = s.clone();
+            plain.lookahead.rehearse = false;
+            let p = run(&plain, PlannerChoice::Lookahead, 1);
+            assert!(
+                !p.events
+                    .iter()
+                    .any(|e| matches!(e, Event::Rehearsed { .. }))
+            );
+        }
+    }
+    // Both planners fly somewhere: the choice is made per mission, not once for all.
+    assert!(flown.iter().any(|c| c == "greedy"), "{flown:?}");
+    assert!(flown.iter().any(|c| c == "lookahead"), "{flown:?}");
 }
 
 #[test]

@@ -140,7 +140,12 @@ impl Core {
         next_path: Option<Vec<[f64; 2]>>,
         restored: Option<&Snapshot>,
     ) -> Result<Self, String> {
-        let mcfg = cfg.mission_config(scenario, next_path);
+        let mut mcfg = cfg.mission_config(scenario, next_path);
+        // Lookahead or greedy, by a noise-free flight of this mission with each.
+        let rehearsal = crate::sim::rehearsal::apply(scenario, &mut mcfg);
+        if let Some(r) = &rehearsal {
+            tracing::info!(flown = r.flown, runs = ?r.runs, ms = r.ms, "planner rehearsed");
+        }
         let mut map = cfg.anchor_map(scenario);
         let mut lost = Vec::new();
         let mut added = Vec::new();
@@ -159,7 +164,13 @@ impl Core {
                 added = s.added.iter().filter_map(|a| parse_id(&a.id)).collect();
                 Mission::restore(mcfg, map, &s.progress)
             }
-            None => Mission::new(mcfg, map),
+            None => {
+                let mut m = Mission::new(mcfg, map);
+                if let Some(r) = rehearsal {
+                    m.rehearsed(r.flown, r.runs, r.ms);
+                }
+                m
+            }
         };
         let ned = NedFromMap::from(&cfg.frame);
         let m = &cfg.mavlink;
@@ -360,6 +371,11 @@ impl Core {
     }
 
     fn status(&mut self, severity: MavSeverity, text: &str) {
+        if self.link.target().is_none() {
+            // Said once the link is latched (a ground station hears the vehicle's system then).
+            self.early_status.push((severity, text.to_string()));
+            return;
+        }
         self.status_id = self.status_id.wrapping_add(1);
         for m in Autopilot::statustext(severity, text, self.status_id) {
             self.send(&m);
@@ -793,6 +809,21 @@ impl Core {
             } => Some((
                 MavSeverity::MAV_SEVERITY_WARNING,
                 format!("ganpd: spares short: ~{needed} needed, {carried} carried, {left} left"),
+            )),
+            E::Rehearsed { flown, runs, .. } => Some((
+                MavSeverity::MAV_SEVERITY_INFO,
+                format!(
+                    "ganpd: flying {flown}; rehearsed {}",
+                    runs.iter()
+                        .map(|r| format!(
+                            "{} {}{}",
+                            r.planner,
+                            r.anchors,
+                            if r.completed { "" } else { " (incomplete)" }
+                        ))
+                        .collect::<Vec<_>>()
+                        .join(", ")
+                ),
             )),
             E::Infeasible { reason, .. } => Some((
                 MavSeverity::MAV_SEVERITY_ERROR,

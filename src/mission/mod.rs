@@ -253,6 +253,15 @@ pub enum Event {
         index: usize,
         reason: String,
     },
+    /// Before take-off, the mission was flown noise-free with each planner of `runs`
+    /// ([`crate::sim::rehearsal`]); `flown` is the one this mission flies, `ms` what the
+    /// rehearsal took. A run's `anchors` is what it dropped, with spares enough for any need.
+    Rehearsed {
+        t: f64,
+        flown: String,
+        runs: Vec<RehearsalRun>,
+        ms: f64,
+    },
     /// The spares will not last to the end of the path even at the best gain per anchor so
     /// far ([`predicted_need`]): `needed` anchors at least, `carried` at take-off, `left`
     /// after this plan.
@@ -267,6 +276,29 @@ pub enum Event {
         t: f64,
         action: String,
     },
+}
+
+/// One planner's noise-free flight of the whole mission before take-off.
+#[derive(Debug, Clone, PartialEq, Serialize, serde::Deserialize)]
+pub struct RehearsalRun {
+    pub planner: String,
+    pub anchors: usize,
+    pub completed: bool,
+    /// Per plan of the run: the path point it verified to, and the anchors dropped by then.
+    #[serde(default)]
+    pub profile: Vec<(usize, usize)>,
+}
+
+impl RehearsalRun {
+    /// The anchors the run still dropped after it had verified the path to `horizon_end`.
+    pub fn remaining_after(&self, horizon_end: usize) -> usize {
+        let by_then = self
+            .profile
+            .iter()
+            .find(|(h, _)| *h >= horizon_end)
+            .map_or(self.anchors, |(_, n)| *n);
+        self.anchors.saturating_sub(by_then)
+    }
 }
 
 impl Event {
@@ -288,6 +320,7 @@ impl Event {
             | Event::OffsetRejected { t, .. }
             | Event::Infeasible { t, .. }
             | Event::BudgetShortfall { t, .. }
+            | Event::Rehearsed { t, .. }
             | Event::Finished { t, .. } => *t,
         }
     }
@@ -410,6 +443,8 @@ pub struct Mission {
     failure: Option<String>,
     /// A budget shortfall was predicted (it is said once).
     shortfall_told: bool,
+    /// The rehearsal of the planner flown, if one was made ([`Mission::rehearsed`]).
+    rehearsal: Option<RehearsalRun>,
     /// The most verified path a plan has gained per anchor, metres ([`predicted_need`]),
     /// and the furthest horizon a plan has verified (kept when `verified_until` is reset).
     best_gain_m: f64,
@@ -483,6 +518,7 @@ impl Mission {
             shortfall_told: false,
             best_gain_m: 0.0,
             furthest_horizon: None,
+            rehearsal: None,
             binder: cfg.binding.map(|b| Binder::new(b, Vec::new())),
             awaiting: None,
             joint: cfg.joint.map(JointEstimator::new),
@@ -1042,6 +1078,37 @@ impl Mission {
         }
     }
 
+    /// The rehearsal before take-off chose this mission's planner: said, and if the planner
+    /// flown needed more anchors than are carried, the shortfall is told now, before the
+    /// first plan.
+    pub fn rehearsed(&mut self, flown: &str, runs: Vec<RehearsalRun>, ms: f64) {
+        let carried = self.cfg.spare_ids.len();
+        self.rehearsal = runs.iter().find(|r| r.planner == flown).cloned();
+        let need = self
+            .rehearsal
+            .as_ref()
+            .filter(|r| r.completed)
+            .map(|r| r.anchors);
+        self.event(Event::Rehearsed {
+            t: self.now,
+            flown: flown.to_string(),
+            runs,
+            ms,
+        });
+        if let Some(needed) = need.filter(|&n| n > carried) {
+            if !self.shortfall_told {
+                self.shortfall_told = true;
+                self.event(Event::BudgetShortfall {
+                    t: self.now,
+                    index: self.next,
+                    needed,
+                    carried,
+                    left: self.spares.len(),
+                });
+            }
+        }
+    }
+
     /// Say once when the spares are predicted not to last ([`predicted_need`]).
     fn check_budget(&mut self, now: f64, index: usize, p: &planner::Plan) {
         let planned = p.manoeuvre.anchor_count();
@@ -1061,7 +1128,16 @@ impl Mission {
         let carried = self.cfg.spare_ids.len();
         let used = carried - self.spares.len() + planned;
         let left = self.spares.len().saturating_sub(planned);
-        if let Some(needed) = predicted_need(&self.path, p.horizon_end, used, self.best_gain_m) {
+        // With a rehearsal, what it still dropped past this horizon; without, the bound.
+        let needed = match self.rehearsal.as_ref().filter(|r| r.completed) {
+            // A plan that stops short of the end needs one more, whatever the rehearsal did.
+            Some(r) => {
+                let more = usize::from(end + 1 < self.path.len());
+                Some(used + r.remaining_after(end).max(more))
+            }
+            None => predicted_need(&self.path, p.horizon_end, used, self.best_gain_m),
+        };
+        if let Some(needed) = needed {
             if needed > carried {
                 self.shortfall_told = true;
                 self.event(Event::BudgetShortfall {

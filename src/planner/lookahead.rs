@@ -42,6 +42,9 @@ pub struct LookaheadSettings {
     /// each relieved site ([`crate::planner::RELEASE_HOLD_M`]) keeps the reserve the
     /// vehicle's own excursions there need (README "Planners under the tag's selection").
     pub blind_relief: bool,
+    /// Before take-off, the mission flown noise-free with this planner and with greedy
+    /// ([`crate::sim::rehearsal`]); the one that spends fewer anchors flies (greedy on a tie).
+    pub rehearse: bool,
 }
 
 impl Default for LookaheadSettings {
@@ -52,6 +55,7 @@ impl Default for LookaheadSettings {
             depth: 2,
             separation_m: 2.0,
             blind_relief: true,
+            rehearse: true,
         }
     }
 }

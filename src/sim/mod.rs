@@ -8,12 +8,13 @@
 //! position to the setpoint at the cruise speed.
 
 pub mod metrics;
+pub mod rehearsal;
 
 use crate::math::geometry::Vec2;
 use crate::math::pdop::{Selection, capped, selected_pdop};
 use crate::mission::scenario::Scenario;
 use crate::mission::setup::{PlannerChoice, anchor_map, mission_config, planner_for};
-use crate::mission::{EndAction, Event, Mission, Output, State};
+use crate::mission::{EndAction, Event, Mission, MissionConfig, Output, State};
 use crate::nav::anchors::{OffsetStatus, fmt_id};
 use crate::nav::fusion::RangeSample;
 use crate::planner::{self, PlanOutcome};
@@ -34,6 +35,8 @@ pub struct SimOptions {
     pub dt: f64,
     /// End action at the last path point.
     pub end_action: EndAction,
+    /// Ranges without noise (their calibrated bias kept): the rehearsal's flight.
+    pub noise_free: bool,
 }
 
 impl Default for SimOptions {
@@ -43,6 +46,7 @@ impl Default for SimOptions {
             seed: 1,
             dt: 0.1,
             end_action: EndAction::Land,
+            noise_free: false,
         }
     }
 }
@@ -213,10 +217,26 @@ pub fn simulate_with(
     let started = Instant::now();
     let kind = planner_for(s, opts.planner);
     let preflight_ms = started.elapsed().as_secs_f64() * 1e3;
-    let mut mission = Mission::new(
-        mission_config(s, kind, opts.seed, opts.end_action.clone()),
-        anchor_map(s),
-    );
+    let mut cfg = mission_config(s, kind, opts.seed, opts.end_action.clone());
+    let rehearsal = rehearsal::apply(s, &mut cfg);
+    fly(s, cfg, opts, preflight_ms, rehearsal, on_plan, drop_ok)
+}
+
+/// Fly `s` with the mission configuration `cfg` (its planner as given); `rehearsal`, if one
+/// chose that planner, is told to the mission before take-off.
+fn fly(
+    s: &Scenario,
+    cfg: MissionConfig,
+    opts: &SimOptions,
+    preflight_ms: f64,
+    rehearsal: Option<rehearsal::Rehearsal>,
+    on_plan: &mut dyn FnMut(&planner::PlanRequest, &PlanOutcome),
+    drop_ok: &mut dyn FnMut(u16) -> bool,
+) -> SimReport {
+    let mut mission = Mission::new(cfg, anchor_map(s));
+    if let Some(r) = &rehearsal {
+        mission.rehearsed(r.flown, r.runs.clone(), r.ms);
+    }
     let mut rng = ChaCha8Rng::seed_from_u64(opts.seed);
     let mut truth: Vec<TrueAnchor> = s
         .anchors
@@ -257,7 +277,11 @@ pub fn simulate_with(
             let d = (h * h + (s.altitude_m - a.z).powi(2)).sqrt();
             ranges.push(RangeSample {
                 id: a.id,
-                range_m: s.ranging.sample(d, &mut rng),
+                range_m: if opts.noise_free {
+                    (d + s.ranging.bias_at(d)).max(0.0)
+                } else {
+                    s.ranging.sample(d, &mut rng)
+                },
             });
         }
         if mission.handle_ranges(t, &ranges, s.altitude_m).is_err() {
