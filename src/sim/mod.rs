@@ -405,13 +405,24 @@ fn fly(
     }
 }
 
+/// `planner`, and the planner its rehearsal chose to fly if one did (`events`: the mission's).
+pub fn planner_flown(planner: &str, events: &[Event]) -> String {
+    events
+        .iter()
+        .find_map(|e| match e {
+            Event::Rehearsed { flown, .. } => Some(format!("{planner}, rehearsed: {flown} flown")),
+            _ => None,
+        })
+        .unwrap_or_else(|| planner.to_string())
+}
+
 /// A one-screen summary of a report.
 pub fn summary(r: &SimReport) -> String {
     let m = &r.metrics;
     let mut s = format!(
         "scenario {} planner {} selection {} seed {}: {}\n",
         r.scenario,
-        r.planner,
+        planner_flown(&r.planner, &r.events),
         r.selection.name(),
         r.seed,
         r.completion()

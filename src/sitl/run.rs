@@ -744,7 +744,7 @@ pub fn summary(r: &SitlReport) -> String {
     format!(
         "sitl {} ({}): {}\n  anchors dropped {}   distance {:.1} m   mission time {:.1} s (wall {:.1} s, machine paused {:.2} s)\n  max PDoP (true, best 4) {:.3} (limit {:.2})   rows above the limit {}   nearest-4 max {:.2}\n  planning: {} calls, worst {:.1} ms\n  vision error RMS {:.3} m (in the daemon's own map {:.3} m) over {} messages; drop error RMS {:.3} m, map error {:.3} m ({} re-estimated after the drop)\n  setpoints {:.1} Hz, longest gap {:.3} s; daemon starts {}; every dropped anchor in the state file: {}\n  addresses: {} bound to the module released there, {} wrong{}, {} ambiguous\n  truth: {} of {} path points reached within {:.2} m (worst {:.2} m); nearest-4 rows above p^m {}; vision error p95 {:.3} m, max {:.3} m\n{}  flight log {}\n",
         r.sim.scenario,
-        r.sim.planner,
+        crate::sim::planner_flown(&r.sim.planner, &r.daemon.events),
         if m.completed {
             "completed".to_string()
         } else {
