@@ -1,14 +1,16 @@
 //! Planning speed: the slowest single call of each planner's mission over every scenario
-//! (SITL and planning sets) under both selections, and one whole mission's planning.
+//! (SITL and planning sets) under both selections, one whole mission's planning, and the
+//! rehearsal before take-off (both noise-free flights) of every scenario.
 //! Targets (README "Planners"): no single lookahead call over 50 ms under the nearest 4, the
 //! daemon's selection; the 60 m corridor's whole GANP mission planned in < 0.3 s.
 
 use criterion::{Criterion, criterion_group, criterion_main};
 use ganpd::math::pdop::Selection;
+use ganpd::mission::EndAction;
 use ganpd::mission::scenario::Scenario;
-use ganpd::mission::setup::PlannerChoice;
+use ganpd::mission::setup::{self, PlannerChoice};
 use ganpd::planner::{self, PlanRequest};
-use ganpd::sim::{SimOptions, simulate, simulate_with};
+use ganpd::sim::{SimOptions, rehearsal, simulate, simulate_with};
 use std::hint::black_box;
 use std::path::{Path, PathBuf};
 
@@ -61,6 +63,8 @@ fn bench_calls(c: &mut Criterion) {
         for sel in [Selection::Nearest, Selection::Best] {
             let mut s = base.clone();
             s.selection = sel;
+            // Lookahead's own calls: unrehearsed, or the spiral's would be greedy's.
+            s.lookahead.rehearse = false;
             for p in [PlannerChoice::Lookahead, PlannerChoice::Greedy] {
                 let Some(req) = slowest(&requests(&s, p)) else {
                     continue;
@@ -95,5 +99,26 @@ fn bench_mission(c: &mut Criterion) {
     g.finish();
 }
 
-criterion_group!(benches, bench_calls, bench_mission);
+fn bench_rehearsal(c: &mut Criterion) {
+    let mut g = c.benchmark_group("rehearsal");
+    g.sample_size(10);
+    for f in files() {
+        let base = Scenario::load(&f).unwrap();
+        for sel in [Selection::Nearest, Selection::Best] {
+            let mut s = base.clone();
+            s.selection = sel;
+            let kind = setup::planner_for(&s, PlannerChoice::Lookahead);
+            let cfg = setup::mission_config(&s, kind, 1, EndAction::Land);
+            g.bench_function(format!("{}/{}", s.name, sel.name()), |b| {
+                b.iter(|| {
+                    let mut c = cfg.clone();
+                    black_box(rehearsal::apply(&s, &mut c))
+                })
+            });
+        }
+    }
+    g.finish();
+}
+
+criterion_group!(benches, bench_calls, bench_mission, bench_rehearsal);
 criterion_main!(benches);
