@@ -29,6 +29,20 @@ fn files() -> Vec<PathBuf> {
     all
 }
 
+/// Every scenario, under the nearest 4 and under the best 4.
+fn every_scenario_and_selection() -> Vec<Scenario> {
+    let mut out = Vec::new();
+    for f in files() {
+        let base = Scenario::load(&f).unwrap();
+        for sel in [Selection::Nearest, Selection::Best] {
+            let mut s = base.clone();
+            s.selection = sel;
+            out.push(s);
+        }
+    }
+    out
+}
+
 /// Every planning request a mission of `planner` over `s` makes.
 fn requests(s: &Scenario, planner: PlannerChoice) -> Vec<PlanRequest> {
     let mut out = Vec::new();
@@ -58,21 +72,17 @@ fn slowest(reqs: &[PlanRequest]) -> Option<PlanRequest> {
 fn bench_calls(c: &mut Criterion) {
     let mut g = c.benchmark_group("slowest_call");
     g.sample_size(10);
-    for f in files() {
-        let base = Scenario::load(&f).unwrap();
-        for sel in [Selection::Nearest, Selection::Best] {
-            let mut s = base.clone();
-            s.selection = sel;
-            // Lookahead's own calls: unrehearsed, or the spiral's would be greedy's.
-            s.lookahead.rehearse = false;
-            for p in [PlannerChoice::Lookahead, PlannerChoice::Greedy] {
-                let Some(req) = slowest(&requests(&s, p)) else {
-                    continue;
-                };
-                g.bench_function(format!("{}/{}/{}", s.name, sel.name(), p.name()), |b| {
-                    b.iter(|| planner::plan(black_box(&req)))
-                });
-            }
+    for mut s in every_scenario_and_selection() {
+        // Lookahead's own calls: unrehearsed, or the spiral's would be greedy's.
+        s.lookahead.rehearse = false;
+        for p in [PlannerChoice::Lookahead, PlannerChoice::Greedy] {
+            let Some(req) = slowest(&requests(&s, p)) else {
+                continue;
+            };
+            g.bench_function(
+                format!("{}/{}/{}", s.name, s.selection.name(), p.name()),
+                |b| b.iter(|| planner::plan(black_box(&req))),
+            );
         }
     }
     g.finish();
@@ -102,20 +112,15 @@ fn bench_mission(c: &mut Criterion) {
 fn bench_rehearsal(c: &mut Criterion) {
     let mut g = c.benchmark_group("rehearsal");
     g.sample_size(10);
-    for f in files() {
-        let base = Scenario::load(&f).unwrap();
-        for sel in [Selection::Nearest, Selection::Best] {
-            let mut s = base.clone();
-            s.selection = sel;
-            let kind = setup::planner_for(&s, PlannerChoice::Lookahead);
-            let cfg = setup::mission_config(&s, kind, 1, EndAction::Land);
-            g.bench_function(format!("{}/{}", s.name, sel.name()), |b| {
-                b.iter(|| {
-                    let mut c = cfg.clone();
-                    black_box(rehearsal::apply(&s, &mut c))
-                })
-            });
-        }
+    for s in every_scenario_and_selection() {
+        let kind = setup::planner_for(&s, PlannerChoice::Lookahead);
+        let cfg = setup::mission_config(&s, kind, 1, EndAction::Land);
+        g.bench_function(format!("{}/{}", s.name, s.selection.name()), |b| {
+            b.iter(|| {
+                let mut c = cfg.clone();
+                black_box(rehearsal::apply(&s, &mut c))
+            })
+        });
     }
     g.finish();
 }
