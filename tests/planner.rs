@@ -5,7 +5,7 @@ use ganpd::math::geometry::Vec2;
 use ganpd::math::pdop::selected_pdop;
 use ganpd::mission::scenario::Scenario;
 use ganpd::mission::setup::PlannerChoice;
-use ganpd::mission::{EndAction, Event};
+use ganpd::mission::{EndAction, Event, RehearsalRun};
 use ganpd::planner::{PlanOutcome, PlanRequest, PlannerKind};
 use ganpd::sim::{SimOptions, SimReport, simulate, simulate_with};
 use std::path::{Path, PathBuf};
@@ -468,15 +468,20 @@ fn shortfalls(r: &SimReport) -> Vec<(f64, usize, usize, usize)> {
         .collect()
 }
 
-/// The anchors the rehearsal's run of the planner flown dropped.
-fn rehearsed_need(r: &SimReport) -> Option<(String, usize, bool)> {
+/// The flight's rehearsal: the planner it chose, and its runs.
+fn rehearsal_of(r: &SimReport) -> Option<(&str, &[RehearsalRun])> {
     r.events.iter().find_map(|e| match e {
-        Event::Rehearsed { flown, runs, .. } => runs
-            .iter()
-            .find(|x| &x.planner == flown)
-            .map(|x| (flown.clone(), x.anchors, x.completed)),
+        Event::Rehearsed { flown, runs, .. } => Some((flown.as_str(), &runs[..])),
         _ => None,
     })
+}
+
+/// The anchors the rehearsal's run of the planner flown dropped.
+fn rehearsed_need(r: &SimReport) -> Option<(String, usize, bool)> {
+    let (flown, runs) = rehearsal_of(r)?;
+    runs.iter()
+        .find(|x| x.planner == flown)
+        .map(|x| (flown.to_string(), x.anchors, x.completed))
 }
 
 #[test]
@@ -569,20 +574,10 @@ fn the_rehearsal_flies_the_planner_that_spends_fewer() {
         let mut s = Scenario::load(&f).unwrap();
         s.selection = Selection::Nearest;
         let r = run(&s, PlannerChoice::Lookahead, 1);
-        let Some(Event::Rehearsed {
-            flown: choice,
-            runs,
-            ..
-        }) = r
-            .events
-            .iter()
-            .find(|e| matches!(e, Event::Rehearsed { .. }))
-        else {
+        let Some((choice, runs)) = rehearsal_of(&r) else {
             panic!("{}: no rehearsal", s.name)
         };
-        let [l, g] = &runs[..] else {
-            panic!("{runs:?}")
-        };
+        let [l, g] = runs else { panic!("{runs:?}") };
         assert_eq!(
             (l.planner.as_str(), g.planner.as_str()),
             ("lookahead", "greedy")
@@ -600,31 +595,18 @@ fn the_rehearsal_flies_the_planner_that_spends_fewer() {
         );
         // The profile ends with the run's count.
         assert_eq!(l.profile.last().map(|p| p.1), Some(l.anchors), "{}", s.name);
-        flown.push(choice.clone());
+        flown.push(choice.to_string());
         if s.name == "corridor-60m" {
             let again = run(&s, PlannerChoice::Lookahead, 7);
-            let same = again
-                .events
-                .iter()
-                .find(|e| matches!(e, Event::Rehearsed { .. }));
-            let (Some(Event::Rehearsed { runs: a, .. }), Event::Rehearsed { runs: b, .. }) = (
-                same,
-                &r.events
-                    .iter()
-                    .find(|e| matches!(e, Event::Rehearsed { .. }))
-                    .unwrap(),
-            ) else {
-                unreachable!()
-            };
-            assert_eq!(a, b, "the rehearsal depends on the noise seed");
+            assert_eq!(
+                rehearsal_of(&again).map(|x| x.1),
+                Some(runs),
+                "the rehearsal depends on the noise seed"
+            );
             let mut plain = s.clone();
             plain.lookahead.rehearse = false;
             let p = run(&plain, PlannerChoice::Lookahead, 1);
-            assert!(
-                !p.events
-                    .iter()
-                    .any(|e| matches!(e, Event::Rehearsed { .. }))
-            );
+            assert!(rehearsal_of(&p).is_none());
         }
     }
     // Both planners fly somewhere: the choice is made per mission, not once for all.

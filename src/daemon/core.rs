@@ -277,13 +277,13 @@ impl Core {
             "ganpd: path from the autopilot: {} waypoints, {len:.0} m",
             d.waypoints.len()
         );
-        // Said once the link is latched (a ground station hears the vehicle's system then).
-        self.early_status
-            .push((MavSeverity::MAV_SEVERITY_INFO, text));
+        // Said once the link is latched ([`Core::status`] holds it until then).
+        self.status(MavSeverity::MAV_SEVERITY_INFO, &text);
         for w in d.skipped.iter().take(3) {
-            let text = format!("ganpd: mission {w}");
-            self.early_status
-                .push((MavSeverity::MAV_SEVERITY_WARNING, text));
+            self.status(
+                MavSeverity::MAV_SEVERITY_WARNING,
+                &format!("ganpd: mission {w}"),
+            );
         }
         self.record(Record::PathDownloaded {
             t: now,

@@ -1096,17 +1096,23 @@ impl Mission {
             ms,
         });
         if let Some(needed) = need.filter(|&n| n > carried) {
-            if !self.shortfall_told {
-                self.shortfall_told = true;
-                self.event(Event::BudgetShortfall {
-                    t: self.now,
-                    index: self.next,
-                    needed,
-                    carried,
-                    left: self.spares.len(),
-                });
-            }
+            self.tell_shortfall(self.now, self.next, needed, self.spares.len());
         }
+    }
+
+    /// The spares will not last: said once.
+    fn tell_shortfall(&mut self, t: f64, index: usize, needed: usize, left: usize) {
+        if self.shortfall_told {
+            return;
+        }
+        self.shortfall_told = true;
+        self.event(Event::BudgetShortfall {
+            t,
+            index,
+            needed,
+            carried: self.cfg.spare_ids.len(),
+            left,
+        });
     }
 
     /// Say once when the spares are predicted not to last ([`predicted_need`]).
@@ -1137,17 +1143,8 @@ impl Mission {
             }
             None => predicted_need(&self.path, p.horizon_end, used, self.best_gain_m),
         };
-        if let Some(needed) = needed {
-            if needed > carried {
-                self.shortfall_told = true;
-                self.event(Event::BudgetShortfall {
-                    t: now,
-                    index,
-                    needed,
-                    carried,
-                    left,
-                });
-            }
+        if let Some(needed) = needed.filter(|&n| n > carried) {
+            self.tell_shortfall(now, index, needed, left);
         }
     }
 
