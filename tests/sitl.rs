@@ -85,7 +85,7 @@ fn fly_opts(
             .collect::<Vec<_>>()
     );
     eprintln!(
-        "{tag}: completed {} anchors {} max PDoP {:.3} gap {:.3} s at {:.1} s wall {:.1} s (paused {:.2} s) starts {} handbacks {} vision RMS {:.3} m (own map {:.3} m) map error RMS {:.3} m (drop estimates {:.3} m)",
+        "{tag}: completed {} anchors {} max PDoP {:.3} gap {:.3} s at {:.1} s wall {:.1} s (paused {:.2} s) starts {} handbacks {} vision RMS {:.3} m (own map {:.3} m) map error RMS {:.3} m (drop estimates {:.3} m); Cramer-Rao bounds: map {:.3} m, position {:.3} m (fixes alone {:.3} m)",
         r.sim.metrics.completed,
         r.sim.metrics.anchors_deployed,
         r.sim.metrics.max_pdop,
@@ -98,7 +98,10 @@ fn fly_opts(
         r.daemon.vision_error_rms_m,
         r.daemon.vision_error_own_map_rms_m,
         r.sim.metrics.anchor_error_rms_m,
-        r.sim.metrics.drop_error_rms_m
+        r.sim.metrics.drop_error_rms_m,
+        r.daemon.map_bound_rms_m,
+        r.daemon.position_bound_rms_m,
+        r.daemon.position_bound_fix_rms_m
     );
     // The logs stay for a flight that fails its judgement (the caller removes them after).
     FLOWN_LOGS.lock().unwrap().push(log_dir);
@@ -146,9 +149,39 @@ const VISION_ERROR_MAX_M: f64 = 0.8;
 /// the factor of p^m they may reach (see `judge_report`).
 const NEAREST4_ROWS_TOLERATED: usize = 10;
 const NEAREST4_TOLERANCE: f64 = 1.05;
-/// Bound of the map error and the position error RMS against the truth, per flight: this
-/// plus [`DRIFT_PER_M`] times the path's farthest distance from the surveyed anchors.
-const RMS_BOUND_M: f64 = 0.1;
+/// Issue 13's targets: the map error and the position error RMS against the truth, metres.
+const MAP_TARGET_M: f64 = 0.05;
+const POSITION_TARGET_M: f64 = 0.06;
+/// Where a flight's Cramer-Rao bound is above a target, the sigmas of the bound its map error
+/// may reach: one flight draws the map's error once, a common mode (a rotation of the chain),
+/// so its RMS spreads as a chi-square of few degrees (the 300 m tunnel, 9 flights: 0.2 to 2.5
+/// times its bound, 1.14 over all).
+const MAP_SIGMAS: f64 = 3.5;
+/// And the factor on the fixes' own noise, averaged over thousands of fixes (the WLS and its
+/// refinement are efficient alone; the fix reaches the vehicle up to 0.1 s after its ranges).
+const FIX_FACTOR: f64 = 1.3;
+
+/// The map error and the position error RMS a flight may show: the targets, or where the
+/// flight's geometry puts a target below its Cramer-Rao bound, what the bound allows (the
+/// map's share at [`MAP_SIGMAS`], the fixes' own at [`FIX_FACTOR`]).
+fn allowed_errors(r: &SitlReport) -> (f64, f64) {
+    let d = &r.daemon;
+    let map = if d.map_bound_rms_m <= MAP_TARGET_M || d.map_bound_rms_m.is_nan() {
+        MAP_TARGET_M
+    } else {
+        MAP_SIGMAS * d.map_bound_rms_m
+    };
+    let position = if d.position_bound_rms_m <= POSITION_TARGET_M || d.position_bound_rms_m.is_nan()
+    {
+        POSITION_TARGET_M
+    } else {
+        let map_share = (d.position_bound_rms_m.powi(2) - d.position_bound_fix_rms_m.powi(2))
+            .max(0.0)
+            .sqrt();
+        (FIX_FACTOR * d.position_bound_fix_rms_m).hypot(MAP_SIGMAS * map_share)
+    };
+    (map, position)
+}
 /// The chain's drift allowed per metre from the surveyed anchors, on every position bound
 /// (the runner's path-point radius includes the same): see its definition for the measured
 /// spread on the 300 m tunnel.
@@ -259,34 +292,38 @@ fn judge_report(r: &SitlReport, tag: &str, nearest4_allowed: &[(f64, f64)]) {
         r.daemon.vision_error_rms_m,
         r.truth.vision_error_own_map_max_m
     );
-    // The truth: the map the daemon built (every dropped anchor against where it fell) and
-    // the position it sent, RMS over the flight, within 0.1 m plus DRIFT_PER_M per metre the
-    // path goes from the surveyed anchors (what ranges cannot see, a drift of the chain, grows
-    // with it: 0.22 m on the corridor, 0.70 m on the 300 m tunnel). Issue 13's targets are
-    // 0.05 m and 0.06 m; the tunnel's spread from flight to flight is in the README.
+    // The truth: the map the daemon built (every dropped anchor against where it fell, RMS)
+    // and the position it sent (RMS over the flight), against issue 13's targets, 0.05 m and
+    // 0.06 m, on every flight whose Cramer-Rao bound allows them; where the geometry puts
+    // a target below the bound (the 300 m tunnel, README "Map accuracy"), no estimator meets
+    // it in expectation, and the flight is held to what the bound allows instead (see
+    // `allowed_errors`).
     // The ids of an ambiguous release (two modules in one release: bound to no drop, their
     // positions estimated from later fixes) are not in it: their estimate can settle on the
     // wrong side of the pair (2.2 m off once, in about 1 flight of 6, with an estimator sigma
     // of 0.1 m; fusion's residual test keeps the position error within the bound) and are
     // printed instead. Known defect of the joint estimator (issue 13).
-    let bound = RMS_BOUND_M + DRIFT_PER_M * far;
     if !r.daemon.ambiguous_errors_m.is_empty() {
         eprintln!(
             "{tag}: ambiguous ids' map errors {:?} m (not bounded)",
             r.daemon.ambiguous_errors_m
         );
     }
+    let (map_allowed, position_allowed) = allowed_errors(r);
     assert!(
-        r.daemon.bound_map_error_rms_m <= bound,
-        "{tag}: map error RMS {:.3} m against the truth over the bound anchors, above {bound:.3} m (all anchors {:.3} m, drop estimates {:.3} m)",
+        r.daemon.bound_map_error_rms_m <= map_allowed,
+        "{tag}: map error RMS {:.3} m against the truth over the bound anchors, above {map_allowed:.3} m (its Cramer-Rao bound {:.3} m; all anchors {:.3} m, drop estimates {:.3} m)",
         r.daemon.bound_map_error_rms_m,
+        r.daemon.map_bound_rms_m,
         m.anchor_error_rms_m,
         m.drop_error_rms_m
     );
     assert!(
-        r.daemon.vision_error_rms_m <= bound,
-        "{tag}: position error RMS {:.3} m against the truth, above {bound:.3} m (in the daemon's own map {:.3} m)",
+        r.daemon.vision_error_rms_m <= position_allowed,
+        "{tag}: position error RMS {:.3} m against the truth, above {position_allowed:.3} m (its Cramer-Rao bound {:.3} m, the fixes alone {:.3} m; in the daemon's own map {:.3} m)",
         r.daemon.vision_error_rms_m,
+        r.daemon.position_bound_rms_m,
+        r.daemon.position_bound_fix_rms_m,
         r.daemon.vision_error_own_map_rms_m
     );
     // Every fault fired.

@@ -22,6 +22,7 @@ use crate::dwm::tlv::{
 };
 use crate::dwm::{AnchorRange, LocationFrame};
 use crate::math::ranging::RangeCalibration;
+use crate::nav::bound::RangedEpoch;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use std::collections::HashMap;
@@ -71,6 +72,9 @@ pub struct DwmEmulator {
     pub epochs_silenced: u64,
     /// Ranges an NLOS burst lengthened.
     pub nlos_ranges: u64,
+    /// Every measurement epoch: the true tag position and the anchors ranged in line of
+    /// sight (the Cramer-Rao bound of the map, [`crate::nav::bound`]).
+    pub epochs: Vec<RangedEpoch>,
     /// Injected garbage bytes in the output not yet polled.
     garbage_queued: u64,
     /// Injected garbage bytes handed to the port by [`DwmEmulator::poll_output`].
@@ -104,6 +108,7 @@ impl DwmEmulator {
             silent_until: f64::NEG_INFINITY,
             epochs_silenced: 0,
             nlos_ranges: 0,
+            epochs: Vec::new(),
             garbage_queued: 0,
             garbage_polled: 0,
             anchor_at: None,
@@ -122,6 +127,11 @@ impl DwmEmulator {
     pub fn inject(&mut self, bytes: &[u8]) {
         self.out.extend_from_slice(bytes);
         self.garbage_queued += bytes.len() as u64;
+    }
+
+    /// The sigma of a range after the calibration's bias correction, metres.
+    pub fn range_sigma(&self) -> f64 {
+        self.c.calibration.corrected_sigma()
     }
 
     /// Long non-line-of-sight errors on anchor `id` until `until`.
@@ -285,6 +295,7 @@ impl DwmEmulator {
         near.sort_by(|a, b| a.0.total_cmp(&b.0));
         near.truncate(4);
         let mut ranges = Vec::with_capacity(4);
+        let mut los = Vec::with_capacity(4);
         for (d, id, a) in near {
             if self.rng.random_bool(self.c.dropout.clamp(0.0, 1.0)) {
                 continue;
@@ -294,6 +305,8 @@ impl DwmEmulator {
                 // Reflections: always long, by 1 to 3 m, and noisier.
                 r += self.rng.random_range(1.0..3.0) + 0.3 * self.rng.random_range(-1.0..1.0);
                 self.nlos_ranges += 1;
+            } else {
+                los.push(id);
             }
             ranges.push(AnchorRange {
                 id,
@@ -306,6 +319,11 @@ impl DwmEmulator {
             ranges,
             position: None,
         };
+        self.epochs.push(RangedEpoch {
+            t: now,
+            tag,
+            ids: los,
+        });
         self.loc_ready = true;
         if self.mode == Mode::Shell && self.streaming {
             if self.prompt_quirk_pending {

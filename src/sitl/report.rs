@@ -68,6 +68,7 @@ pub(super) fn report(o: &SitlOptions, w: &World, e: Ended) -> Result<SitlReport,
     let mut anchors = Vec::new();
     let (mut drop_err, mut map_err, mut corrected) = (Rms::default(), Rms::default(), 0usize);
     let (mut bound_err, mut ambiguous_errors) = (Rms::default(), Vec::new());
+    let mut bound_ids = Vec::new();
     for (id, a) in &w.truth {
         let rec = dropped.iter().find(|r| parse_id(&r.id) == Some(*id));
         if let Some(r) = rec {
@@ -85,6 +86,7 @@ pub(super) fn report(o: &SitlOptions, w: &World, e: Ended) -> Result<SitlReport,
                 ambiguous_errors.push((r.id.clone(), (in_map - truth).norm()));
             } else {
                 bound_err.add_between(in_map, truth);
+                bound_ids.push(*id);
             }
             anchors.push(AnchorReport::dropped(
                 fmt_id(*id),
@@ -103,6 +105,10 @@ pub(super) fn report(o: &SitlOptions, w: &World, e: Ended) -> Result<SitlReport,
             });
         }
     }
+    let bound = map_bound(w);
+    let map_bound_rms_m = bound.rms_m(&bound_ids);
+    // At the fixes the vehicle received (each sent within the 0.1 s of its epoch).
+    let position_bound = bound.position_rms_at(v.vision_samples.iter().map(|s| s.0), 0.1);
     let no_anchor_forgotten = v
         .released()
         .iter()
@@ -304,6 +310,14 @@ pub(super) fn report(o: &SitlOptions, w: &World, e: Ended) -> Result<SitlReport,
             wrong_bindings,
             ambiguous_ids,
             bound_map_error_rms_m: bound_err.value(),
+            map_bound_rms_m,
+            position_bound_rms_m: position_bound.total_m,
+            anchor_bounds_m: bound
+                .anchors
+                .iter()
+                .map(|(id, c)| (fmt_id(*id), c.trace().sqrt()))
+                .collect(),
+            position_bound_fix_rms_m: position_bound.fix_m,
             ambiguous_errors_m: ambiguous_errors,
             takeovers,
             statustext: v.statustext.iter().map(|(_, t)| t.clone()).collect(),
@@ -314,6 +328,25 @@ pub(super) fn report(o: &SitlOptions, w: &World, e: Ended) -> Result<SitlReport,
             events,
         },
     })
+}
+
+/// The Cramer-Rao bound of the flight's dropped-anchor map: every line-of-sight range the
+/// emulated tag measured, every release tied to the drone's true position.
+fn map_bound(w: &World) -> crate::nav::bound::MapBound {
+    use crate::nav::bound::DroppedTruth;
+    let released = w.vehicle.released();
+    let (mut known, mut dropped) = (Vec::new(), Vec::new());
+    for (id, pos) in &w.truth {
+        match released.iter().find(|r| r.id == *id) {
+            Some(r) => dropped.push(DroppedTruth {
+                id: *id,
+                pos: *pos,
+                released_at: Some(r.t),
+            }),
+            None => known.push((*id, *pos)),
+        }
+    }
+    crate::nav::bound::map_bound(&w.dwm.epochs, &known, &dropped, w.dwm.range_sigma())
 }
 
 /// The flight judged on the truth: path points reached, the tag's nearest 4, vision error.

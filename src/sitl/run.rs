@@ -149,6 +149,20 @@ pub struct DaemonFigures {
     /// Map error RMS against the truth over the dropped anchors bound to a release (the map
     /// error of `metrics.anchor_error_rms_m` without the ambiguous ids), metres.
     pub bound_map_error_rms_m: f64,
+    /// The Cramer-Rao bound of that map error for the flight's geometry (the root of the mean
+    /// trace over the same anchors, [`crate::nav::bound`]): what any unbiased estimator can
+    /// reach, in expectation, from the ranges the tag measured and the releases, metres.
+    pub map_bound_rms_m: f64,
+    /// The Cramer-Rao bound of the position error RMS over the span of the vision messages
+    /// (every 10 Hz epoch the flight determines), metres: the map's bound carried into each
+    /// fix, so the part of `vision_error_rms_m` no estimator can remove.
+    pub position_bound_rms_m: f64,
+    /// Each dropped anchor's bound, (address, the root of its covariance bound's trace in
+    /// metres; infinite where nothing measured it), in the truth's order.
+    pub anchor_bounds_m: Vec<(String, f64)>,
+    /// Its part from each fix's own ranges, the map known (the rest is the map's, common to
+    /// many fixes), metres.
+    pub position_bound_fix_rms_m: f64,
     /// Each ambiguous id's map error against the module of that address, metres.
     pub ambiguous_errors_m: Vec<(String, f64)>,
     /// Each pilot takeover of the fault script: the companion's target before it and in force
@@ -742,7 +756,7 @@ pub fn summary(r: &SitlReport) -> String {
     let m = &r.sim.metrics;
     let d = &r.daemon;
     format!(
-        "sitl {} ({}): {}\n  anchors dropped {}   distance {:.1} m   mission time {:.1} s (wall {:.1} s, machine paused {:.2} s)\n  max PDoP (true, best 4) {:.3} (limit {:.2})   rows above the limit {}   nearest-4 max {:.2}\n  planning: {} calls, worst {:.1} ms\n  vision error RMS {:.3} m (in the daemon's own map {:.3} m) over {} messages; drop error RMS {:.3} m, map error {:.3} m ({} re-estimated after the drop)\n  setpoints {:.1} Hz, longest gap {:.3} s; daemon starts {}; every dropped anchor in the state file: {}\n  addresses: {} bound to the module released there, {} wrong{}, {} ambiguous\n  truth: {} of {} path points reached within {:.2} m (worst {:.2} m); nearest-4 rows above p^m {}; vision error p95 {:.3} m, max {:.3} m\n{}  flight log {}\n",
+        "sitl {} ({}): {}\n  anchors dropped {}   distance {:.1} m   mission time {:.1} s (wall {:.1} s, machine paused {:.2} s)\n  max PDoP (true, best 4) {:.3} (limit {:.2})   rows above the limit {}   nearest-4 max {:.2}\n  planning: {} calls, worst {:.1} ms\n  vision error RMS {:.3} m (in the daemon's own map {:.3} m; Cramer-Rao bound {:.3} m) over {} messages; drop error RMS {:.3} m, map error {:.3} m ({} re-estimated after the drop; Cramer-Rao bound {:.3} m)\n  setpoints {:.1} Hz, longest gap {:.3} s; daemon starts {}; every dropped anchor in the state file: {}\n  addresses: {} bound to the module released there, {} wrong{}, {} ambiguous\n  truth: {} of {} path points reached within {:.2} m (worst {:.2} m); nearest-4 rows above p^m {}; vision error p95 {:.3} m, max {:.3} m\n{}  flight log {}\n",
         r.sim.scenario,
         crate::sim::planner_flown(&r.sim.planner, &r.daemon.events),
         if m.completed {
@@ -763,10 +777,12 @@ pub fn summary(r: &SitlReport) -> String {
         m.planning_ms_max,
         d.vision_error_rms_m,
         d.vision_error_own_map_rms_m,
+        d.position_bound_rms_m,
         d.vision_messages,
         m.drop_error_rms_m,
         m.anchor_error_rms_m,
         m.offsets_corrected,
+        d.map_bound_rms_m,
         d.setpoint_rate_hz,
         d.setpoint_max_gap_s,
         d.starts,
