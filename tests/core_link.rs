@@ -566,3 +566,32 @@ fn the_autopilots_velocity_reaches_the_mission_in_the_map_frame_while_fresh() {
         "a stale velocity is kept"
     );
 }
+
+#[test]
+fn a_daemon_restarted_mid_flight_keeps_the_rehearsals_forecast() {
+    // The rehearsal before take-off gives the budget forecast its profile (what the planner
+    // flown still dropped past each horizon). A daemon killed in flight and restarted on the
+    // same mission rehearses again and keeps that profile for the plans after the restart;
+    // restored onto another path (here the stored path reversed) it keeps none, since the
+    // profile's path points would not be this path's.
+    let cfg = config();
+    let mut a = Rig::new(cfg.clone(), SCENARIO);
+    let before = a
+        .core
+        .mission()
+        .rehearsal()
+        .cloned()
+        .expect("the default planner rehearses");
+    assert!(before.completed && !before.profile.is_empty(), "{before:?}");
+    a.flying();
+    a.run(20.0);
+    let snap = a.last_persist.clone().expect("a state was persisted");
+    let scenario = Scenario::parse("core.toml", SCENARIO).unwrap();
+    let b = Core::new(cfg.clone(), &scenario, None, Some(&snap)).unwrap();
+    assert_eq!(b.mission().rehearsal(), Some(&before));
+    let mut other = snap.clone();
+    other.progress.path = other.progress.path.iter().rev().copied().collect();
+    let c = Core::new(cfg, &scenario, None, Some(&other)).unwrap();
+    assert_eq!(c.mission().rehearsal(), None);
+    assert_eq!(c.mission().path().len(), other.progress.path.len());
+}

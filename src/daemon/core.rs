@@ -162,7 +162,11 @@ impl Core {
                 s.restore_into(&mut map)?;
                 lost = s.lost.iter().filter_map(|i| parse_id(i)).collect();
                 added = s.added.iter().filter_map(|a| parse_id(&a.id)).collect();
-                Mission::restore(mcfg, map, &s.progress)
+                let mut m = Mission::restore(mcfg, map, &s.progress);
+                if let Some(r) = rehearsal {
+                    m.rehearsed_on_resume(r.flown, r.runs, r.ms);
+                }
+                m
             }
             None => {
                 let mut m = Mission::new(mcfg, map);

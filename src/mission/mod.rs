@@ -1082,22 +1082,42 @@ impl Mission {
     /// flown needed more anchors than are carried, the shortfall is told now, before the
     /// first plan.
     pub fn rehearsed(&mut self, flown: &str, runs: Vec<RehearsalRun>, ms: f64) {
+        self.take_rehearsal(flown, runs, ms, true);
         let carried = self.cfg.spare_ids.len();
-        self.rehearsal = runs.iter().find(|r| r.planner == flown).cloned();
         let need = self
             .rehearsal
             .as_ref()
             .filter(|r| r.completed)
             .map(|r| r.anchors);
+        if let Some(needed) = need.filter(|&n| n > carried) {
+            self.tell_shortfall(self.now, self.next, needed, self.spares.len());
+        }
+    }
+
+    /// The rehearsal made when a daemon restarted mid-flight ([`Mission::restore`]): said, and
+    /// kept for the forecast if this mission still flies the path the rehearsal flew (the
+    /// waypoints', not a continued path), so the plans after a restart compare with what it
+    /// still dropped past their horizon as before it. No shortfall is told here: the vehicle
+    /// is not before take-off, and the next plan's check tells one.
+    pub fn rehearsed_on_resume(&mut self, flown: &str, runs: Vec<RehearsalRun>, ms: f64) {
+        let rehearsed_path = resample(&self.cfg.waypoints, self.cfg.path_spacing_m);
+        let same = !self.continued && *rehearsed_path == *self.path;
+        self.take_rehearsal(flown, runs, ms, same);
+    }
+
+    fn take_rehearsal(&mut self, flown: &str, runs: Vec<RehearsalRun>, ms: f64, keep: bool) {
+        self.rehearsal = runs.iter().find(|r| keep && r.planner == flown).cloned();
         self.event(Event::Rehearsed {
             t: self.now,
             flown: flown.to_string(),
             runs,
             ms,
         });
-        if let Some(needed) = need.filter(|&n| n > carried) {
-            self.tell_shortfall(self.now, self.next, needed, self.spares.len());
-        }
+    }
+
+    /// The rehearsal of the planner flown that the budget forecast uses, if any.
+    pub fn rehearsal(&self) -> Option<&RehearsalRun> {
+        self.rehearsal.as_ref()
     }
 
     /// The spares will not last: said once.
