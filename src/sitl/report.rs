@@ -296,6 +296,7 @@ pub(super) fn report(o: &SitlOptions, w: &World, e: Ended) -> Result<SitlReport,
         truth,
         faults: fired,
         daemon: DaemonFigures {
+            interface: o.interface,
             setpoint_max_gap_s: max_gap,
             setpoint_max_gap_at_s: max_gap_at,
             setpoint_rate_hz: sp_rate,

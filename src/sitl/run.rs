@@ -113,6 +113,8 @@ pub struct Takeover {
 /// The daemon's own figures, beside the truth.
 #[derive(Debug, Clone, Serialize)]
 pub struct DaemonFigures {
+    /// The PANS interface the daemon used (shell, the default, or TLV polling).
+    pub interface: crate::dwm::Interface,
     /// Longest gap between setpoints the vehicle received while the daemon was running and
     /// the link up, simulated seconds.
     pub setpoint_max_gap_s: f64,
