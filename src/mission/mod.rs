@@ -1106,7 +1106,9 @@ impl Mission {
     }
 
     fn take_rehearsal(&mut self, flown: &str, runs: Vec<RehearsalRun>, ms: f64, keep: bool) {
-        self.rehearsal = runs.iter().find(|r| keep && r.planner == flown).cloned();
+        self.rehearsal = keep
+            .then(|| runs.iter().find(|r| r.planner == flown).cloned())
+            .flatten();
         self.event(Event::Rehearsed {
             t: self.now,
             flown: flown.to_string(),

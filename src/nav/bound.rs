@@ -169,28 +169,27 @@ pub fn map_bound(
             tied_to[k].get_or_insert(j);
         }
     }
+    // Each epoch's gradient rows, used by both passes below.
+    let rows: Vec<Vec<Row>> = epochs
+        .iter()
+        .zip(&tied_to)
+        .map(|(e, tied)| epoch_rows(e, *tied, known, dropped))
+        .collect();
     let mut info = DMatrix::<f64>::zeros(2 * m, 2 * m);
-    let mut rows: Vec<Row> = Vec::new();
-    for (k, e) in epochs.iter().enumerate() {
-        epoch_rows(e, tied_to[k], known, dropped, &mut rows);
-        match tied_to[k] {
+    for (rows, tied) in rows.iter().zip(&tied_to) {
+        match *tied {
             // The tag's position is the tied anchor's: every range informs the anchors
             // directly (the tag's gradient goes to that anchor's columns).
             Some(jt) => {
-                for (u, idx) in &rows {
-                    let mut g: Vec<(usize, f64)> = vec![(2 * jt, u[0]), (2 * jt + 1, u[1])];
-                    if let Some(j) = idx {
-                        g.push((2 * j, -u[0]));
-                        g.push((2 * j + 1, -u[1]));
-                    }
-                    for &(r, gr) in &g {
-                        for &(c, gc) in &g {
-                            info[(r, c)] += w * gr * gc;
-                        }
-                    }
+                for (u, idx) in rows {
+                    add_outer(
+                        &mut info,
+                        &range_gradient(u, (2 * jt, idx.map(|j| 2 * j))),
+                        w,
+                    );
                 }
             }
-            None => eliminate_position(&rows, w, &mut info),
+            None => eliminate_position(rows, w, &mut info),
         }
     }
     // An anchor with a component in the information's null space (nothing measured it, or
@@ -227,17 +226,16 @@ pub fn map_bound(
     // Each free position's marginal: H_pp^-1 + H_pp^-1 H_pa C H_ap H_pp^-1, C the anchors'
     // joint bound (the block inverse of the arrow-shaped information).
     let mut positions = Vec::new();
-    for (k, e) in epochs.iter().enumerate() {
-        epoch_rows(e, tied_to[k], known, dropped, &mut rows);
+    for ((e, rows), tied) in epochs.iter().zip(&rows).zip(&tied_to) {
         let mut hpp = Matrix2::zeros();
-        for (u, _) in &rows {
+        for (u, _) in rows {
             let u = nalgebra::Vector2::new(u[0], u[1]);
             hpp += w * u * u.transpose();
         }
         let hpp_inv = hpp
             .try_inverse()
             .filter(|_| hpp.determinant() > 1e-9 * w * w);
-        if let Some(jt) = tied_to[k] {
+        if let Some(jt) = *tied {
             if let (false, Some(fix_alone)) = (unbounded[jt], hpp_inv) {
                 positions.push(PositionBound {
                     t: e.t,
@@ -253,7 +251,7 @@ pub fn map_bound(
         }
         // H_pa C H_ap over the anchors of the epoch: H_pa_j = -w u u^T per range to a_j.
         let mut blocks: Vec<(usize, Matrix2<f64>)> = Vec::new();
-        for (u, j) in &rows {
+        for (u, j) in rows {
             let Some(j) = j else { continue };
             let u = nalgebra::Vector2::new(u[0], u[1]);
             let b = -w * u * u.transpose();
@@ -288,9 +286,8 @@ fn epoch_rows(
     tied: Option<usize>,
     known: &[(u16, [f64; 3])],
     dropped: &[DroppedTruth],
-    rows: &mut Vec<Row>,
-) {
-    rows.clear();
+) -> Vec<Row> {
+    let mut rows = Vec::with_capacity(e.ids.len());
     for id in &e.ids {
         let (pos, idx) = if let Some(j) = dropped.iter().position(|d| d.id == *id) {
             (dropped[j].pos, Some(j))
@@ -310,6 +307,26 @@ fn epoch_rows(
             continue;
         }
         rows.push(([(e.tag[0] - pos[0]) / d, (e.tag[1] - pos[1]) / d], idx));
+    }
+    rows
+}
+
+/// One range's gradient over the unknowns: `u` on the tag's two columns from `tag`, and
+/// `-u` on the anchor's two from `anchor` (None: a known anchor, no columns).
+fn range_gradient(u: &[f64; 2], (tag, anchor): (usize, Option<usize>)) -> Vec<(usize, f64)> {
+    let mut g = vec![(tag, u[0]), (tag + 1, u[1])];
+    if let Some(a) = anchor {
+        g.extend([(a, -u[0]), (a + 1, -u[1])]);
+    }
+    g
+}
+
+/// `h += w g g^T` for a sparse gradient `g` of (column, value).
+fn add_outer(h: &mut DMatrix<f64>, g: &[(usize, f64)], w: f64) {
+    for &(r, gr) in g {
+        for &(c, gc) in g {
+            h[(r, c)] += w * gr * gc;
+        }
     }
 }
 
@@ -338,17 +355,8 @@ fn eliminate_position(rows: &[Row], w: f64, info: &mut DMatrix<f64>) {
     let n = 2 + 2 * anchors.len();
     let mut h = DMatrix::<f64>::zeros(n, n);
     for (u, idx) in rows {
-        let mut g: Vec<(usize, f64)> = vec![(0, u[0]), (1, u[1])];
-        if let Some(j) = idx {
-            let s = 2 + 2 * anchors.iter().position(|a| a == j).expect("listed");
-            g.push((s, -u[0]));
-            g.push((s + 1, -u[1]));
-        }
-        for &(r, gr) in &g {
-            for &(c, gc) in &g {
-                h[(r, c)] += w * gr * gc;
-            }
-        }
+        let slot = idx.map(|j| 2 + 2 * anchors.iter().position(|a| *a == j).expect("listed"));
+        add_outer(&mut h, &range_gradient(u, (0, slot)), w);
     }
     let hpp = Matrix2::new(h[(0, 0)], h[(0, 1)], h[(1, 0)], h[(1, 1)]);
     let hpp_pinv = pseudo_inverse(&hpp);
@@ -559,20 +567,6 @@ mod tests {
         (epochs, dropped)
     }
 
-    /// The batch maximum-likelihood estimate of every position and dropped anchor from one
-    /// draw of noisy ranges (Gauss-Newton from the truth, each position eliminated by its own
-    /// Schur complement, the release tie as in [`map_bound`]): each anchor's squared error.
-    fn batch_ml_errors(
-        epochs: &[RangedEpoch],
-        known: &[(u16, [f64; 3])],
-        dropped: &[DroppedTruth],
-        sigma: f64,
-        rng: &mut rand_chacha::ChaCha8Rng,
-    ) -> Vec<f64> {
-        let ranges = noisy_ranges(epochs, known, dropped, sigma, rng);
-        batch_ml_on(epochs, known, dropped, sigma, &ranges)
-    }
-
     /// One draw of each epoch's ranges (None: an address the lists do not have).
     fn noisy_ranges(
         epochs: &[RangedEpoch],
@@ -607,7 +601,10 @@ mod tests {
             .collect()
     }
 
-    /// The batch ML over given ranges (slant, bias-free), each anchor's squared error.
+    /// The batch maximum-likelihood estimate of every position and dropped anchor from the
+    /// ranges given (slant, bias-free; Gauss-Newton from the truth, each position eliminated
+    /// by its own Schur complement, the release tie as in [`map_bound`]): each anchor's
+    /// squared error.
     fn batch_ml_on(
         epochs: &[RangedEpoch],
         known: &[(u16, [f64; 3])],
@@ -740,7 +737,8 @@ mod tests {
         let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(11);
         let sum: f64 = (0..trials)
             .map(|_| {
-                batch_ml_errors(epochs, known, dropped, sigma, &mut rng)
+                let ranges = noisy_ranges(epochs, known, dropped, sigma, &mut rng);
+                batch_ml_on(epochs, known, dropped, sigma, &ranges)
                     .iter()
                     .sum::<f64>()
             })
