@@ -85,7 +85,7 @@ fn fly_opts(
             .collect::<Vec<_>>()
     );
     eprintln!(
-        "{tag}: completed {} anchors {} max PDoP {:.3} gap {:.3} s at {:.1} s wall {:.1} s (paused {:.2} s) starts {} handbacks {} vision RMS {:.3} m (own map {:.3} m) map error RMS {:.3} m (drop estimates {:.3} m); Cramer-Rao bounds: map {:.3} m, position {:.3} m (fixes alone {:.3} m)",
+        "{tag}: completed {} anchors {} max PDoP {:.3} gap {:.3} s at {:.1} s wall {:.1} s (paused {:.2} s) starts {} handbacks {} vision RMS {:.3} m (own map {:.3} m) map error RMS {:.3} m (drop estimates {:.3} m); Cramer-Rao bounds: map {:.3} m, position {:.3} m (fixes alone {:.3} m); quantiles: map {:.3} m, position's map share {:.3} m",
         r.sim.metrics.completed,
         r.sim.metrics.anchors_deployed,
         r.sim.metrics.max_pdop,
@@ -101,7 +101,9 @@ fn fly_opts(
         r.sim.metrics.drop_error_rms_m,
         r.daemon.map_bound_rms_m,
         r.daemon.position_bound_rms_m,
-        r.daemon.position_bound_fix_rms_m
+        r.daemon.position_bound_fix_rms_m,
+        r.daemon.map_bound_quantile_m,
+        r.daemon.position_bound_map_quantile_m
     );
     // The logs stay for a flight that fails its judgement (the caller removes them after).
     FLOWN_LOGS.lock().unwrap().push(log_dir);
@@ -155,40 +157,36 @@ const FAULT_RMS_M: f64 = 0.1;
 /// Issue 13's targets: the map error and the position error RMS against the truth, metres.
 const MAP_TARGET_M: f64 = 0.05;
 const POSITION_TARGET_M: f64 = 0.06;
-/// Where a flight's Cramer-Rao bound is above a target, the sigmas of the bound its map error
-/// may reach: one flight draws the map's error once, a common mode (a rotation of the chain),
-/// so its RMS spreads as a chi-square of few degrees (the 300 m tunnel, 9 flights: 0.2 to 2.5
-/// times its bound, 1.14 over all).
-const MAP_SIGMAS: f64 = 3.5;
+/// Issue 13's efficiency target (an estimator's RMS error over the root of the Cramer-Rao
+/// bound, measured by `ganpd montecarlo`): the factor on the bound's quantiles a flight may
+/// reach.
+const EFFICIENCY: f64 = 1.2;
 /// And the factor on the fixes' own noise, averaged over thousands of fixes (the WLS and its
 /// refinement are efficient alone; the fix reaches the vehicle up to 0.1 s after its ranges).
 const FIX_FACTOR: f64 = 1.3;
 
-/// The map error and the position error RMS a flight may show. Issue 13's targets are for
-/// the daemon's defaults: on a flight without faults over the shell interface, the targets,
-/// or where the flight's geometry puts a target below its Cramer-Rao bound, what the bound
-/// allows (the map's share at [`MAP_SIGMAS`], the fixes' own at [`FIX_FACTOR`]). A fault or
-/// the TLV interface costs accuracy the bound does not see (a restarted daemon's estimator
-/// starts again from its state file: 0.049 and 0.062 m position RMS in two runs; TLV
-/// polling adds lag, 0.058 m), so those flights may also reach [`FAULT_RMS_M`] plus
-/// [`DRIFT_PER_M`] per metre the path goes from the surveyed anchors (the bound before the
-/// Cramer-Rao bound was computed).
+/// The map error and the position error RMS a flight may show. One flight draws its map's
+/// error once, so its map error RMS is not the bound but one draw about it (a weighted
+/// chi-square, of few degrees where a common mode such as the chain's rotation dominates):
+/// asserting a fixed target on one flight whose bound is near it fails an efficient
+/// estimator in a share of flights (rrt-random, bound 0.036 m, flew 0.015 m once and 0.053 m
+/// in CI). So each flight is held to issue 13's targets or to [`EFFICIENCY`] times the
+/// bound's [`ganpd::sitl::run::BOUND_QUANTILE`]-quantile for its geometry, whichever is
+/// larger (the position: the fixes' own noise at [`FIX_FACTOR`] beside the map's share at
+/// that quantile), and the targets themselves are asserted on the suite's mean square
+/// ([`judge_targets`]). A fault or the TLV interface costs accuracy the bound does not see
+/// (a restarted daemon's estimator starts again from its state file: 0.049 and 0.062 m
+/// position RMS in two runs; TLV polling adds lag, 0.058 m), so those flights may also
+/// reach [`FAULT_RMS_M`] plus [`DRIFT_PER_M`] per metre the path goes from the surveyed
+/// anchors (the bound before the Cramer-Rao bound was computed).
 fn allowed_errors(r: &SitlReport) -> (f64, f64) {
     let d = &r.daemon;
-    let map = if d.map_bound_rms_m <= MAP_TARGET_M || d.map_bound_rms_m.is_nan() {
-        MAP_TARGET_M
-    } else {
-        MAP_SIGMAS * d.map_bound_rms_m
-    };
-    let position = if d.position_bound_rms_m <= POSITION_TARGET_M || d.position_bound_rms_m.is_nan()
-    {
-        POSITION_TARGET_M
-    } else {
-        let map_share = (d.position_bound_rms_m.powi(2) - d.position_bound_fix_rms_m.powi(2))
-            .max(0.0)
-            .sqrt();
-        (FIX_FACTOR * d.position_bound_fix_rms_m).hypot(MAP_SIGMAS * map_share)
-    };
+    // (`f64::max` keeps the target where a quantile is NaN: no dropped anchor, no fix.)
+    let map = MAP_TARGET_M.max(EFFICIENCY * d.map_bound_quantile_m);
+    let position = POSITION_TARGET_M.max(
+        (FIX_FACTOR * d.position_bound_fix_rms_m)
+            .hypot(EFFICIENCY * d.position_bound_map_quantile_m),
+    );
     let defaults = r.faults.is_empty() && d.interface == ganpd::dwm::Interface::Shell;
     if defaults {
         (map, position)
@@ -196,6 +194,25 @@ fn allowed_errors(r: &SitlReport) -> (f64, f64) {
         let slack = FAULT_RMS_M + DRIFT_PER_M * farthest_from_surveyed(r);
         (map.max(slack), position.max(slack))
     }
+}
+
+/// Issue 13's targets on the mean square over `flights` (the daemon's defaults, each with a
+/// bound at or below the targets: the 300 m tunnel's is above both, README "Map accuracy"),
+/// where a flight's own draw no longer decides: the map error and the position error RMS
+/// over them.
+fn judge_targets(flights: &[(String, f64, f64)]) {
+    let rms = |k: fn(&(String, f64, f64)) -> f64| {
+        (flights.iter().map(|f| k(f).powi(2)).sum::<f64>() / flights.len() as f64).sqrt()
+    };
+    let (map, position) = (rms(|f| f.1), rms(|f| f.2));
+    eprintln!(
+        "issue 13's targets over {} flights: map error RMS {map:.3} m (target {MAP_TARGET_M}), position error RMS {position:.3} m (target {POSITION_TARGET_M})",
+        flights.len()
+    );
+    assert!(
+        flights.len() >= 5 && map <= MAP_TARGET_M && position <= POSITION_TARGET_M,
+        "map {map:.3} m, position {position:.3} m over {flights:?}"
+    );
 }
 /// The chain's drift allowed per metre from the surveyed anchors, on every position bound
 /// (the runner's path-point radius includes the same): see its definition for the measured
@@ -309,10 +326,10 @@ fn judge_report(r: &SitlReport, tag: &str, nearest4_allowed: &[(f64, f64)]) {
     );
     // The truth: the map the daemon built (every dropped anchor against where it fell, RMS)
     // and the position it sent (RMS over the flight), against issue 13's targets, 0.05 m and
-    // 0.06 m, on every flight with the daemon's defaults (no fault, the shell interface)
-    // whose Cramer-Rao bound allows them; where the geometry puts a target below the bound
-    // (the 300 m tunnel, README "Map accuracy"), no estimator meets it in expectation, and
-    // the flight is held to what the bound allows instead (see `allowed_errors`).
+    // 0.06 m, or where this flight's geometry lets an efficient estimator draw more than a
+    // target once in a thousand flights (always on the 300 m tunnel, whose bound is above
+    // both, README "Map accuracy"), against what the bound's quantile allows (see
+    // `allowed_errors`; the targets on the suite's mean square, `judge_targets`).
     // The ids of an ambiguous release (two modules in one release: bound to no drop, their
     // positions estimated from later fixes) are not in it: their estimate can settle on the
     // wrong side of the pair (2.2 m off once, in about 1 flight of 6, with an estimator sigma
@@ -327,18 +344,20 @@ fn judge_report(r: &SitlReport, tag: &str, nearest4_allowed: &[(f64, f64)]) {
     let (map_allowed, position_allowed) = allowed_errors(r);
     assert!(
         r.daemon.bound_map_error_rms_m <= map_allowed,
-        "{tag}: map error RMS {:.3} m against the truth over the bound anchors, above {map_allowed:.3} m (its Cramer-Rao bound {:.3} m; all anchors {:.3} m, drop estimates {:.3} m)",
+        "{tag}: map error RMS {:.3} m against the truth over the bound anchors, above {map_allowed:.3} m (its Cramer-Rao bound {:.3} m, quantile {:.3} m; all anchors {:.3} m, drop estimates {:.3} m)",
         r.daemon.bound_map_error_rms_m,
         r.daemon.map_bound_rms_m,
+        r.daemon.map_bound_quantile_m,
         m.anchor_error_rms_m,
         m.drop_error_rms_m
     );
     assert!(
         r.daemon.vision_error_rms_m <= position_allowed,
-        "{tag}: position error RMS {:.3} m against the truth, above {position_allowed:.3} m (its Cramer-Rao bound {:.3} m, the fixes alone {:.3} m; in the daemon's own map {:.3} m)",
+        "{tag}: position error RMS {:.3} m against the truth, above {position_allowed:.3} m (its Cramer-Rao bound {:.3} m, the fixes alone {:.3} m, the map's share's quantile {:.3} m; in the daemon's own map {:.3} m)",
         r.daemon.vision_error_rms_m,
         r.daemon.position_bound_rms_m,
         r.daemon.position_bound_fix_rms_m,
+        r.daemon.position_bound_map_quantile_m,
         r.daemon.vision_error_own_map_rms_m
     );
     // Every fault fired.
@@ -617,10 +636,15 @@ fn every_shipped_scenario_flies_with_px4() {
         .collect();
     dir.sort();
     assert!(dir.len() >= 6);
+    let mut targeted = Vec::new();
     for p in &dir {
         let tag = p.file_stem().unwrap().to_string_lossy().to_string();
         let r = fly(p, Autopilot::Px4, None, &tag);
         judge(&r, &tag);
+        let d = &r.daemon;
+        if d.map_bound_rms_m <= MAP_TARGET_M && d.position_bound_rms_m <= POSITION_TARGET_M {
+            targeted.push((tag.clone(), d.bound_map_error_rms_m, d.vision_error_rms_m));
+        }
         // The same flight as if it had stopped half way while everything the daemon and the
         // runner said stayed as it was (Finished, every point counted): the judgement of the
         // trajectory itself must refuse it.
@@ -642,6 +666,7 @@ fn every_shipped_scenario_flies_with_px4() {
             "{tag}: learned {learned}"
         );
     }
+    judge_targets(&targeted);
 }
 
 #[test]

@@ -24,9 +24,15 @@
 //! anchors: a 300 m tunnel flight (4,000 epochs, 28 anchors) takes well under a millisecond.
 
 use nalgebra::{DMatrix, Matrix2};
+use rand::SeedableRng;
+use rand_distr::{Distribution, StandardNormal};
 
 /// A release more than this from every epoch, seconds, is tied to none.
 pub const RELEASE_TIE_S: f64 = 0.15;
+
+/// Draws behind [`rms_quantile`], and their fixed seed (the quantile is deterministic).
+const QUANTILE_DRAWS: usize = 100_000;
+const QUANTILE_SEED: u64 = 0x6a6e_7064;
 
 /// One measurement epoch of the tag: where it truly was and which anchors it ranged.
 #[derive(Debug, Clone, PartialEq)]
@@ -47,6 +53,10 @@ pub struct MapBound {
     /// Every epoch whose position the flight determines (at least two independent ranges, no
     /// unbounded anchor among them).
     pub positions: Vec<PositionBound>,
+    /// The anchors' joint covariance bound, 2m x 2m over (x, y) of each anchor in the order
+    /// of `anchors`: the pseudo-inverse of their information (rows of an unbounded anchor
+    /// carry only what was measured of it).
+    pub joint: DMatrix<f64>,
 }
 
 impl MapBound {
@@ -71,6 +81,49 @@ impl MapBound {
         (picked.iter().sum::<f64>() / picked.len() as f64).sqrt()
     }
 
+    /// The `p`-quantile of the RMS map error over `ids` (every anchor when empty) that an
+    /// efficient estimator draws in one flight: the error is one draw of N(0, C) over those
+    /// anchors, so its mean square spreads as a weighted chi-square whose weights are C's
+    /// eigenvalues (few and unequal where a common mode, the chain's rotation, dominates;
+    /// many and alike where each anchor is fixed on its own). Infinite if one of them is
+    /// unmeasured, NaN with no anchor.
+    pub fn rms_quantile_m(&self, ids: &[u16], p: f64) -> f64 {
+        let picked: Vec<usize> = (0..self.anchors.len())
+            .filter(|&j| ids.is_empty() || ids.contains(&self.anchors[j].0))
+            .collect();
+        if picked.is_empty() {
+            return f64::NAN;
+        }
+        if picked
+            .iter()
+            .any(|&j| !self.anchors[j].1[(0, 0)].is_finite())
+        {
+            return f64::INFINITY;
+        }
+        let k = 2 * picked.len();
+        let sub = DMatrix::from_fn(k, k, |r, c| {
+            self.joint[(2 * picked[r / 2] + r % 2, 2 * picked[c / 2] + c % 2)]
+        });
+        let modes: Vec<f64> = sub
+            .symmetric_eigen()
+            .eigenvalues
+            .iter()
+            .map(|l| l / picked.len() as f64)
+            .collect();
+        rms_quantile(&modes, p)
+    }
+
+    /// The anchors' joint bound's square root: L with C = L L^T (C's negative rounding
+    /// clamped to zero).
+    fn joint_root(&self) -> DMatrix<f64> {
+        let e = self.joint.clone().symmetric_eigen();
+        let mut l = e.eigenvectors;
+        for (i, mu) in e.eigenvalues.iter().enumerate() {
+            l.column_mut(i).scale_mut(mu.max(0.0).sqrt());
+        }
+        l
+    }
+
     /// The RMS position error the bound allows at the fixes made at `times` (each matched to
     /// the latest epoch at or before it, within `max_age_s`; unmatched times and epochs the
     /// flight does not determine are skipped), NaN with none. Matched to the fixes, not
@@ -82,6 +135,10 @@ impl MapBound {
         max_age_s: f64,
     ) -> PositionRms {
         let (mut total, mut fix, mut n) = (0.0, 0.0, 0usize);
+        // The map's part of the fixes' mean square error, as a quadratic form over the
+        // anchors' errors: sum over the fixes of G^T G (G each fix's gain on the anchors).
+        let dim = self.joint.nrows();
+        let mut form = DMatrix::<f64>::zeros(dim, dim);
         for t in times {
             let k = self.positions.partition_point(|p| p.t <= t);
             if let Some(p) = k.checked_sub(1).map(|k| &self.positions[k])
@@ -90,8 +147,26 @@ impl MapBound {
                 total += p.covariance.trace();
                 fix += p.fix_alone.trace();
                 n += 1;
+                for (a, ga) in &p.map_gain {
+                    for (b, gb) in &p.map_gain {
+                        let add = ga.transpose() * gb;
+                        let mut view = form.fixed_view_mut::<2, 2>(2 * a, 2 * b);
+                        view += add;
+                    }
+                }
             }
         }
+        let map_modes = if n == 0 || dim == 0 {
+            Vec::new()
+        } else {
+            let l = self.joint_root();
+            (l.transpose() * form * l / n as f64)
+                .symmetric_eigen()
+                .eigenvalues
+                .iter()
+                .copied()
+                .collect()
+        };
         let rms = |s: f64| {
             if n == 0 {
                 f64::NAN
@@ -103,12 +178,13 @@ impl MapBound {
             total_m: rms(total),
             fix_m: rms(fix),
             fixes: n,
+            map_modes,
         }
     }
 }
 
 /// The bound of the tag's position at one epoch.
-#[derive(Debug, Clone, Copy, PartialEq)]
+#[derive(Debug, Clone, PartialEq)]
 pub struct PositionBound {
     /// Epoch time, seconds.
     pub t: f64,
@@ -118,10 +194,14 @@ pub struct PositionBound {
     /// The epoch's ranges alone with the anchors known: the fix's own noise, without the
     /// map's (the part an estimate in its own map shows).
     pub fix_alone: Matrix2<f64>,
+    /// How the anchors' errors move the position: (anchor index in `MapBound::anchors`,
+    /// G_j), the position's error the sum of G_j times anchor j's (-H_pp^-1 H_pa_j; the
+    /// identity on the anchor a release ties the epoch to).
+    pub map_gain: Vec<(usize, Matrix2<f64>)>,
 }
 
 /// The RMS of the position bound over a set of fixes, metres.
-#[derive(Debug, Clone, Copy, PartialEq)]
+#[derive(Debug, Clone, PartialEq)]
 pub struct PositionRms {
     /// The whole bound.
     pub total_m: f64,
@@ -129,6 +209,9 @@ pub struct PositionRms {
     pub fix_m: f64,
     /// Fixes matched.
     pub fixes: usize,
+    /// The principal variances of the map's share of the fixes' mean square error (one
+    /// flight draws the map once, so that share is a weighted chi-square of these), m^2.
+    pub map_modes: Vec<f64>,
 }
 
 impl PositionRms {
@@ -136,6 +219,41 @@ impl PositionRms {
     pub fn map_m(&self) -> f64 {
         (self.total_m.powi(2) - self.fix_m.powi(2)).max(0.0).sqrt()
     }
+
+    /// The `p`-quantile of the map's share over the flight, metres (NaN with no fix).
+    pub fn map_quantile_m(&self, p: f64) -> f64 {
+        if self.fixes == 0 {
+            return f64::NAN;
+        }
+        rms_quantile(&self.map_modes, p)
+    }
+}
+
+/// The `p`-quantile of the root of sum_i modes_i z_i^2, z_i independent standard normals:
+/// the RMS of a Gaussian error with these principal variances (the mean square's weights),
+/// by [`QUANTILE_DRAWS`] draws from a fixed seed, so deterministic. Modes below 1e-12 of the
+/// largest (rounding) are left out; 0 with none.
+pub fn rms_quantile(modes: &[f64], p: f64) -> f64 {
+    let top = modes.iter().copied().fold(0.0, f64::max);
+    let modes: Vec<f64> = modes.iter().copied().filter(|&l| l > 1e-12 * top).collect();
+    if modes.is_empty() {
+        return 0.0;
+    }
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(QUANTILE_SEED);
+    let mut draws: Vec<f64> = (0..QUANTILE_DRAWS)
+        .map(|_| {
+            modes
+                .iter()
+                .map(|l| {
+                    let z: f64 = StandardNormal.sample(&mut rng);
+                    l * z * z
+                })
+                .sum::<f64>()
+        })
+        .collect();
+    let k = ((p.clamp(0.0, 1.0) * QUANTILE_DRAWS as f64) as usize).min(QUANTILE_DRAWS - 1);
+    draws.select_nth_unstable_by(k, f64::total_cmp);
+    draws[k].sqrt()
 }
 
 /// A dropped anchor the bound estimates: its address, its true position, and its release
@@ -241,6 +359,7 @@ pub fn map_bound(
                     t: e.t,
                     covariance: inv.fixed_view::<2, 2>(2 * jt, 2 * jt).into_owned(),
                     fix_alone,
+                    map_gain: vec![(jt, Matrix2::identity())],
                 });
             }
             continue;
@@ -270,9 +389,14 @@ pub fn map_bound(
             t: e.t,
             covariance: hpp_inv + hpp_inv * mid * hpp_inv,
             fix_alone: hpp_inv,
+            map_gain: blocks.iter().map(|(j, b)| (*j, -hpp_inv * b)).collect(),
         });
     }
-    MapBound { anchors, positions }
+    MapBound {
+        anchors,
+        positions,
+        joint: inv,
+    }
 }
 
 /// One range's gradient over the tag's plane position (a unit row scaled by the horizontal
@@ -497,6 +621,10 @@ mod tests {
         assert!(b.of(10).unwrap().trace().is_infinite());
         assert!(b.rms_m(&[9]).is_finite());
         assert!(b.rms_m(&[]).is_infinite());
+        // Nor has it a quantile; an address not in the bound has none either.
+        assert!(b.rms_quantile_m(&[10], 0.9).is_infinite());
+        assert!(b.rms_quantile_m(&[9], 0.9).is_finite());
+        assert!(b.rms_quantile_m(&[77], 0.9).is_nan());
         // One range only leaves a direction unmeasured.
         let one = map_bound(&e[..1], &SQUARE, &d[..1], 0.03);
         assert!(one.of(9).unwrap().trace().is_infinite());
@@ -524,6 +652,21 @@ mod tests {
         );
         // At the far end most of it is the map's, common to every fix there.
         assert!(end.map_m() > end.fix_m, "{end:?}");
+        // The map's share taken apart into modes keeps its size: the modes' sum is its mean
+        // square (exactly on the free epochs; a tied one counts the anchor's whole bound).
+        // At the start no dropped anchor is ranged yet: no share.
+        let modes = |s: &PositionRms| s.map_modes.iter().sum::<f64>().sqrt();
+        assert!(modes(&start) < 1e-9 && start.map_m() < 1e-9, "{start:?}");
+        assert!(
+            (modes(&end) / end.map_m() - 1.0).abs() < 0.05,
+            "modes {} m against the map's share {} m",
+            modes(&end),
+            end.map_m()
+        );
+        // Far along the chain one mode (the chain's rotation) carries most of it.
+        let top = end.map_modes.iter().copied().fold(0.0, f64::max);
+        assert!(top > 0.5 * end.map_m().powi(2), "{:?}", end.map_modes);
+        assert!(end.map_quantile_m(0.999) > 2.5 * end.map_m());
         assert_eq!(b.positions.len(), epochs.len());
     }
 
@@ -725,39 +868,67 @@ mod tests {
             .collect()
     }
 
-    /// The root of the mean squared anchor error of the batch ML over `trials` draws.
-    fn batch_ml_rms(
+    /// The batch ML's RMS anchor error in each of `trials` draws (one flight each).
+    fn batch_ml_flights(
         epochs: &[RangedEpoch],
         known: &[(u16, [f64; 3])],
         dropped: &[DroppedTruth],
         sigma: f64,
         trials: usize,
-    ) -> f64 {
-        use rand::SeedableRng;
+    ) -> Vec<f64> {
         let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(11);
-        let sum: f64 = (0..trials)
+        (0..trials)
             .map(|_| {
                 let ranges = noisy_ranges(epochs, known, dropped, sigma, &mut rng);
-                batch_ml_on(epochs, known, dropped, sigma, &ranges)
-                    .iter()
-                    .sum::<f64>()
+                let sq = batch_ml_on(epochs, known, dropped, sigma, &ranges);
+                (sq.iter().sum::<f64>() / sq.len() as f64).sqrt()
             })
-            .sum();
-        (sum / (trials * dropped.len()) as f64).sqrt()
+            .collect()
     }
 
     #[test]
     fn the_batch_maximum_likelihood_reaches_the_bound() {
         // An independent check of the bound's algebra: at this signal to noise the batch ML
-        // is efficient, so its mean squared anchor error over 300 draws matches the bound.
+        // is efficient, so its mean squared anchor error over 300 draws matches the bound,
+        // and its flights spread as the bound's quantiles say.
         let sigma = 0.03;
         let (epochs, dropped) = chain(130, false);
         assert_eq!(dropped.len(), 3);
-        let want = map_bound(&epochs, &SQUARE, &dropped, sigma).rms_m(&[]);
-        let got = batch_ml_rms(&epochs, &SQUARE, &dropped, sigma, 300);
+        let b = map_bound(&epochs, &SQUARE, &dropped, sigma);
+        let want = b.rms_m(&[]);
+        let flights = batch_ml_flights(&epochs, &SQUARE, &dropped, sigma, 300);
+        let got = (flights.iter().map(|e| e * e).sum::<f64>() / flights.len() as f64).sqrt();
         assert!(
             (got / want - 1.0).abs() < 0.1,
             "batch ML {got:.4} m against the bound {want:.4} m"
         );
+        // 300 flights: the share above the p-quantile is 1 - p within 4 binomial sigmas.
+        for p in [0.5, 0.8, 0.95] {
+            let q = b.rms_quantile_m(&[], p);
+            let above = flights.iter().filter(|e| **e > q).count() as f64 / 300.0;
+            let sd = (p * (1.0 - p) / 300.0).sqrt();
+            assert!(
+                (above - (1.0 - p)).abs() < 4.0 * sd,
+                "{above} of the flights above the {p}-quantile {q:.4} m"
+            );
+        }
+    }
+
+    #[test]
+    fn rms_quantiles_of_one_mode_and_of_many() {
+        // One mode: the RMS is |z| sigma (median 0.6745, 99.9 % 3.2905).
+        for (p, z) in [(0.5, 0.6745), (0.999, 3.2905)] {
+            let q = rms_quantile(&[4.0], p);
+            assert!((q / (2.0 * z) - 1.0).abs() < 0.03, "{p}: {q}");
+        }
+        // 100 equal modes: chi-square of 100 over 100 (median 99.33, 99.9 % 149.45).
+        let many = vec![0.01; 100];
+        for (p, c) in [(0.5, 99.33_f64), (0.999, 149.45)] {
+            let q = rms_quantile(&many, p);
+            assert!((q / (c / 100.0).sqrt() - 1.0).abs() < 0.01, "{p}: {q}");
+        }
+        assert_eq!(rms_quantile(&[], 0.999), 0.0);
+        // Deterministic: the same modes give the same quantile.
+        assert_eq!(rms_quantile(&many, 0.9), rms_quantile(&many, 0.9));
     }
 }

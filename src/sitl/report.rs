@@ -319,6 +319,9 @@ pub(super) fn report(o: &SitlOptions, w: &World, e: Ended) -> Result<SitlReport,
                 .map(|(id, c)| (fmt_id(*id), c.trace().sqrt()))
                 .collect(),
             position_bound_fix_rms_m: position_bound.fix_m,
+            map_bound_quantile_m: bound.rms_quantile_m(&bound_ids, super::run::BOUND_QUANTILE),
+            position_bound_map_quantile_m: position_bound
+                .map_quantile_m(super::run::BOUND_QUANTILE),
             ambiguous_errors_m: ambiguous_errors,
             takeovers,
             statustext: v.statustext.iter().map(|(_, t)| t.clone()).collect(),

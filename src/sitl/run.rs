@@ -110,6 +110,10 @@ pub struct Takeover {
     pub handback_off_m: Option<f64>,
 }
 
+/// The probability of the bound's quantiles in [`DaemonFigures`]: a flight whose error is
+/// above it is one an efficient estimator flies once in a thousand.
+pub const BOUND_QUANTILE: f64 = 0.999;
+
 /// The daemon's own figures, beside the truth.
 #[derive(Debug, Clone, Serialize)]
 pub struct DaemonFigures {
@@ -165,6 +169,14 @@ pub struct DaemonFigures {
     /// Its part from each fix's own ranges, the map known (the rest is the map's, common to
     /// many fixes), metres.
     pub position_bound_fix_rms_m: f64,
+    /// The [`BOUND_QUANTILE`]-quantile of the map error RMS an efficient estimator draws in
+    /// one flight of this geometry (over the anchors of `map_bound_rms_m`): the map's error
+    /// is drawn once per flight, so a flight spreads about the bound as a weighted
+    /// chi-square ([`crate::nav::bound::MapBound::rms_quantile_m`]), metres.
+    pub map_bound_quantile_m: f64,
+    /// The same quantile of the map's share of the position error RMS (the fixes' own
+    /// noise, averaged over thousands of fixes, does not spread), metres.
+    pub position_bound_map_quantile_m: f64,
     /// Each ambiguous id's map error against the module of that address, metres.
     pub ambiguous_errors_m: Vec<(String, f64)>,
     /// Each pilot takeover of the fault script: the companion's target before it and in force
@@ -758,7 +770,7 @@ pub fn summary(r: &SitlReport) -> String {
     let m = &r.sim.metrics;
     let d = &r.daemon;
     format!(
-        "sitl {} ({}): {}\n  anchors dropped {}   distance {:.1} m   mission time {:.1} s (wall {:.1} s, machine paused {:.2} s)\n  max PDoP (true, best 4) {:.3} (limit {:.2})   rows above the limit {}   nearest-4 max {:.2}\n  planning: {} calls, worst {:.1} ms\n  vision error RMS {:.3} m (in the daemon's own map {:.3} m; Cramer-Rao bound {:.3} m) over {} messages; drop error RMS {:.3} m, map error {:.3} m ({} re-estimated after the drop; Cramer-Rao bound {:.3} m)\n  setpoints {:.1} Hz, longest gap {:.3} s; daemon starts {}; every dropped anchor in the state file: {}\n  addresses: {} bound to the module released there, {} wrong{}, {} ambiguous\n  truth: {} of {} path points reached within {:.2} m (worst {:.2} m); nearest-4 rows above p^m {}; vision error p95 {:.3} m, max {:.3} m\n{}  flight log {}\n",
+        "sitl {} ({}): {}\n  anchors dropped {}   distance {:.1} m   mission time {:.1} s (wall {:.1} s, machine paused {:.2} s)\n  max PDoP (true, best 4) {:.3} (limit {:.2})   rows above the limit {}   nearest-4 max {:.2}\n  planning: {} calls, worst {:.1} ms\n  vision error RMS {:.3} m (in the daemon's own map {:.3} m; Cramer-Rao bound {:.3} m) over {} messages; drop error RMS {:.3} m, map error {:.3} m ({} re-estimated after the drop; Cramer-Rao bound {:.3} m, an efficient estimator's flight within {:.3} m at {})\n  setpoints {:.1} Hz, longest gap {:.3} s; daemon starts {}; every dropped anchor in the state file: {}\n  addresses: {} bound to the module released there, {} wrong{}, {} ambiguous\n  truth: {} of {} path points reached within {:.2} m (worst {:.2} m); nearest-4 rows above p^m {}; vision error p95 {:.3} m, max {:.3} m\n{}  flight log {}\n",
         r.sim.scenario,
         crate::sim::planner_flown(&r.sim.planner, &r.daemon.events),
         if m.completed {
@@ -785,6 +797,8 @@ pub fn summary(r: &SitlReport) -> String {
         m.anchor_error_rms_m,
         m.offsets_corrected,
         d.map_bound_rms_m,
+        d.map_bound_quantile_m,
+        BOUND_QUANTILE,
         d.setpoint_rate_hz,
         d.setpoint_max_gap_s,
         d.starts,
