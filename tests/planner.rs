@@ -689,6 +689,67 @@ fn end_actions() {
 }
 
 #[test]
+fn a_continued_path_keeps_the_rehearsals_forecast() {
+    // The rehearsal flies the end action too: with `continue`, its profile runs on over the
+    // second path (its path points counted after the first path's), and the budget check on
+    // that path reads the profile there, not at the first path's point of the same index
+    // (which would count the anchors of the whole second path as still to come).
+    let mut s = load("corridor-60m.toml");
+    s.selection = ganpd::math::pdop::Selection::Nearest;
+    let opts = |spares: usize| {
+        let mut s = s.clone();
+        s.spare_ids = (0xD001..)
+            .take(spares)
+            .map(ganpd::addr::ShortAddr)
+            .collect();
+        (
+            s,
+            SimOptions {
+                noise_free: true,
+                planner: PlannerChoice::Lookahead,
+                end_action: EndAction::Continue {
+                    path: vec![[62.5, 62.5]],
+                },
+                ..SimOptions::default()
+            },
+        )
+    };
+    let (all, o) = opts(60);
+    let r = simulate(&all, &o);
+    assert!(r.metrics.completed, "{:?}", r.reason);
+    let (flown, runs) = rehearsal_of(&r).unwrap();
+    let run = runs.iter().find(|x| x.planner == flown).unwrap();
+    assert!(run.completed);
+    let n = run.anchors;
+    let first_leg = r.path.len();
+    println!(
+        "corridor and its continuation: rehearsed {flown} {n}, flown {}, profile {:?}",
+        r.metrics.anchors_deployed, run.profile
+    );
+    assert!(
+        run.profile.windows(2).all(|w| w[0].0 <= w[1].0),
+        "{:?}",
+        run.profile
+    );
+    assert!(
+        run.profile.last().unwrap().0 >= first_leg,
+        "the profile stops on the first path ({first_leg} points): {:?}",
+        run.profile
+    );
+    assert_eq!(r.metrics.anchors_deployed, n, "noise-free, as rehearsed");
+    // Exactly enough: nothing told, on either path.
+    let (just, o) = opts(n);
+    let r = simulate(&just, &o);
+    assert!(r.metrics.completed, "{:?}", r.reason);
+    assert_eq!(shortfalls(&r), vec![], "with {n} spares");
+    // One fewer: told before take-off, once.
+    let (short, o) = opts(n - 1);
+    let told = shortfalls(&simulate(&short, &o));
+    assert_eq!(told.len(), 1, "{told:?}");
+    assert_eq!((told[0].0, told[0].1), (0.0, n));
+}
+
+#[test]
 fn offline_yardstick_keeps_the_limit() {
     for name in ["corridor-60m.toml", "lawnmower.toml"] {
         let s = load(name);

@@ -284,7 +284,8 @@ pub struct RehearsalRun {
     pub planner: String,
     pub anchors: usize,
     pub completed: bool,
-    /// Per plan of the run: the path point it verified to, and the anchors dropped by then.
+    /// Per plan of the run: the path point it verified to, counted over the legs flown (a
+    /// continued path's points after the first path's), and the anchors dropped by then.
     #[serde(default)]
     pub profile: Vec<(usize, usize)>,
 }
@@ -440,6 +441,9 @@ pub struct Mission {
     outputs: VecDeque<Output>,
     now: f64,
     continued: bool,
+    /// Path points of the legs flown before this path (the first path's, once continued): the
+    /// rehearsal's profile counts over the legs.
+    leg_offset: usize,
     failure: Option<String>,
     /// A budget shortfall was predicted (it is said once).
     shortfall_told: bool,
@@ -514,6 +518,7 @@ impl Mission {
             outputs: VecDeque::new(),
             now: 0.0,
             continued: false,
+            leg_offset: 0,
             failure: None,
             shortfall_told: false,
             best_gain_m: 0.0,
@@ -1161,7 +1166,7 @@ impl Mission {
             // A plan that stops short of the end needs one more, whatever the rehearsal did.
             Some(r) => {
                 let more = usize::from(end + 1 < self.path.len());
-                Some(used + r.remaining_after(end).max(more))
+                Some(used + r.remaining_after(self.leg_offset + end).max(more))
             }
             None => predicted_need(&self.path, p.horizon_end, used, self.best_gain_m),
         };
@@ -1355,6 +1360,7 @@ impl Mission {
             }
             EndAction::Continue { path } if !self.continued && !path.is_empty() => {
                 self.continued = true;
+                self.leg_offset = self.path.len();
                 let here = self.path[self.last_reached];
                 let mut w = vec![here];
                 w.extend(path.iter().map(|p| Vec2::new(p[0], p[1])));

@@ -99,10 +99,21 @@ fn run(s: &Scenario, cfg: &MissionConfig, planner: PlannerKind) -> RehearsalRun 
     };
     let mut profile = Vec::new();
     let mut dropped = 0;
-    let mut on_plan = |_: &PlanRequest, out: &PlanOutcome| {
+    // The path points are counted over the legs flown: a continued path's (the `continue`
+    // end action) after the first path's, as the mission counts them.
+    let mut leg: Option<std::sync::Arc<[crate::math::geometry::Vec2]>> = None;
+    let mut offset = 0;
+    let mut on_plan = |req: &PlanRequest, out: &PlanOutcome| {
+        match &leg {
+            Some(p) if **p == *req.path => {}
+            _ => {
+                offset += leg.as_ref().map_or(0, |p| p.len());
+                leg = Some(req.path.clone());
+            }
+        }
         if let PlanOutcome::Plan(p) = out {
             dropped += p.manoeuvre.anchor_count();
-            profile.push((p.horizon_end, dropped));
+            profile.push((offset + p.horizon_end, dropped));
         }
     };
     let r = fly(&quiet, c, &opts, 0.0, None, &mut on_plan, &mut |_| true);
