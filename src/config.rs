@@ -134,6 +134,11 @@ pub struct MissionSection {
     /// Under the nearest 4, the planner judges every selection the tag could make among
     /// anchors whose distances differ by less than this (metres): drops land off their sites.
     pub tie_margin_m: f64,
+    /// Under the nearest 4 with the blind relief (lookahead's default), the planner keeps
+    /// p^m on a ring of this radius about each drop site, where the drone may hover before
+    /// the release: its overshoot of the site, the acceptance radius and the fix's error
+    /// (metres; 1 m fits SITL's 0.68-0.91 m overshoot).
+    pub release_hold_m: f64,
     /// Climb rate of the PX4 take-off ramp, m/s.
     pub climb_rate_m_s: f64,
     /// Seed of the planner (each call adds its number).
@@ -365,6 +370,7 @@ impl DaemonConfig {
         m.limits.selection = self.ranging.selection;
         m.limits.range_margin_m = self.mission.range_margin_m;
         m.limits.tie_margin_m = self.mission.tie_margin_m;
+        m.limits.release_hold_m = self.mission.release_hold_m;
         m.offset.enabled = self.ranging.offset_correction;
         m.joint = self.mission_config_joint();
         m.binding = Some(self.anchors);
@@ -535,6 +541,12 @@ pub fn validate(c: &DaemonConfig) -> Result<(), ConfigError> {
         crate::planner::RANGE_MARGIN_MAX_M,
     )?;
     range("mission.tie_margin_m", c.mission.tie_margin_m, 0.0, 2.0)?;
+    range(
+        "mission.release_hold_m",
+        c.mission.release_hold_m,
+        0.0,
+        crate::planner::RELEASE_HOLD_MAX_M,
+    )?;
     range(
         "mission.acceptance_radius_m",
         c.mission.acceptance_radius_m,
@@ -775,21 +787,45 @@ mod tests {
     }
 
     #[test]
+    fn the_release_hold_reaches_the_planners_limits_and_is_range_checked() {
+        let c = load(&Sources::default()).unwrap();
+        assert_eq!(c.mission.release_hold_m, crate::planner::RELEASE_HOLD_M);
+        let s = Scenario::load(
+            &Path::new(env!("CARGO_MANIFEST_DIR")).join("sitl/scenarios/corridor-60m.toml"),
+        )
+        .unwrap();
+        let tight = with_override(&c, "mission.release_hold_m", "0.4").unwrap();
+        assert_eq!(tight.mission_config(&s, None).limits.release_hold_m, 0.4);
+        assert_eq!(
+            c.mission_config(&s, None).limits.release_hold_m,
+            crate::planner::RELEASE_HOLD_M
+        );
+        refused(&c, "mission.release_hold_m", &["-0.1", "5.5"], "\"wide\"");
+    }
+
+    /// Each of `out_of_range` is refused naming the key as out of its range, and `wrong_type`
+    /// naming the key.
+    fn refused(c: &DaemonConfig, key: &str, out_of_range: &[&str], wrong_type: &str) {
+        for bad in out_of_range {
+            let e = with_override(c, key, bad).unwrap_err().0;
+            assert!(e.contains(&format!("key `{key}`")), "{bad}: {e}");
+        }
+        let e = with_override(c, key, wrong_type).unwrap_err().0;
+        assert!(e.contains(key), "{e}");
+    }
+
+    #[test]
     fn the_tlv_status_poll_rate_is_off_or_within_its_range() {
         let c = load(&Sources::default()).unwrap();
         assert_eq!(c.serial.ready_poll_hz, 50.0);
         let off = with_override(&c, "serial.ready_poll_hz", "0.0").unwrap();
         assert_eq!(off.serial.ready_poll_hz, 0.0);
-        for bad in ["0.5", "500.0", "-1.0"] {
-            let e = with_override(&c, "serial.ready_poll_hz", bad)
-                .unwrap_err()
-                .0;
-            assert!(e.contains("key `serial.ready_poll_hz`"), "{bad}: {e}");
-        }
-        let e = with_override(&c, "serial.ready_poll_hz", "\"fast\"")
-            .unwrap_err()
-            .0;
-        assert!(e.contains("serial.ready_poll_hz"), "{e}");
+        refused(
+            &c,
+            "serial.ready_poll_hz",
+            &["0.5", "500.0", "-1.0"],
+            "\"fast\"",
+        );
     }
 
     #[test]

@@ -224,11 +224,11 @@ fn flown_and_rechecked(s: &Scenario, planner: PlannerChoice) -> SimReport {
         // re-checked at 32 points of the ring where the planner takes 8: between those PDoP
         // can rise by a few thousandths (1.5014 on rrt-random), hence the tolerance.
         if matches!(out, PlanOutcome::Plan(p) if p.stats.blind_relief) {
-            let ring = worst_pdop_around_sites(req, out, ganpd::planner::RELEASE_HOLD_M);
+            let ring = worst_pdop_around_sites(req, out, req.limits.release_hold_m);
             assert!(
                 ring <= s.pdop_max + RING_TOLERANCE,
                 "{who}: PDoP {ring} within {} m of a site planned at q_{}",
-                ganpd::planner::RELEASE_HOLD_M,
+                req.limits.release_hold_m,
                 req.index
             );
         }

@@ -188,11 +188,11 @@ impl DetourLimit {
 /// Samples on the ring of [`Timeline::hold_ring`].
 const HOLD_RING_SAMPLES: usize = 8;
 
-/// The points [`Timeline::hold_ring`] judges about `site`.
-fn hold_ring_points(site: Vec2) -> impl Iterator<Item = Vec2> {
+/// The points [`Timeline::hold_ring`] judges about `site`, `radius` metres from it.
+fn hold_ring_points(site: Vec2, radius: f64) -> impl Iterator<Item = Vec2> {
     (0..HOLD_RING_SAMPLES).map(move |k| {
         let a = std::f64::consts::TAU * k as f64 / HOLD_RING_SAMPLES as f64;
-        site + crate::math::geometry::v2(a.cos(), a.sin()) * crate::planner::RELEASE_HOLD_M
+        site + crate::math::geometry::v2(a.cos(), a.sin()) * radius
     })
 }
 
@@ -347,7 +347,13 @@ impl Timeline {
                     &mut acc,
                 );
                 if let Some((_, l)) = relief {
-                    self.hold_ring(*s, l, limits.planning_range_m(), &mut acc);
+                    self.hold_ring(
+                        *s,
+                        limits.release_hold_m,
+                        l,
+                        limits.planning_range_m(),
+                        &mut acc,
+                    );
                 }
                 // The anchor exists once it is on the ground.
                 self.anchors.push(*s);
@@ -468,16 +474,23 @@ impl Timeline {
     }
 
     /// With [`Limits::blind_relief`], the hover about a drop site before the release: the
-    /// drone may stand anywhere within [`crate::planner::RELEASE_HOLD_M`] of it (acceptance
-    /// radius, fix error, overshoot), with the anchors before the drop, and there the
-    /// relief's limit (p^m) holds. The site itself is judged at p* on the approach.
+    /// drone may stand anywhere within `radius` ([`Limits::release_hold_m`]) of it
+    /// (acceptance radius, fix error, overshoot), with the anchors before the drop, and there
+    /// the relief's limit (p^m) holds. The site itself is judged at p* on the approach.
     ///
     /// The release itself is judged on the approach only (with the anchor down within the
     /// blind radius short of the site), not anywhere within the acceptance radius: a ring
     /// there with the anchor under the drone cost the tight tunnel and made a SITL flight end
     /// with no placement (README "Planners under the tag's selection").
-    fn hold_ring(&mut self, site: Vec2, limit: f64, range_max: f64, acc: &mut TimelineCheck) {
-        for x in hold_ring_points(site) {
+    fn hold_ring(
+        &mut self,
+        site: Vec2,
+        radius: f64,
+        limit: f64,
+        range_max: f64,
+        acc: &mut TimelineCheck,
+    ) {
+        for x in hold_ring_points(site, radius) {
             self.sample(x, limit, range_max, acc);
         }
     }
@@ -575,6 +588,7 @@ mod tests {
             margin: 1.0,
             detour_factor,
             blind_relief: false,
+            release_hold_m: crate::planner::RELEASE_HOLD_M,
         }
     }
 
@@ -624,6 +638,7 @@ mod tests {
             margin: 1.0,
             detour_factor: 1.0,
             blind_relief: false,
+            release_hold_m: crate::planner::RELEASE_HOLD_M,
         };
         let m = choose(&path, 0, 30, &[v2(25.0, 5.0)]);
         let mut t = Timeline::new(Selection::Best);
@@ -727,7 +742,7 @@ mod tests {
         let m = Manoeuvre::single(site, 6);
         let mut t = Timeline::new(Selection::Nearest);
         t.tie_m = 0.3;
-        let ring_max = hold_ring_points(site)
+        let ring_max = hold_ring_points(site, crate::planner::RELEASE_HOLD_M)
             .map(|x| t.pdop_with(&base, &[], x, 60.0))
             .fold(0.0, f64::max);
         let limits = |pdop_max: f64| nearest_limits(pdop_max, 1.0);
@@ -744,6 +759,24 @@ mod tests {
         let wide = limits(ring_max + 0.01).blind_relieved().unwrap();
         assert_eq!(
             t.check(&base, &path, 0, 10, &m, &wide, 0.1, None).violation,
+            0.0
+        );
+        // A vehicle that holds its drop sites tighter (`mission.release_hold_m`) is judged on
+        // a smaller ring: here a 0.2 m one stays within the limit the 1 m ring broke.
+        let small_max = hold_ring_points(site, 0.2)
+            .map(|x| t.pdop_with(&base, &[], x, 60.0))
+            .fold(0.0, f64::max);
+        assert!(
+            small_max < ring_max - 0.01,
+            "{small_max} against {ring_max}"
+        );
+        let tight = Limits {
+            release_hold_m: 0.2,
+            ..relieved
+        };
+        assert_eq!(
+            t.check(&base, &path, 0, 10, &m, &tight, 0.1, None)
+                .violation,
             0.0
         );
     }

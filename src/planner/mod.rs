@@ -32,12 +32,20 @@ pub use manoeuvre::{Leg, Manoeuvre, ManoeuvreKind};
 pub const DEFAULT_TIE_MARGIN_M: f64 = 0.3;
 
 /// How far from a drop site (metres) the drone may stand before it releases, where
-/// [`Limits::blind_relief`] judges a ring at p^m with the anchors before the drop: the
+/// [`Limits::blind_relief`] judges a ring at p^m with the anchors before the drop, unless the
+/// config says otherwise (`mission.release_hold_m`, [`Limits::release_hold_m`]): the
 /// acceptance radius (0.3 m by default), the fix's own error, and the vehicle's overshoot of
 /// the site (0.68 m in SITL, 0.91 m while the fixes stopped for 2 s). Without the relief the
 /// reserve of p* about the site covered it; with the relief and a 0.5 m ring SITL flew rows
 /// above p^m there (README "Planners under the tag's selection").
 pub const RELEASE_HOLD_M: f64 = 1.0;
+
+/// Largest hover ring the config accepts, metres.
+pub const RELEASE_HOLD_MAX_M: f64 = 5.0;
+
+fn default_release_hold_m() -> f64 {
+    RELEASE_HOLD_M
+}
 
 /// Largest planner range margin the config and `ganpd replan --range-margin` accept, metres.
 pub const RANGE_MARGIN_MAX_M: f64 = 10.0;
@@ -74,6 +82,12 @@ pub struct Limits {
     /// before it existed never relieved.
     #[serde(default)]
     pub blind_relief: bool,
+    /// With [`Limits::blind_relief`], the radius of the ring about a drop site the drone may
+    /// hover within before the release, metres ([`RELEASE_HOLD_M`] by default, and in records
+    /// before it existed): the vehicle's overshoot plus the acceptance radius and the fix's
+    /// error.
+    #[serde(default = "default_release_hold_m")]
+    pub release_hold_m: f64,
 }
 
 impl Limits {
@@ -88,6 +102,7 @@ impl Limits {
             detour_factor: g.detour_factor,
             selection: crate::math::pdop::Selection::Best,
             blind_relief: false,
+            release_hold_m: RELEASE_HOLD_M,
         }
     }
 
