@@ -69,16 +69,19 @@ impl MapBound {
     /// the root of the mean trace, metres; infinite if one of them is unmeasured, NaN with
     /// no anchor.
     pub fn rms_m(&self, ids: &[u16]) -> f64 {
-        let picked: Vec<f64> = self
-            .anchors
-            .iter()
-            .filter(|(id, _)| ids.is_empty() || ids.contains(id))
-            .map(|(_, c)| c.trace())
-            .collect();
+        let picked = self.picked(ids);
         if picked.is_empty() {
             return f64::NAN;
         }
-        (picked.iter().sum::<f64>() / picked.len() as f64).sqrt()
+        let sum: f64 = picked.iter().map(|&j| self.anchors[j].1.trace()).sum();
+        (sum / picked.len() as f64).sqrt()
+    }
+
+    /// Indices in `anchors` of the addresses `ids` (every anchor when empty).
+    fn picked(&self, ids: &[u16]) -> Vec<usize> {
+        (0..self.anchors.len())
+            .filter(|&j| ids.is_empty() || ids.contains(&self.anchors[j].0))
+            .collect()
     }
 
     /// The `p`-quantile of the RMS map error over `ids` (every anchor when empty) that an
@@ -88,15 +91,13 @@ impl MapBound {
     /// many and alike where each anchor is fixed on its own). Infinite if one of them is
     /// unmeasured, NaN with no anchor.
     pub fn rms_quantile_m(&self, ids: &[u16], p: f64) -> f64 {
-        let picked: Vec<usize> = (0..self.anchors.len())
-            .filter(|&j| ids.is_empty() || ids.contains(&self.anchors[j].0))
-            .collect();
+        let picked = self.picked(ids);
         if picked.is_empty() {
             return f64::NAN;
         }
         if picked
             .iter()
-            .any(|&j| !self.anchors[j].1[(0, 0)].is_finite())
+            .any(|&j| !self.anchors[j].1.trace().is_finite())
         {
             return f64::INFINITY;
         }
