@@ -70,6 +70,32 @@ enum Command {
         #[arg(long)]
         json: Option<PathBuf>,
     },
+    /// How few drops each mission could need: a bounded exhaustive search over the planners'
+    /// ranked sites, against greedy and the default planner (noise-free).
+    Fewest {
+        /// Scenario files (default: every file in sitl/scenarios/ and sitl/scenarios/planning/).
+        #[arg(long = "scenario")]
+        scenarios: Vec<PathBuf>,
+        /// The tag's selection (default: a row for each).
+        #[arg(long, value_enum)]
+        selection: Option<SelectionArg>,
+        /// Sites tried at each drop.
+        #[arg(long, default_value_t = 4)]
+        branch: usize,
+        /// Rankings the search may make per scenario before it stops.
+        #[arg(long = "max-nodes", default_value_t = 20_000)]
+        max_nodes: u64,
+        /// Sites tried at one drop at least this far apart, metres (default: the scenario's
+        /// lookahead `separation_m`).
+        #[arg(long = "separation")]
+        separation_m: Option<f64>,
+        /// Seed of the flights (noise-free: it seeds nothing else).
+        #[arg(long, default_value_t = 1)]
+        seed: u64,
+        /// Write the rows as JSON.
+        #[arg(long)]
+        json: Option<PathBuf>,
+    },
     /// The paper's Taguchi L9 design over w, r and n (Tables DoE and FactorComb).
     Tune {
         /// Scenario TOML.
@@ -399,6 +425,25 @@ fn dispatch(cli: Cli) -> Result<()> {
             seeds,
             json,
         } => run_tune(scenario, selection, seeds, json),
+        Command::Fewest {
+            scenarios,
+            selection,
+            branch,
+            max_nodes,
+            separation_m,
+            seed,
+            json,
+        } => run_fewest(
+            scenarios,
+            selection,
+            &ganpd::tools::fewest::FewestOptions {
+                branch,
+                max_nodes,
+                separation_m,
+                seed,
+            },
+            json,
+        ),
         Command::Heatmap { mission, out } => run_heatmap(mission, out),
         Command::Run { .. } | Command::Check { .. } => unreachable!("handled in main"),
         Command::Export { log, csv } => {
@@ -743,12 +788,12 @@ fn shipped_scenarios() -> Result<Vec<PathBuf>> {
     Ok(all)
 }
 
-fn run_compare(
+/// The scenarios given (every shipped one when none is) and the selections asked for (both
+/// when none is), for `compare` and `fewest`.
+fn scenarios_and_selections(
     files: Vec<PathBuf>,
     selection: Option<SelectionArg>,
-    seed: u64,
-    json: Option<PathBuf>,
-) -> Result<()> {
+) -> Result<(Vec<Scenario>, Vec<SelectionArg>)> {
     let files = if files.is_empty() {
         shipped_scenarios()?
     } else {
@@ -762,6 +807,16 @@ fn run_compare(
         Some(s) => vec![s],
         None => vec![SelectionArg::Best, SelectionArg::Nearest],
     };
+    Ok((loaded, selections))
+}
+
+fn run_compare(
+    files: Vec<PathBuf>,
+    selection: Option<SelectionArg>,
+    seed: u64,
+    json: Option<PathBuf>,
+) -> Result<()> {
+    let (loaded, selections) = scenarios_and_selections(files, selection)?;
     let scenarios: Vec<Scenario> = selections
         .iter()
         .flat_map(|sel| loaded.iter().map(|s| with_selection(s.clone(), Some(*sel))))
@@ -778,6 +833,40 @@ fn run_compare(
     let rows = experiments::compare(&scenarios, &planners, seed, &|| b.inc(1));
     b.finish_and_clear();
     print!("{}", experiments::render_compare(&rows));
+    if let Some(path) = json {
+        write_json(&path, &rows)?;
+    }
+    Ok(())
+}
+
+fn run_fewest(
+    files: Vec<PathBuf>,
+    selection: Option<SelectionArg>,
+    o: &ganpd::tools::fewest::FewestOptions,
+    json: Option<PathBuf>,
+) -> Result<()> {
+    anyhow::ensure!(o.branch >= 1, "--branch must be at least 1");
+    anyhow::ensure!(
+        o.separation_m.is_none_or(|m| m.is_finite() && m >= 0.0),
+        "--separation must be a finite number >= 0"
+    );
+    let (loaded, selections) = scenarios_and_selections(files, selection)?;
+    tracing::info!(
+        scenarios = loaded.len(),
+        branch = o.branch,
+        max_nodes = o.max_nodes,
+        seed = o.seed,
+        "fewest"
+    );
+    let mut rows = Vec::new();
+    for sel in selections {
+        for s in &loaded {
+            let row = ganpd::tools::fewest::study(&with_selection(s.clone(), Some(sel)), o);
+            tracing::info!(scenario = %row.scenario, fewest = ?row.fewest, nodes = row.nodes, "searched");
+            rows.push(row);
+        }
+    }
+    print!("{}", ganpd::tools::fewest::render(&rows));
     if let Some(path) = json {
         write_json(&path, &rows)?;
     }

@@ -458,3 +458,36 @@ fn replan_replays_a_flight_record_and_names_what_it_cannot_use() {
     ]);
     assert!(err.contains("--range-margin 12"), "{err}");
 }
+
+#[test]
+fn fewest_prints_the_search_against_the_planners_and_refuses_a_zero_branch() {
+    let star = scenario("planning/star-pdop2.toml");
+    let json = tmp("fewest.json");
+    let stdout = ok(&[
+        os("fewest"),
+        os("--selection"),
+        os("best"),
+        os("--branch"),
+        os("6"),
+        os("--scenario"),
+        star.as_ref(),
+        os("--json"),
+        json.as_ref(),
+    ]);
+    assert!(
+        stdout.contains("| star-pdop2 | best | 4 | 4 (") && stdout.contains("| 3 | 6, 2 m |"),
+        "{stdout}"
+    );
+    assert!(
+        stdout.contains("greedy 4, default 4, fewest found 3 (0.750 x greedy)"),
+        "{stdout}"
+    );
+    let rows = read_json(&json);
+    let row = &rows.as_array().unwrap()[0];
+    assert_eq!(row["fewest"], 3);
+    assert_eq!(row["exhaustive"], true);
+    // The found sequence flown: 3 anchors, no truth row above p^m, completed.
+    assert_eq!(row["flown"], serde_json::json!([3, 0, true]));
+    let err = fails(&[os("fewest"), os("--branch"), os("0")]);
+    assert!(err.contains("--branch must be at least 1"), "{err}");
+}

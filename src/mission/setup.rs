@@ -61,6 +61,7 @@ pub fn planner_for(s: &Scenario, choice: PlannerChoice) -> PlannerKind {
             let sol = offline::solve(&s.anchor_positions(), &path, &limits, s.ganp.width_m, 2.0);
             PlannerKind::Offline {
                 sites: sol.sites.iter().map(|p| [p.x, p.y]).collect(),
+                junctions: Vec::new(),
             }
         }
     }

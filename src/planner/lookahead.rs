@@ -81,7 +81,7 @@ impl LookaheadSettings {
 
 /// The request the mission would make after dropping `r`: at the first point from which the
 /// horizon reaches past its extent (not before the junction), with it in the map.
-fn after(req: &PlanRequest, r: &Ranked, s: &GreedySettings) -> PlanRequest {
+pub(super) fn after(req: &PlanRequest, r: &Ranked, s: &GreedySettings) -> PlanRequest {
     let mut next = req.clone();
     next.anchors.push(r.site);
     next.budget -= 1;

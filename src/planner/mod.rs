@@ -12,6 +12,7 @@
 //! - [`manoeuvre`]: back-and-forth or sequential deployment tours (section III-A) and the flown
 //!   timeline they imply, on which OEPP feasibility is judged.
 
+pub mod fewest;
 pub mod ganp;
 pub mod greedy;
 pub mod lookahead;
@@ -179,8 +180,13 @@ pub enum PlannerKind {
     Lookahead(LookaheadSettings),
     /// The trivial rule with the pattern of A0 as offsets from the start point.
     Trivial { pattern: Vec<[f64; 2]> },
-    /// Drops at precomputed sites, each flown back and forth from its junction.
-    Offline { sites: Vec<[f64; 2]> },
+    /// Drops at precomputed sites, each flown back and forth from its junction: the path
+    /// index in `junctions` (`ganpd fewest`'s sequences), else its nearest path point.
+    Offline {
+        sites: Vec<[f64; 2]>,
+        #[serde(default, skip_serializing_if = "Vec::is_empty")]
+        junctions: Vec<usize>,
+    },
 }
 
 impl PlannerKind {
@@ -385,7 +391,9 @@ fn plan_as_given(req: &PlanRequest) -> PlanOutcome {
             settings.greedy.check_spacing_m,
         ),
         PlannerKind::Trivial { pattern } => return trivial::plan(req, pattern),
-        PlannerKind::Offline { sites } => return offline::plan_next(req, sites),
+        PlannerKind::Offline { sites, junctions } => {
+            return offline::plan_next(req, sites, junctions);
+        }
     };
     match outcome {
         PlanOutcome::Plan(p) => PlanOutcome::Plan(verified_horizon(req, p, spacing)),
@@ -484,7 +492,9 @@ pub fn needs_plan(req: &PlanRequest) -> bool {
         PlannerKind::Greedy(settings) => greedy::needs_plan(req, settings),
         PlannerKind::Lookahead(settings) => greedy::needs_plan(req, &settings.greedy),
         PlannerKind::Trivial { .. } => trivial::triggered(req),
-        PlannerKind::Offline { sites } => offline::next_site_due(req, sites).is_some(),
+        PlannerKind::Offline { sites, junctions } => {
+            offline::next_site_due(req, sites, junctions).is_some()
+        }
     }
 }
 

@@ -168,21 +168,34 @@ pub fn solve(
     }
 }
 
-/// Sites not yet dropped whose junction is at or before `req.index`.
-pub fn next_site_due(req: &PlanRequest, sites: &[[f64; 2]]) -> Option<Vec<Vec2>> {
+/// Sites not yet dropped whose junction (`junctions[k]`, else the site's nearest path point)
+/// is at or before `req.index`.
+pub fn next_site_due(
+    req: &PlanRequest,
+    sites: &[[f64; 2]],
+    junctions: &[usize],
+) -> Option<Vec<Vec2>> {
     let last = req.path.len() - 1;
     let due: Vec<Vec2> = sites
         .iter()
-        .map(|s| Vec2::new(s[0], s[1]))
-        .filter(|s| junction_for(&req.path, 0, last, *s) <= req.index)
+        .enumerate()
+        .map(|(k, s)| (k, Vec2::new(s[0], s[1])))
+        .filter(|(k, s)| {
+            let j = junctions
+                .get(*k)
+                .copied()
+                .unwrap_or_else(|| junction_for(&req.path, 0, last, *s));
+            j <= req.index
+        })
+        .map(|(_, s)| s)
         .filter(|s| req.anchors.iter().all(|a| (a - s).norm() > 0.5))
         .collect();
     (!due.is_empty()).then_some(due)
 }
 
 /// The detours for the sites due at `req.index`.
-pub fn plan_next(req: &PlanRequest, sites: &[[f64; 2]]) -> PlanOutcome {
-    let Some(due) = next_site_due(req, sites) else {
+pub fn plan_next(req: &PlanRequest, sites: &[[f64; 2]], junctions: &[usize]) -> PlanOutcome {
+    let Some(due) = next_site_due(req, sites, junctions) else {
         return PlanOutcome::NotNeeded;
     };
     if req.budget < due.len() {

@@ -222,6 +222,13 @@ pub fn simulate_with(
     fly(s, cfg, opts, preflight_ms, rehearsal, on_plan, drop_ok)
 }
 
+/// Fly the scenario with `kind` as given, no rehearsal (`ganpd fewest` flies the sites its
+/// search found with the offline planner's kind).
+pub fn simulate_kind(s: &Scenario, kind: planner::PlannerKind, opts: &SimOptions) -> SimReport {
+    let cfg = mission_config(s, kind, opts.seed, opts.end_action.clone());
+    fly(s, cfg, opts, 0.0, None, &mut |_, _| {}, &mut |_| true)
+}
+
 /// Fly `s` with the mission configuration `cfg` (its planner as given); `rehearsal`, if one
 /// chose that planner, is told to the mission before take-off.
 fn fly(
