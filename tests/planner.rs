@@ -934,3 +934,43 @@ fn a_range_margin_keeps_four_anchors_around_the_flown_drop_sites() {
     // What was flown lost the 4th anchor within 0.5 m of a site (no PDoP: 99).
     assert!(flown_worst > 50.0, "{flown_worst}");
 }
+
+/// With `[lookahead] search_nodes` the rehearsal also searches for fewer drops than both
+/// planners and flies the sequence it finds (`scripted`) when that flies noise-free with
+/// fewer anchors and no truth row above p^m. The star at p^m 2.0 under the best 4: greedy
+/// and lookahead 4, the script 3; flown with noise on two seeds, every plan re-checked, 3
+/// anchors and 0 truth rows. Without the search (the default) nothing changes.
+#[test]
+fn the_rehearsals_search_flies_the_star_with_one_anchor_fewer() {
+    use ganpd::math::pdop::Selection;
+    let mut s = load("planning/star-pdop2.toml");
+    s.selection = Selection::Best;
+    let plain = flown_and_rechecked(&s, PlannerChoice::Lookahead);
+    assert_eq!(plain.metrics.anchors_deployed, 4);
+    let (choice, runs) = rehearsal_of(&plain).expect("rehearsed");
+    assert_eq!((choice, runs.len()), ("greedy", 2));
+    s.lookahead.search_nodes = 1000;
+    let r = flown_and_rechecked(&s, PlannerChoice::Lookahead);
+    let (choice, runs) = rehearsal_of(&r).expect("rehearsed");
+    let counts: Vec<(&str, usize)> = runs
+        .iter()
+        .map(|r| (r.planner.as_str(), r.anchors))
+        .collect();
+    println!("star, best 4, search on: {choice} flown; rehearsed {counts:?}");
+    assert_eq!(choice, "scripted");
+    assert_eq!(counts, [("lookahead", 4), ("greedy", 4), ("scripted", 3)]);
+    assert_eq!(r.metrics.anchors_deployed, 3);
+    assert!(r.metrics.completed);
+    let other = simulate(
+        &s,
+        &SimOptions {
+            planner: PlannerChoice::Lookahead,
+            seed: 5,
+            ..SimOptions::default()
+        },
+    );
+    assert_eq!(
+        (other.metrics.anchors_deployed, other.metrics.violations),
+        (3, 0)
+    );
+}

@@ -422,12 +422,40 @@ pub fn rank(
     keep: usize,
     min_separation_m: f64,
 ) -> Ranking {
+    rank_among(req, limits, s, keep, min_separation_m, None)
+}
+
+/// [`rank`] over the given sites instead of the lattice (a guided plan's scripted site), with
+/// no partial step: the feasible ones that pass the blocking point, best first.
+pub fn rank_sites(
+    req: &PlanRequest,
+    limits: &Limits,
+    s: &GreedySettings,
+    sites: &[Vec2],
+) -> Ranking {
+    rank_among(req, limits, s, sites.len().max(1), 0.0, Some(sites))
+}
+
+fn rank_among(
+    req: &PlanRequest,
+    limits: &Limits,
+    s: &GreedySettings,
+    keep: usize,
+    min_separation_m: f64,
+    given: Option<&[Vec2]>,
+) -> Ranking {
     let Some((b, cap, anchors)) = window(req, limits, s) else {
         return Ranking::default();
     };
     let i = req.index;
-    let mut cands = lattice_near(&req.path[i..b], s.reach_m, s.grid_m);
-    off_blind_edges(&mut cands, &req.path[i + 1..=b], limits);
+    let cands = match given {
+        Some(sites) => sites.to_vec(),
+        None => {
+            let mut c = lattice_near(&req.path[i..b], s.reach_m, s.grid_m);
+            off_blind_edges(&mut c, &req.path[i + 1..=b], limits);
+            c
+        }
+    };
     let near = NearLists::new(req, &anchors, i, cap, limits);
     let scene = Scene {
         req,
@@ -444,7 +472,7 @@ pub fn rank(
         scene.best_many(&cands, keep, min_separation_m)
     };
     let (mut ranked, mut evaluations) = res;
-    if ranked.is_empty() {
+    if ranked.is_empty() && given.is_none() {
         let (partial, more) = scene.best_partial(&cands);
         ranked.extend(partial);
         evaluations += more;

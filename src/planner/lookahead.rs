@@ -45,6 +45,11 @@ pub struct LookaheadSettings {
     /// Before take-off, the mission flown noise-free with this planner and with greedy
     /// ([`crate::sim::rehearsal`]); the one that spends fewer anchors flies (greedy on a tie).
     pub rehearse: bool,
+    /// With `rehearse`, the rehearsal also searches this many rankings for a sequence of
+    /// fewer drops than both ([`crate::planner::fewest`], `beam` sites per drop) and, if that
+    /// sequence flies noise-free with fewer anchors and no truth row above p^m, the mission
+    /// flies it ([`crate::planner::scripted`]). 0: no search.
+    pub search_nodes: u64,
 }
 
 impl Default for LookaheadSettings {
@@ -56,6 +61,7 @@ impl Default for LookaheadSettings {
             separation_m: 2.0,
             blind_relief: true,
             rehearse: true,
+            search_nodes: 0,
         }
     }
 }
@@ -74,6 +80,9 @@ impl LookaheadSettings {
         }
         if !(self.separation_m.is_finite() && self.separation_m >= 0.0) {
             return Some(("separation_m", "must be a finite number >= 0"));
+        }
+        if self.search_nodes > 1_000_000 {
+            return Some(("search_nodes", "must be 0..=1000000"));
         }
         None
     }

@@ -18,6 +18,7 @@ pub mod greedy;
 pub mod lookahead;
 pub mod manoeuvre;
 pub mod offline;
+pub mod scripted;
 pub mod trivial;
 
 use crate::math::geometry::Vec2;
@@ -187,6 +188,13 @@ pub enum PlannerKind {
         #[serde(default, skip_serializing_if = "Vec::is_empty")]
         junctions: Vec<usize>,
     },
+    /// The rehearsal's searched sequence, each site dropped while it verifies, lookahead
+    /// elsewhere ([`scripted`]): the anchors after the first `surveyed` are the script's.
+    Scripted {
+        settings: LookaheadSettings,
+        surveyed: usize,
+        script: Vec<[f64; 2]>,
+    },
 }
 
 impl PlannerKind {
@@ -198,6 +206,7 @@ impl PlannerKind {
             PlannerKind::Lookahead(_) => "lookahead",
             PlannerKind::Trivial { .. } => "trivial",
             PlannerKind::Offline { .. } => "offline",
+            PlannerKind::Scripted { .. } => "scripted",
         }
     }
 
@@ -206,7 +215,9 @@ impl PlannerKind {
         match self {
             PlannerKind::Ganp(g) => g.horizon_points,
             PlannerKind::Greedy(g) => g.horizon_points,
-            PlannerKind::Lookahead(l) => l.greedy.horizon_points,
+            PlannerKind::Lookahead(l) | PlannerKind::Scripted { settings: l, .. } => {
+                l.greedy.horizon_points
+            }
             PlannerKind::Trivial { .. } | PlannerKind::Offline { .. } => 30,
         }
     }
@@ -354,7 +365,10 @@ pub fn plan(req: &PlanRequest) -> PlanOutcome {
     let first = plan_as_given(req);
     let searching = matches!(
         req.planner,
-        PlannerKind::Ganp(_) | PlannerKind::Greedy(_) | PlannerKind::Lookahead(_)
+        PlannerKind::Ganp(_)
+            | PlannerKind::Greedy(_)
+            | PlannerKind::Lookahead(_)
+            | PlannerKind::Scripted { .. }
     );
     let PlanOutcome::Infeasible { stats, .. } = &first else {
         return first;
@@ -388,6 +402,14 @@ fn plan_as_given(req: &PlanRequest) -> PlanOutcome {
         PlannerKind::Greedy(settings) => (greedy::plan(req, settings), settings.check_spacing_m),
         PlannerKind::Lookahead(settings) => (
             lookahead::plan(req, settings),
+            settings.greedy.check_spacing_m,
+        ),
+        PlannerKind::Scripted {
+            settings,
+            surveyed,
+            script,
+        } => (
+            scripted::plan(req, settings, *surveyed, script),
             settings.greedy.check_spacing_m,
         ),
         PlannerKind::Trivial { pattern } => return trivial::plan(req, pattern),
@@ -490,7 +512,9 @@ pub fn needs_plan(req: &PlanRequest) -> bool {
     match &req.planner {
         PlannerKind::Ganp(settings) => ganp::horizon_violated(req, settings.horizon_points),
         PlannerKind::Greedy(settings) => greedy::needs_plan(req, settings),
-        PlannerKind::Lookahead(settings) => greedy::needs_plan(req, &settings.greedy),
+        PlannerKind::Lookahead(settings) | PlannerKind::Scripted { settings, .. } => {
+            greedy::needs_plan(req, &settings.greedy)
+        }
         PlannerKind::Trivial { .. } => trivial::triggered(req),
         PlannerKind::Offline { sites, junctions } => {
             offline::next_site_due(req, sites, junctions).is_some()

@@ -15,11 +15,18 @@
 //! need, so a run that would run out still says how many it needs: the flown planner's count
 //! is the mission's forecast ([`crate::mission::Mission::rehearsed`] tells a shortfall before
 //! the first plan). Deterministic: no noise, and both planners are.
+//!
+//! With `[lookahead] search_nodes` above 0 the rehearsal then searches, from greedy's first
+//! planning request, for a sequence of fewer drops than both ([`crate::planner::fewest`],
+//! `beam` sites per drop, at most that many rankings) and flies what it finds as a third run
+//! with the [`crate::planner::scripted`] planner: if that run completes with fewer anchors
+//! than both and no truth row above p^m, the mission flies it.
 
 use super::{SimOptions, fly};
 use crate::mission::scenario::Scenario;
 use crate::mission::setup::mission_config;
 use crate::mission::{MissionConfig, RehearsalRun};
+use crate::planner::fewest::fewest;
 use crate::planner::lookahead::LookaheadSettings;
 use crate::planner::{PlanOutcome, PlanRequest, PlannerKind};
 use std::time::Instant;
@@ -54,23 +61,61 @@ pub fn apply(s: &Scenario, cfg: &mut MissionConfig) -> Option<Rehearsal> {
         ..la
     });
     let greedy = PlannerKind::Greedy(la.greedy);
-    let (l, g) = rayon::join(|| run(s, cfg, look.clone()), || run(s, cfg, greedy.clone()));
+    let ((l, _, _), (g, _, first)) =
+        rayon::join(|| run(s, cfg, look.clone()), || run(s, cfg, greedy.clone()));
     let greedy_flies = g.completed && (!l.completed || g.anchors <= l.anchors);
-    let (flown, kind) = if greedy_flies {
+    let (mut flown, mut kind) = if greedy_flies {
         ("greedy", greedy)
     } else {
         ("lookahead", look)
     };
+    let best = [&l, &g]
+        .iter()
+        .filter(|r| r.completed)
+        .map(|r| r.anchors)
+        .min();
+    let mut runs = vec![l, g];
+    // The search for fewer drops than both, and its sequence flown before it is trusted.
+    if let (Some(best), Some(req), true) = (best, first, la.search_nodes > 0) {
+        let plain = LookaheadSettings {
+            rehearse: false,
+            ..la
+        };
+        let found = fewest(
+            &req,
+            &plain,
+            la.beam,
+            best.saturating_sub(1),
+            la.search_nodes,
+        );
+        if found.drops.is_some() {
+            let scripted = PlannerKind::Scripted {
+                settings: plain,
+                surveyed: req.anchors.len(),
+                script: found.sites.iter().map(|(p, _)| [p.x, p.y]).collect(),
+            };
+            let (r, violations, _) = run(s, cfg, scripted.clone());
+            if r.completed && r.anchors < best && violations == 0 {
+                (flown, kind) = ("scripted", scripted);
+            }
+            runs.push(r);
+        }
+    }
     cfg.planner = kind;
     Some(Rehearsal {
         flown,
-        runs: vec![l, g],
+        runs,
         ms: started.elapsed().as_secs_f64() * 1e3,
     })
 }
 
-/// One noise-free flight of `cfg`'s mission with `planner`.
-fn run(s: &Scenario, cfg: &MissionConfig, planner: PlannerKind) -> RehearsalRun {
+/// One noise-free flight of `cfg`'s mission with `planner`: its run, its truth rows above
+/// p^m, and its first planning request.
+fn run(
+    s: &Scenario,
+    cfg: &MissionConfig,
+    planner: PlannerKind,
+) -> (RehearsalRun, usize, Option<PlanRequest>) {
     let name = planner.name().to_string();
     let mut quiet = s.clone();
     quiet.selection = cfg.limits.selection;
@@ -103,6 +148,7 @@ fn run(s: &Scenario, cfg: &MissionConfig, planner: PlannerKind) -> RehearsalRun 
     // end action) after the first path's, as the mission counts them.
     let mut leg: Option<std::sync::Arc<[crate::math::geometry::Vec2]>> = None;
     let mut offset = 0;
+    let mut first = None;
     let mut on_plan = |req: &PlanRequest, out: &PlanOutcome| {
         match &leg {
             Some(p) if **p == *req.path => {}
@@ -112,15 +158,19 @@ fn run(s: &Scenario, cfg: &MissionConfig, planner: PlannerKind) -> RehearsalRun 
             }
         }
         if let PlanOutcome::Plan(p) = out {
+            if first.is_none() {
+                first = Some(req.clone());
+            }
             dropped += p.manoeuvre.anchor_count();
             profile.push((offset + p.horizon_end, dropped));
         }
     };
     let r = fly(&quiet, c, &opts, 0.0, None, &mut on_plan, &mut |_| true);
-    RehearsalRun {
+    let run = RehearsalRun {
         planner: name,
         anchors: r.metrics.anchors_deployed,
         completed: r.metrics.completed,
         profile,
-    }
+    };
+    (run, r.metrics.violations, first)
 }
