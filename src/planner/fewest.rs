@@ -37,19 +37,10 @@ pub struct Fewest {
     pub exhaustive: bool,
 }
 
-/// Whether no point from `req.index` to the path's end is above its limit.
-fn complete(req: &PlanRequest, horizon: usize) -> bool {
-    let last = req.path.len() - 1;
-    let mut n = req.clone();
-    loop {
-        if greedy::blocking_point(&n, &n.limits, horizon).is_some() {
-            return false;
-        }
-        if n.index + horizon >= last {
-            return true;
-        }
-        n.index += horizon;
-    }
+/// Whether no point from `req.index` to the path's end, nor the way between two of them, is
+/// above its limit: greedy's blocking point with the whole rest of the path as its horizon.
+fn complete(req: &PlanRequest) -> bool {
+    greedy::blocking_point(req, &req.limits, req.path.len()).is_none()
 }
 
 /// The children of `req`: the `branch` best sites at the first limit step (the margin, then
@@ -79,14 +70,14 @@ struct Search<'a> {
     branch: usize,
     max_nodes: u64,
     nodes: u64,
-    /// Drops of the best complete sequence so far (`usize::MAX` while none).
+    /// Drops of the best complete sequence so far (`max_drops + 1` while none).
     best: usize,
     best_sites: Vec<(Vec2, usize)>,
 }
 
 impl Search<'_> {
     fn visit(&mut self, req: &PlanRequest, sites: &mut Vec<(Vec2, usize)>) {
-        if complete(req, self.s.greedy.horizon_points) {
+        if complete(req) {
             if sites.len() < self.best {
                 self.best = sites.len();
                 self.best_sites = sites.clone();
@@ -125,7 +116,7 @@ pub fn fewest(
     max_drops: usize,
     max_nodes: u64,
 ) -> Fewest {
-    if complete(req, s.greedy.horizon_points) {
+    if complete(req) {
         return Fewest {
             drops: Some(0),
             sites: Vec::new(),
@@ -178,7 +169,7 @@ mod tests {
     fn greedy_chain(req: &PlanRequest, s: &LookaheadSettings) -> usize {
         let mut r = req.clone();
         let mut drops = 0;
-        while !complete(&r, s.greedy.horizon_points) {
+        while !complete(&r) {
             let c = children(&r, s, 1);
             assert!(!c.is_empty(), "greedy finds a site");
             r = after(&r, &c[0], &s.greedy);

@@ -6,10 +6,11 @@
 //! path with fewer anchors than lookahead or greedy would. In flight the map is the
 //! estimates, not the sites, so each plan judges the next scripted site afresh with greedy's
 //! own ranking (its extent must pass the blocking point and its detour the timeline, under
-//! the limits as given, then relieved, then relaxed, as every search does); where the site
-//! itself falls just short (the drops before it landed within the acceptance radius of their
-//! sites, not on them), the best lattice neighbour within [`SCRIPT_REPAIR_M`] stands in. The
-//! first time neither verifies, or the anchors in the map are no longer the script's prefix
+//! the limits as given, then relieved, then relaxed, as every search does), together with
+//! its lattice neighbours within [`SCRIPT_REPAIR_M`], and the best of them by greedy's order
+//! is dropped: the drops before it landed within the acceptance radius of their sites, not
+//! on them, so the site itself can fall short where a neighbour still reaches, or a
+//! neighbour reach further. The first time none verifies, or the anchors in the map are no longer the script's prefix
 //! (a drop that failed, a plan of lookahead's), the mission has left the script and
 //! lookahead plans from there on.
 
@@ -40,9 +41,8 @@ pub fn next_site(req: &PlanRequest, surveyed: usize, script: &[[f64; 2]]) -> Opt
     })
 }
 
-/// Sites tried for a scripted one: itself, then the lattice points within
-/// [`SCRIPT_REPAIR_M`] of it (the map's anchors are where the drops landed, not their sites,
-/// so the site itself can fall just short where a neighbour still reaches).
+/// Sites ranked for a scripted one: itself and the lattice points within [`SCRIPT_REPAIR_M`]
+/// of it, all on an equal footing (greedy's order picks among them).
 fn around(site: Vec2, grid: f64) -> Vec<Vec2> {
     let n = (SCRIPT_REPAIR_M / grid).floor() as i64;
     let mut out = vec![site];
