@@ -228,38 +228,52 @@ pub fn planning_pdop(
             continue;
         }
         in_range += 1;
-        if d2 < d2best[SUBSET_SIZE - 1] {
-            let mut k = SUBSET_SIZE - 1;
-            while k > 0 && d2best[k - 1] > d2 {
-                d2best[k] = d2best[k - 1];
-                k -= 1;
-            }
-            d2best[k] = d2;
-        }
+        offer_smallest(&mut d2best, d2);
     }
     if in_range < SUBSET_SIZE {
         return f64::INFINITY;
     }
-    let d4 = d2best[SUBSET_SIZE - 1].sqrt();
+    let in_range = anchors
+        .iter()
+        .map(|a| ((s - *a).norm_squared(), *a))
+        .filter(|(d2, _)| !(d2.is_nan() || *d2 > r2max));
+    let blind = BLIND_PER_TIE * tie_m;
+    worst_tie_subset(
+        in_range,
+        Vec2::zeros(),
+        d2best[SUBSET_SIZE - 1],
+        tie_m,
+        |pts| pdop4_closed_form(pts, s, blind),
+    )
+}
+
+/// The largest `value` over the 4-subsets the tag could pick from `in_range` (squared
+/// distance and item, in the anchors' order) whose 4th smallest squared distance is `d4_2`:
+/// every item closer than the 4th nearest minus `tie_m` (at most 4), with every choice of the
+/// rest from those within `tie_m` of it (at most [`AMBIGUOUS`]). 0 when there is no choice.
+/// `fill` only stands in places every subset fills.
+fn worst_tie_subset<T: Copy>(
+    in_range: impl Iterator<Item = (f64, T)>,
+    fill: T,
+    d4_2: f64,
+    tie_m: f64,
+    value: impl Fn(&[T; SUBSET_SIZE]) -> f64,
+) -> f64 {
+    let d4 = d4_2.sqrt();
     let sure_below = (d4 - tie_m).max(0.0).powi(2);
     let amb_below = (d4 + tie_m).powi(2);
-    const AMBIGUOUS: usize = 8;
-    let mut sure = [Vec2::zeros(); SUBSET_SIZE];
+    let mut sure = [fill; SUBSET_SIZE];
     let mut n_sure = 0;
-    let mut amb = [Vec2::zeros(); AMBIGUOUS];
+    let mut amb = [fill; AMBIGUOUS];
     let mut n_amb = 0;
-    for a in anchors {
-        let d2 = (s - *a).norm_squared();
-        if d2.is_nan() || d2 > r2max {
-            continue;
-        }
+    for (d2, a) in in_range {
         if d2 < sure_below {
             if n_sure < SUBSET_SIZE {
-                sure[n_sure] = *a;
+                sure[n_sure] = a;
                 n_sure += 1;
             }
         } else if d2 <= amb_below && n_amb < AMBIGUOUS {
-            amb[n_amb] = *a;
+            amb[n_amb] = a;
             n_amb += 1;
         }
     }
@@ -277,10 +291,14 @@ pub fn planning_pdop(
                 k += 1;
             }
         }
-        worst = worst.max(pdop4_closed_form(&pts, s, BLIND_PER_TIE * tie_m));
+        // Every place is filled: the sure ones, then `need` ambiguous ones.
+        worst = worst.max(value(&pts));
     }
     worst
 }
+
+/// In [`planning_pdop`], the most anchors within a tie margin of the 4th nearest considered.
+const AMBIGUOUS: usize = 8;
 
 /// In [`planning_pdop`], an anchor closer than this many tie margins gives no bearing: an
 /// anchor off by e metres at distance d turns its bearing by up to e / d radians, so next to
@@ -303,6 +321,149 @@ fn pdop4_closed_form(pts: &[Vec2; SUBSET_SIZE], s: Vec2, blind_m: f64) -> f64 {
         sn += 2.0 * d.x * d.y / r2;
         n += 1;
     }
+    closed_form_of_sums(c, sn, n)
+}
+
+/// One anchor's part in [`planning_pdop`] at a point: its squared distance, and its terms
+/// of [`pdop4_closed_form`] (computed by the same expressions, so sums match bit for bit).
+#[derive(Debug, Clone, Copy)]
+struct Term {
+    d2: f64,
+    c: f64,
+    s: f64,
+    bearing: bool,
+}
+
+/// A place holder no subset keeps ([`worst_tie_subset`]'s `fill`).
+const NO_TERM: Term = Term {
+    d2: 0.0,
+    c: 0.0,
+    s: 0.0,
+    bearing: false,
+};
+
+impl Term {
+    fn of(s: Vec2, a: Vec2, min2: f64) -> Self {
+        let d = s - a;
+        let r2 = d.norm_squared();
+        Self {
+            d2: r2,
+            c: (d.x * d.x - d.y * d.y) / r2,
+            s: 2.0 * d.x * d.y / r2,
+            bearing: r2 >= min2 && r2.is_finite(),
+        }
+    }
+}
+
+/// [`planning_pdop`] under the nearest 4 with a tie margin, at one point for a fixed list of
+/// anchors and one more appended to it, with the list's part (distances, bearing terms, its
+/// 4 smallest distances, its own value) found once: what a planner asks at each path point
+/// for each candidate site. [`PlanningBase::pdop_with`] returns exactly `planning_pdop`'s
+/// value; a site beyond the list's tie band (or out of range) cannot change it, so it costs
+/// one distance.
+#[derive(Debug, Clone)]
+pub struct PlanningBase {
+    s: Vec2,
+    r2max: f64,
+    tie_m: f64,
+    min2: f64,
+    /// The anchors in range, in the list's order.
+    terms: Vec<Term>,
+    d2best: [f64; SUBSET_SIZE],
+    /// The list's own value, and the squared distance beyond which a site leaves it as is
+    /// (+inf when the list alone has fewer than 4 in range).
+    base: f64,
+    unmoved_beyond2: f64,
+}
+
+impl PlanningBase {
+    /// The base at `s` of `anchors`, for `tie_m > 0`.
+    pub fn new(anchors: &[Vec2], s: Vec2, range_max: f64, tie_m: f64) -> Self {
+        let r2max = range_max * range_max;
+        let min2 = MIN_ANCHOR_DISTANCE_M.max(BLIND_PER_TIE * tie_m).powi(2);
+        let terms: Vec<Term> = anchors
+            .iter()
+            .map(|a| Term::of(s, *a, min2))
+            .filter(|t| !(t.d2.is_nan() || t.d2 > r2max))
+            .collect();
+        let mut d2best = [f64::INFINITY; SUBSET_SIZE];
+        for t in &terms {
+            offer_smallest(&mut d2best, t.d2);
+        }
+        let mut b = Self {
+            s,
+            r2max,
+            tie_m,
+            min2,
+            terms,
+            d2best,
+            base: f64::INFINITY,
+            unmoved_beyond2: f64::INFINITY,
+        };
+        b.base = b.value(None);
+        if b.terms.len() >= SUBSET_SIZE {
+            b.unmoved_beyond2 = (d2best[SUBSET_SIZE - 1].sqrt() + tie_m).powi(2);
+        }
+        b
+    }
+
+    /// `planning_pdop(anchors ++ [site], s, range_max, Nearest, tie_m)`, exactly.
+    pub fn pdop_with(&self, site: Vec2) -> f64 {
+        let t_site = Term::of(self.s, site, self.min2);
+        // Out of range, or further than the 4th nearest plus the margin (so neither among
+        // the 4 smallest nor sure nor ambiguous): the list's own value.
+        if t_site.d2.is_nan() || t_site.d2 > self.r2max || t_site.d2 > self.unmoved_beyond2 {
+            return self.base;
+        }
+        self.value(Some(&t_site))
+    }
+
+    /// [`planning_pdop`] of the list and `extra` (in range) after it.
+    fn value(&self, extra: Option<&Term>) -> f64 {
+        if self.terms.len() + usize::from(extra.is_some()) < SUBSET_SIZE {
+            return f64::INFINITY;
+        }
+        let mut d2best = self.d2best;
+        if let Some(t) = extra {
+            offer_smallest(&mut d2best, t.d2);
+        }
+        let terms = self.terms.iter().chain(extra).map(|t| (t.d2, t));
+        worst_tie_subset(
+            terms,
+            &NO_TERM,
+            d2best[SUBSET_SIZE - 1],
+            self.tie_m,
+            closed_form_of_terms,
+        )
+    }
+}
+
+/// `d2` offered to the 4 smallest so far.
+#[inline]
+fn offer_smallest(d2best: &mut [f64; SUBSET_SIZE], d2: f64) {
+    if d2 < d2best[SUBSET_SIZE - 1] {
+        let mut k = SUBSET_SIZE - 1;
+        while k > 0 && d2best[k - 1] > d2 {
+            d2best[k] = d2best[k - 1];
+            k -= 1;
+        }
+        d2best[k] = d2;
+    }
+}
+
+/// [`pdop4_closed_form`] of four anchors' precomputed terms.
+fn closed_form_of_terms(pts: &[&Term; SUBSET_SIZE]) -> f64 {
+    let (mut c, mut sn, mut n) = (0.0, 0.0, 0usize);
+    for t in pts.iter().filter(|t| t.bearing) {
+        c += t.c;
+        sn += t.s;
+        n += 1;
+    }
+    closed_form_of_sums(c, sn, n)
+}
+
+/// PDoP from the closed form's sums over `n` bearings; the singularity rule of [`pdop`].
+fn closed_form_of_sums(c: f64, sn: f64, n: usize) -> f64 {
     if n < 2 {
         return f64::INFINITY;
     }
@@ -318,25 +479,74 @@ fn pdop4_closed_form(pts: &[Vec2; SUBSET_SIZE], s: Vec2, blind_m: f64) -> f64 {
 /// `usize::MAX` fills the places of anchors missing when fewer than 4 are in range. Two points
 /// with different keys have the tag ranging to different anchors.
 pub fn nearest_indices(anchors: &[Vec2], s: Vec2, range_max: f64) -> [usize; SUBSET_SIZE] {
+    sorted_key(nearest4(anchors, s, range_max))
+}
+
+/// The 4 nearest of `anchors` within `range_max` of `s` as (distance, index), nearest first,
+/// ties by index; (+inf, `usize::MAX`) where fewer than 4 are in range.
+fn nearest4(anchors: &[Vec2], s: Vec2, range_max: f64) -> [(f64, usize); SUBSET_SIZE] {
     let mut best: [(f64, usize); SUBSET_SIZE] = [(f64::INFINITY, usize::MAX); SUBSET_SIZE];
     for (i, a) in anchors.iter().enumerate() {
-        let d = (s - *a).norm();
-        if d.is_nan() || d > range_max {
-            continue;
-        }
-        // Insertion into the 4 smallest so far.
-        if d < best[SUBSET_SIZE - 1].0 {
-            let mut k = SUBSET_SIZE - 1;
-            while k > 0 && best[k - 1].0 > d {
-                best[k] = best[k - 1];
-                k -= 1;
-            }
-            best[k] = (d, i);
-        }
+        offer_nearest(&mut best, (s - *a).norm(), i, range_max);
     }
+    best
+}
+
+/// Anchor `i` at distance `d` offered to the 4 nearest so far (after every lower index).
+#[inline]
+fn offer_nearest(best: &mut [(f64, usize); SUBSET_SIZE], d: f64, i: usize, range_max: f64) {
+    if d.is_nan() || d > range_max {
+        return;
+    }
+    // Insertion into the 4 smallest so far.
+    if d < best[SUBSET_SIZE - 1].0 {
+        let mut k = SUBSET_SIZE - 1;
+        while k > 0 && best[k - 1].0 > d {
+            best[k] = best[k - 1];
+            k -= 1;
+        }
+        best[k] = (d, i);
+    }
+}
+
+fn sorted_key(best: [(f64, usize); SUBSET_SIZE]) -> [usize; SUBSET_SIZE] {
     let mut indices = best.map(|b| b.1);
     indices.sort_unstable();
     indices
+}
+
+/// [`nearest_indices`] at one point for a fixed list of anchors and one more appended to it,
+/// with the list's part found once: a planner's candidate sites each cost O(1).
+#[derive(Debug, Clone)]
+pub struct NearestKeyBase {
+    s: Vec2,
+    range_max: f64,
+    best: [(f64, usize); SUBSET_SIZE],
+    appended: usize,
+}
+
+impl NearestKeyBase {
+    /// The 4 nearest of `anchors` at `s`.
+    pub fn new(anchors: &[Vec2], s: Vec2, range_max: f64) -> Self {
+        Self {
+            s,
+            range_max,
+            best: nearest4(anchors, s, range_max),
+            appended: anchors.len(),
+        }
+    }
+
+    /// `nearest_indices(anchors ++ [site], s, range_max)`, exactly.
+    pub fn key_with(&self, site: Vec2) -> [usize; SUBSET_SIZE] {
+        let mut best = self.best;
+        offer_nearest(
+            &mut best,
+            (self.s - site).norm(),
+            self.appended,
+            self.range_max,
+        );
+        sorted_key(best)
+    }
 }
 
 /// The 4 nearest anchors within `range_max` of `s` (ties by index), with their PDoP.
@@ -729,6 +939,62 @@ mod tests {
             checked += full.is_finite() as usize;
         }
         assert!(checked > 100, "{checked} finite cases");
+    }
+
+    #[test]
+    fn bases_with_a_site_are_the_full_nearest_key_and_planning_pdop_bit_for_bit() {
+        use rand::{Rng, SeedableRng};
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(13);
+        let (mut ambiguous, mut finite, mut switched) = (0, 0, 0);
+        let mut scratch = PdopScratch::default();
+        for case in 0..2000 {
+            let n = case % 11;
+            // Half the maps on a 2 m lattice, so that equal distances (ties) occur.
+            let map: Vec<Vec2> = (0..n)
+                .map(|_| {
+                    if case % 2 == 0 {
+                        v2(
+                            2.0 * rng.random_range(-12i32..12) as f64,
+                            2.0 * rng.random_range(-12i32..12) as f64,
+                        )
+                    } else {
+                        v2(rng.random_range(-30.0..30.0), rng.random_range(-30.0..30.0))
+                    }
+                })
+                .collect();
+            let s = if case % 3 == 0 {
+                v2(0.0, 0.0)
+            } else {
+                v2(rng.random_range(-5.0..5.0), rng.random_range(-5.0..5.0))
+            };
+            let site = match case % 9 {
+                0 => s,
+                1 => v2(500.0, 0.0),
+                2 if n > 0 => map[case % n],
+                3 => s + v2(rng.random_range(-1.5..1.5), rng.random_range(-1.5..1.5)),
+                _ => v2(rng.random_range(-30.0..30.0), rng.random_range(-30.0..30.0)),
+            };
+            let tie = [0.3, 1.0, 2.5][case % 3];
+            let mut all = map.clone();
+            all.push(site);
+            let full = planning_pdop(&mut scratch, &all, s, 25.0, Selection::Nearest, tie);
+            let quick = PlanningBase::new(&map, s, 25.0, tie).pdop_with(site);
+            assert_eq!(
+                quick.to_bits(),
+                full.to_bits(),
+                "case {case}: {quick} vs {full}"
+            );
+            let key = NearestKeyBase::new(&map, s, 25.0).key_with(site);
+            assert_eq!(key, nearest_indices(&all, s, 25.0), "case {case}");
+            let plain = selected_pdop(&all, s, 25.0, Selection::Nearest);
+            finite += full.is_finite() as usize;
+            ambiguous += (full.is_finite() && full > plain + 1e-9) as usize;
+            switched += (key.contains(&n) && n >= SUBSET_SIZE) as usize;
+        }
+        // The cases cover the tie margin's ambiguity and sites that enter the nearest 4.
+        assert!(finite > 600, "{finite} finite");
+        assert!(ambiguous > 100, "{ambiguous} ambiguous");
+        assert!(switched > 100, "{switched} with the site among the nearest");
     }
 
     #[test]

@@ -23,12 +23,15 @@
 //! [`rank`] exposes the ranked feasible candidates, which [`super::lookahead`] searches over.
 //! Deterministic: no random draw; the candidate order is fixed by the lattice.
 
-use super::manoeuvre::{Manoeuvre, Timeline, choose, junction_for, switch_samples};
+use super::manoeuvre::{Manoeuvre, Timeline, choose, junction_for, sample_points};
 use super::{Limits, Plan, PlanOutcome, PlanRequest, PlanStats};
 use crate::math::geometry::{Vec2, distance_to_segment, v2};
-use crate::math::pdop::{BestBase, PdopScratch, Selection, planning_pdop};
+use crate::math::pdop::{
+    BestBase, NearestKeyBase, PdopScratch, PlanningBase, Selection, planning_pdop,
+};
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
+use std::sync::OnceLock;
 
 /// Greedy tuning; every field has a default.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
@@ -217,6 +220,20 @@ struct NearLists {
     from: usize,
     lists: Vec<Vec<Vec2>>,
     best: Vec<BestBase>,
+    /// Under the nearest 4 with a tie margin, each point's list ready for one more anchor.
+    planning: Vec<PlanningBase>,
+    /// The same, from point `k - 1` to `k` (index `k - from - 1`): both points' anchors, and
+    /// the tag's 4 nearest of them at either end.
+    stretches: Vec<Stretch>,
+}
+
+/// The way from one path point to the next, as [`NearLists::stretch_above`] judges it.
+struct Stretch {
+    anchors: Vec<Vec2>,
+    at_start: NearestKeyBase,
+    at_end: NearestKeyBase,
+    /// Its samples ([`sample_points`]) ready for one more anchor, made when first needed.
+    samples: OnceLock<Vec<PlanningBase>>,
 }
 
 impl NearLists {
@@ -231,9 +248,11 @@ impl NearLists {
                 from,
                 lists: Vec::new(),
                 best,
+                planning: Vec::new(),
+                stretches: Vec::new(),
             };
         }
-        let lists = (from..=to)
+        let lists: Vec<Vec<Vec2>> = (from..=to)
             .map(|k| {
                 let q = path[k];
                 let in_range = anchors.iter().copied().filter(|a| (q - a).norm() <= range);
@@ -246,52 +265,75 @@ impl NearLists {
                 in_range.filter(|a| (q - a).norm() <= keep).collect()
             })
             .collect();
+        let tie = limits.tie_margin_m;
+        let (planning, stretches) = if tie > 0.0 {
+            let planning = lists
+                .iter()
+                .zip(from..=to)
+                .map(|(l, k)| PlanningBase::new(l, path[k], range, tie))
+                .collect();
+            let stretches = lists
+                .windows(2)
+                .zip(from + 1..=to)
+                .map(|(w, k)| {
+                    let mut both = w[0].clone();
+                    for a in &w[1] {
+                        if !both.contains(a) {
+                            both.push(*a);
+                        }
+                    }
+                    Stretch {
+                        at_start: NearestKeyBase::new(&both, path[k - 1], range),
+                        at_end: NearestKeyBase::new(&both, path[k], range),
+                        anchors: both,
+                        samples: OnceLock::new(),
+                    }
+                })
+                .collect();
+            (planning, stretches)
+        } else {
+            (Vec::new(), Vec::new())
+        };
         Self {
             from,
             lists,
             best: Vec::new(),
+            planning,
+            stretches,
         }
     }
 
     /// Whether, with `site` added, the way from path point `k - 1` to `k` is above `limit`
-    /// where the tag's 4 nearest change on it ([`switch_samples`]; the anchors that matter at
-    /// either end). False under the best 4, and for `k - 1` before the lists.
+    /// where the tag's 4 nearest change on it ([`super::manoeuvre::switch_samples`]; the anchors that matter at
+    /// either end). False under the best 4, without a tie margin, and for `k - 1` before the
+    /// lists.
     fn stretch_above(
         &self,
-        scratch: &mut Scratch,
         path: &[Vec2],
         k: usize,
         site: Vec2,
         limit: f64,
         limits: &Limits,
     ) -> bool {
-        if limits.selection != Selection::Nearest || k <= self.from || self.lists.is_empty() {
+        if limits.selection != Selection::Nearest || k <= self.from {
             return false;
         }
-        scratch.pts.clear();
-        scratch
-            .pts
-            .extend_from_slice(&self.lists[k - 1 - self.from]);
-        for a in &self.lists[k - self.from] {
-            if !scratch.pts.contains(a) {
-                scratch.pts.push(*a);
-            }
-        }
-        scratch.pts.push(site);
-        let range = limits.planning_range_m();
-        let Some(samples) = switch_samples(
-            &scratch.pts,
-            path[k - 1],
-            path[k],
-            range,
-            limits.tie_margin_m,
-        ) else {
+        let Some(st) = self.stretches.get(k - 1 - self.from) else {
             return false;
         };
-        let Scratch { pts, pdop } = scratch;
-        samples.into_iter().any(|s| {
-            planning_pdop(pdop, pts, s, range, limits.selection, limits.tie_margin_m) > limit
-        })
+        // [`switch_samples`]'s test, with the lists' part found once.
+        if st.at_start.key_with(site) == st.at_end.key_with(site) {
+            return false;
+        }
+        let (range, tie) = (limits.planning_range_m(), limits.tie_margin_m);
+        st.samples
+            .get_or_init(|| {
+                sample_points(path[k - 1], path[k], tie)
+                    .map(|s| PlanningBase::new(&st.anchors, s, range, tie))
+                    .collect()
+            })
+            .iter()
+            .any(|b| b.pdop_with(site) > limit)
     }
 
     /// PDoP at path point `k` with `site` added, as the planner judges it. Under the best 4,
@@ -307,6 +349,9 @@ impl NearLists {
     ) -> f64 {
         if let Some(b) = self.best.get(k - self.from) {
             return b.pdop_with(site, exact);
+        }
+        if let Some(p) = self.planning.get(k - self.from) {
+            return p.pdop_with(site);
         }
         scratch.pts.clear();
         scratch.pts.extend_from_slice(&self.lists[k - self.from]);
@@ -350,9 +395,7 @@ fn extent_of(
             *evals += 1;
             near.pdop_with(scratch, &req.path, k, site, limits, false)
         },
-        |k, limit, scratch: &mut Scratch| {
-            near.stretch_above(scratch, &req.path, k, site, limit, limits)
-        },
+        |k, limit, _: &mut Scratch| near.stretch_above(&req.path, k, site, limit, limits),
         scratch,
     )
 }

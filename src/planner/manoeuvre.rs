@@ -558,8 +558,14 @@ pub fn switch_samples(
     {
         return None;
     }
+    Some(sample_points(a, b, tie_m))
+}
+
+/// The points strictly between `a` and `b` every half tie margin (`tie_m > 0`): the samples
+/// of [`switch_samples`] once the 4 nearest are known to differ at the ends.
+pub fn sample_points(a: Vec2, b: Vec2, tie_m: f64) -> impl Iterator<Item = Vec2> + use<> {
     let n = ((b - a).norm() / (0.5 * tie_m)).ceil() as usize;
-    Some((1..n).map(move |k| a + (b - a) * (k as f64 / n as f64)))
+    (1..n).map(move |k| a + (b - a) * (k as f64 / n as f64))
 }
 
 fn record(p: f64, limit: f64, acc: &mut TimelineCheck) {
