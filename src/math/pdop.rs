@@ -441,13 +441,21 @@ impl PlanningBase {
 /// `d2` offered to the 4 smallest so far.
 #[inline]
 fn offer_smallest(d2best: &mut [f64; SUBSET_SIZE], d2: f64) {
-    if d2 < d2best[SUBSET_SIZE - 1] {
+    insert_smallest(d2best, d2, |d| *d);
+}
+
+/// `x` inserted into the 4 smallest by `key` so far, ascending, after any equal one (so an
+/// earlier item wins a tie); dropped when not smaller than the 4th.
+#[inline]
+fn insert_smallest<T: Copy>(best: &mut [T; SUBSET_SIZE], x: T, key: impl Fn(&T) -> f64) {
+    let kx = key(&x);
+    if kx < key(&best[SUBSET_SIZE - 1]) {
         let mut k = SUBSET_SIZE - 1;
-        while k > 0 && d2best[k - 1] > d2 {
-            d2best[k] = d2best[k - 1];
+        while k > 0 && key(&best[k - 1]) > kx {
+            best[k] = best[k - 1];
             k -= 1;
         }
-        d2best[k] = d2;
+        best[k] = x;
     }
 }
 
@@ -498,15 +506,7 @@ fn offer_nearest(best: &mut [(f64, usize); SUBSET_SIZE], d: f64, i: usize, range
     if d.is_nan() || d > range_max {
         return;
     }
-    // Insertion into the 4 smallest so far.
-    if d < best[SUBSET_SIZE - 1].0 {
-        let mut k = SUBSET_SIZE - 1;
-        while k > 0 && best[k - 1].0 > d {
-            best[k] = best[k - 1];
-            k -= 1;
-        }
-        best[k] = (d, i);
-    }
+    insert_smallest(best, (d, i), |b| b.0);
 }
 
 fn sorted_key(best: [(f64, usize); SUBSET_SIZE]) -> [usize; SUBSET_SIZE] {

@@ -304,9 +304,9 @@ impl NearLists {
     }
 
     /// Whether, with `site` added, the way from path point `k - 1` to `k` is above `limit`
-    /// where the tag's 4 nearest change on it ([`super::manoeuvre::switch_samples`]; the anchors that matter at
-    /// either end). False under the best 4, without a tie margin, and for `k - 1` before the
-    /// lists.
+    /// where the tag's 4 nearest change on it ([`super::manoeuvre::switch_samples`]; the
+    /// anchors that matter at either end). False under the best 4, without a tie margin, and
+    /// for `k - 1` before the lists.
     fn stretch_above(
         &self,
         path: &[Vec2],
@@ -468,8 +468,9 @@ pub fn rank(
     rank_among(req, limits, s, keep, min_separation_m, None)
 }
 
-/// [`rank`] over the given sites instead of the lattice (a guided plan's scripted site), with
-/// no partial step: the feasible ones that pass the blocking point, best first.
+/// [`rank`] over the given sites instead of the lattice (the scripted planner's site and its
+/// neighbours), with no partial step: the feasible ones that pass the blocking point, best
+/// first.
 pub fn rank_sites(
     req: &PlanRequest,
     limits: &Limits,
